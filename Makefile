@@ -1,0 +1,29 @@
+# The two set-up commands of the README are `make demo` and `make test`; each sets itself up.
+VENV := .venv
+PY := $(VENV)/bin/python
+SETUP := bash scripts/setup.sh
+
+.PHONY: setup demo test bench bench-accuracy model clean
+
+setup:
+	@$(SETUP)
+
+demo: setup
+	@$(PY) -m appliance.demo
+
+test: setup
+	@$(PY) -m pytest -q -p no:cacheprovider $(PYTEST_ARGS)
+
+bench: setup
+	@$(PY) -m bench.run_all
+
+bench-accuracy: setup
+	@$(PY) -m bench.accuracy
+
+# Training only: torch (CPU) from local disk; not part of make test.
+model: setup
+	@$(VENV)/bin/pip install -q -e '.[train]'
+	@$(PY) -m training.train_detector --out appliance/analysis/models/ball_detector.onnx
+
+clean:
+	rm -rf $(VENV) build *.egg-info .pytest_cache
