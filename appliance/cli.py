@@ -92,6 +92,9 @@ def main(argv: Sequence[str] | None = None) -> int:
         return exc.exit_code
     except KeyboardInterrupt:
         return 130
+    except BrokenPipeError:  # `courtside … | head`: the reader left; not an error of ours
+        sys.stderr.close()
+        return EXIT_OK
     except Exception as exc:  # no traceback reaches an operator; the journal keeps it
         log.error("unexpected_error", exc_info=True)
         print(f"courtside: internal error: {exc!r} (details in the log; please report it)", file=sys.stderr)
