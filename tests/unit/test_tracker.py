@@ -1,0 +1,95 @@
+"""Tracker: the ball's trajectory survives bounces, gaps and distractors; distractors never win."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from appliance.analysis.detector import Detection
+from appliance.analysis.tracker import Track, TrackerParams, candidate_tracks, track_ball
+from appliance.errors import UsageError
+
+FPS = 50.0
+
+
+def ball_path(n: int, bounce_s: float = 1.2) -> tuple[np.ndarray, np.ndarray]:
+    """Image-space flight: constant u speed, v under image 'gravity' with one bounce at v=600."""
+    t = np.arange(n) / FPS
+    u = 100.0 + 420.0 * t
+    g, v0 = 900.0, 200.0
+    vy0 = (600.0 - v0 - 0.5 * g * bounce_s**2) / bounce_s  # reach v=600 at bounce_s
+    v = np.where(t <= bounce_s, v0 + vy0 * t + 0.5 * g * t**2, 0.0)
+    vy_hit = vy0 + g * bounce_s
+    ta = t - bounce_s
+    v = np.where(t > bounce_s, 600.0 - 0.6 * vy_hit * ta + 0.5 * g * ta**2, v)
+    return u, v
+
+
+def scene(seed: int, n: int = 150, drop: int | None = 70, clutter: int = 2):
+    rng = np.random.default_rng(seed)
+    u, v = ball_path(n)
+    frames = [i for i in range(n) if i != drop]  # a dropped frame leaves a gap in t_ns
+    missed = set(rng.choice([i for i in frames if abs(i - 60) > 3], size=4, replace=False).tolist())
+    dets: list[list[Detection]] = []
+    t_ns: list[int] = []
+    truth: dict[int, tuple[float, float]] = {}
+    for k, i in enumerate(frames):
+        row: list[Detection] = []
+        if i not in missed:
+            uu, vv = u[i] + rng.normal(0, 0.3), v[i] + rng.normal(0, 0.3)
+            row.append(Detection(k, uu, vv, 6.0, float(rng.uniform(0.7, 1.0))))
+            truth[k] = (u[i], v[i])
+        row.append(Detection(k, 640.0 + rng.normal(0, 0.1), 610.0 + rng.normal(0, 0.1), 6.0, 0.95))  # still ball
+        step = (i // 12) % 2  # a shoe: planted, then swinging forward
+        row.append(Detection(k, 300.0 + 30 * (i // 24) + step * (i % 12) * 2.5, 650.0 + rng.normal(0, 1.0), 9.0, 0.6))
+        for _ in range(rng.integers(0, clutter + 1)):
+            row.append(Detection(k, float(rng.uniform(0, 1280)), float(rng.uniform(0, 720)), 5.0, float(rng.uniform(0.3, 0.8))))
+        rng.shuffle(row)
+        dets.append(row)
+        t_ns.append(int(round(i * 1e9 / FPS)) + 10**12)
+    return dets, t_ns, truth
+
+
+@pytest.mark.parametrize("seed", [1, 2, 3])
+def test_ball_track_chosen_through_bounce_and_gaps(seed: int) -> None:
+    dets, t_ns, truth = scene(seed)
+    track = track_ball(dets, t_ns)
+    assert isinstance(track, Track)
+    on_ball = [p for p in track.points if p.frame in truth and np.hypot(p.u - truth[p.frame][0], p.v - truth[p.frame][1]) < 2.0]
+    assert len(on_ball) == len(track.points), "every point of the chosen track is the ball"
+    assert len(track.points) >= 0.95 * len(truth)
+    frames = {p.frame for p in track.points}
+    bounce_k = 60  # frame 60 is t = 1.2 s (no frame dropped before it)
+    assert {bounce_k - 1, bounce_k, bounce_k + 1, bounce_k + 2} <= frames, "bounce frames kept"
+    assert all(b.t_ns > a.t_ns for a, b in zip(track.points, track.points[1:]))
+    assert 0.5 < track.score <= 1.0
+
+
+def test_still_ball_and_static_patch_are_not_candidates() -> None:
+    n = 60
+    dets = [[Detection(i, 640.0, 610.0, 6.0, 0.99), Detection(i, 100.0, 100.0, 4.0, 0.9)] for i in range(n)]
+    t_ns = [i * 20_000_000 for i in range(n)]
+    assert candidate_tracks(dets, t_ns) == []
+    assert track_ball(dets, t_ns) is None
+
+
+def test_short_flight_is_rejected_and_min_length_is_honoured() -> None:
+    u, v = ball_path(150)
+    t_ns = [i * 20_000_000 for i in range(150)]
+    dets = [[Detection(i, u[i], v[i], 6.0, 0.9)] if 20 <= i < 28 else [] for i in range(150)]
+    assert track_ball(dets, t_ns) is None  # 8 frames < 10
+    assert track_ball(dets, t_ns, TrackerParams(min_length=6)) is not None
+
+
+def test_erratic_candidates_do_not_form_a_track() -> None:
+    rng = np.random.default_rng(7)
+    t_ns = [i * 20_000_000 for i in range(100)]
+    dets = [[Detection(i, float(rng.uniform(0, 1280)), float(rng.uniform(0, 720)), 5.0, 0.9) for _ in range(3)] for i in range(100)]
+    assert track_ball(dets, t_ns) is None
+
+
+def test_bad_timestamps_are_refused() -> None:
+    with pytest.raises(UsageError):
+        track_ball([[], []], [0])
+    with pytest.raises(UsageError):
+        track_ball([[], []], [5, 5])
