@@ -115,7 +115,7 @@ def test_sysusers_and_tmpfiles_apply_into_a_scratch_root(tmp_path: Path) -> None
     )
     assert proc.returncode == 0, proc.stderr
     state = tmp_path / "var" / "lib" / "courtside"
-    assert (state / "recordings").is_dir() and (state / "outputs").is_dir()
+    assert (state / "recordings").is_dir() and (state / "events").is_dir()
     assert state.stat().st_mode & 0o777 == 0o750
 
 
