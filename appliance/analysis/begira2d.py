@@ -1,0 +1,139 @@
+"""Paper 001's 2D bounce method (the Begira system), kept as the benchmark's baseline.
+
+Split the track where the velocity vector's angle changes most (its modulus breaks ties), fit a
+least-squares curve to each side with eq. 10's rejection (drop points whose residual exceeds the
+mean), intersect the two curves, move from the ball centre to the touch point by the image radius
+(eqs. 11–12), map it to the court with the homography (eq. 7) and shift it along the viewing
+direction to the point under the centre (eqs. 13–14). Its interval is a Monte Carlo over the
+centres' residual scatter (the paper has none).
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+from appliance.analysis.bounce import Z95, BounceError, BounceFit, Observations
+from appliance.analysis.calibration import Calibration
+
+
+def split_by_velocity_angle(uv: np.ndarray, t_s: np.ndarray, lo: int = 0, hi: int | None = None) -> int:
+    """Index of the last point before the bounce: the largest change of velocity angle."""
+    v = np.diff(uv, axis=0) / np.diff(t_s)[:, None]
+    ang = np.arctan2(v[:, 1], v[:, 0])
+    mod = np.hypot(v[:, 0], v[:, 1])
+    dang = np.abs((np.diff(ang) + np.pi) % (2 * np.pi) - np.pi)
+    dmod = np.abs(np.diff(mod)) / (np.maximum(mod[:-1], 1e-9))
+    hi = len(dang) if hi is None else min(hi, len(dang))
+    lo = max(lo, 0)
+    if hi <= lo:
+        raise BounceError("too few points to split the track", reason="too_few_points")
+    seg = slice(lo, hi)
+    # Similar angles: the modulus breaks the deadlock (score = angle, tie-broken by modulus).
+    score = dang[seg] + 1e-3 * dmod[seg]
+    return lo + int(np.argmax(score)) + 1  # velocity j spans points j, j+1
+
+
+def _fit_side(t: np.ndarray, uv: np.ndarray) -> np.ndarray:
+    """Quadratic u(t), v(t) with eq. 10's rejection; returns (2, 3) polynomial coefficients."""
+    deg = 2 if len(t) >= 4 else 1
+    coef = np.array([np.polyfit(t, uv[:, i], deg) for i in range(2)])
+    res = np.hypot(*(np.array([np.polyval(c, t) for c in coef]) - uv.T))
+    keep = res <= res.mean()
+    if keep.sum() >= deg + 2:
+        coef = np.array([np.polyfit(t[keep], uv[keep, i], deg) for i in range(2)])
+    if deg == 1:
+        coef = np.column_stack([np.zeros(2), coef])
+    return coef
+
+
+def _intersect(c1: np.ndarray, c2: np.ndarray, t_guess: float) -> np.ndarray:
+    """Point where curve 1 (at t1) meets curve 2 (at t2): Gauss-Newton on c1(t1) − c2(t2)."""
+    t1 = t2 = t_guess
+    for _ in range(30):
+        r = np.array([np.polyval(c1[i], t1) - np.polyval(c2[i], t2) for i in range(2)])
+        J = np.array([[np.polyval(np.polyder(c1[i]), t1), -np.polyval(np.polyder(c2[i]), t2)] for i in range(2)])
+        try:
+            step = np.linalg.lstsq(J, -r, rcond=None)[0]
+        except np.linalg.LinAlgError:
+            break
+        step = np.clip(step, -0.02, 0.02)
+        t1, t2 = t1 + step[0], t2 + step[1]
+        if np.max(np.abs(step)) < 1e-9:
+            break
+    p1 = np.array([np.polyval(c1[i], t1) for i in range(2)])
+    p2 = np.array([np.polyval(c2[i], t2) for i in range(2)])
+    return np.concatenate([0.5 * (p1 + p2), [0.5 * (t1 + t2)]])
+
+
+def _contact_from_center_px(cal: Calibration, center_px: np.ndarray, radius_px: float, ball_radius_mm: float) -> np.ndarray:
+    """Eqs. 11–14: touch point below the centre by the image radius, homography, then the shift."""
+    # Image direction of "down" at the ball (alpha of eqs. 11-12), from the calibrated camera.
+    X = np.append(cal.image_to_court(center_px[None, :], z_mm=ball_radius_mm)[0], ball_radius_mm)
+    ends = cal.project(np.array([X, X - [0.0, 0.0, ball_radius_mm]]))
+    down = ends[1] - ends[0]
+    down /= max(np.linalg.norm(down), 1e-9)
+    if radius_px <= 0:
+        radius_px = float(np.linalg.norm(ends[1] - ends[0]))
+    touch_px = center_px + radius_px * down
+    g = cal.image_to_court(touch_px[None, :], z_mm=0.0)[0]
+    # The tangent ray under the ball meets the court in front of the contact by R·tan(ψ/2).
+    C = cal.camera_center_mm
+    away = g - C[:2]
+    d = float(np.linalg.norm(away))
+    psi = math.atan2(C[2], d)
+    return g + away / max(d, 1e-9) * ball_radius_mm * math.tan(psi / 2.0)
+
+
+def begira_fit(
+    obs: Observations,
+    cal: Calibration,
+    ball_radius_mm: float,
+    split_index: int | None = None,
+    window_frames: int = 12,
+    mc_draws: int = 40,
+    seed: int = 0,
+) -> BounceFit:
+    n = len(obs)
+    if n < 6:
+        raise BounceError(f"only {n} ball positions; the 2D method needs 6", reason="too_few_points")
+    t0 = int(obs.t_ns[0])
+    t_s = (obs.t_ns - t0).astype(float) * 1e-9
+    uv = cal.undistort_px(obs.uv)  # the paper undistorts the frames first
+    if split_index is None:
+        k = split_by_velocity_angle(uv, t_s) - 1
+    else:
+        k = split_by_velocity_angle(uv, t_s, split_index - 2, split_index + 2) - 1
+    lo, hi = max(0, k - window_frames + 1), min(n, k + window_frames + 1)
+    if k + 1 - lo < 3 or hi - (k + 1) < 3:
+        raise BounceError("the ball is not seen on both sides of the bounce", reason="ball_not_seen_at_bounce")
+    ts, us = t_s[lo:hi], uv[lo:hi]
+    kk = k + 1 - lo
+    radius = float(np.median(obs.radius_px[max(lo, k - 2) : k + 3])) if np.any(obs.radius_px > 0) else 0.0
+    t_guess = 0.5 * (t_s[k] + t_s[k + 1])
+
+    def solve(u: np.ndarray) -> tuple[np.ndarray, float]:
+        c1, c2 = _fit_side(ts[:kk], u[:kk]), _fit_side(ts[kk:], u[kk:])
+        hit = _intersect(c1, c2, t_guess)
+        # Distortion already removed: map through a distortion-free copy of the calibration.
+        und = Calibration(cal.K, np.zeros(5), cal.rvec, cal.tvec, cal.image_size, cal.rms_px, cal.rms_mm)
+        return _contact_from_center_px(und, hit[:2], radius, ball_radius_mm), float(hit[2])
+
+    xy, tc = solve(us)
+    c1, c2 = _fit_side(ts[:kk], us[:kk]), _fit_side(ts[kk:], us[kk:])
+    model = np.vstack([np.array([np.polyval(c, ts[:kk]) for c in c1]).T, np.array([np.polyval(c, ts[kk:]) for c in c2]).T])
+    res = us - model
+    rms = float(np.sqrt(np.mean(np.sum(res**2, axis=1))))
+    sig_px = max(rms / math.sqrt(2.0), 0.1)
+    rng = np.random.default_rng(seed)
+    ys = [solve(us + rng.normal(0.0, sig_px, us.shape))[0][1] for _ in range(mc_draws)]
+    sigma = float(np.std(ys)) if mc_draws > 1 else 0.0
+    y = float(xy[1])
+    t_c_ns = t0 + int(round(tc * 1e9))
+    nearest = int(obs.frame[int(np.argmin(np.abs(obs.t_ns - t_c_ns)))])
+    return BounceFit(
+        t_ns=t_c_ns, frame=nearest, x_mm=float(xy[0]), y_mm=y, distance_to_line_mm=y, sigma_mm=sigma,
+        sigma_fit_mm=sigma, sigma_calib_mm=0.0, ci95_mm=(y - Z95 * sigma, y + Z95 * sigma),
+        v_in_mm_s=np.zeros(3), v_out_mm_s=np.zeros(3), rms_px=rms, n_in=kk, n_out=len(ts) - kk, method="begira2d",
+    )

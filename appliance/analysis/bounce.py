@@ -1,0 +1,383 @@
+"""The bounce measured with a physical model: two ballistic arcs meeting on the court.
+
+Model (court mm, z up): the ball centre follows X(t) = c + v·dt + ½·a·dt² (+ a drag jerk term)
+with dt = t − t_c, c = (x_c, y_c, r) the centre at contact; v = v_in before, v_out after. Only
+the 2D centres are observed, through the calibrated camera; each frame keeps its own timestamp.
+
+Why it works from one camera: for a fixed contact time t_c and no drag, the projection equations
+are linear in (x_c, y_c, v_in, v_out), so a dense scan over t_c solves each hypothesis globally
+(every direction at once) and the best few seed a robust nonlinear refinement. That avoids the
+wrong minima of a ball flying straight at or away from the camera.
+
+Uncertainty: the fit's covariance (residual scale from the data) plus the calibration's, carried
+through the implicit-function sensitivity of the solution to the calibration parameters.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+from dataclasses import dataclass, field
+from typing import Sequence
+
+import numpy as np
+from scipy.optimize import least_squares
+
+from appliance.analysis.calibration import Calibration
+from appliance.errors import CourtsideError
+from appliance.log import log_event
+
+log = logging.getLogger("courtside.analysis.bounce")
+
+G_MM_S2 = 9806.65
+GRAVITY = np.array([0.0, 0.0, -G_MM_S2])
+Z95 = 1.959964
+
+
+class BounceError(CourtsideError):
+    """No bounce can be measured in these observations."""
+
+    def __init__(self, message: str, hint: str | None = None, reason: str = "no_bounce") -> None:
+        super().__init__(message, hint)
+        self.reason = reason
+
+
+@dataclass(frozen=True)
+class BallisticParams:
+    ball_radius_mm: float = 31.5
+    drag_per_mm: float = 0.0  # quadratic drag k: a = g − k·|v|·v (1/mm); 0 = none
+    window_frames: int = 12  # frames used on each side of the bounce
+    min_side_frames: int = 4  # observations needed on each side
+    exposure_s: float = 0.002  # a frame whose exposure spans the contact sees a bent streak
+    huber_px: float = 1.0  # robust loss scale
+    reject_sigma: float = 3.5  # outlier rejection after the robust fit (MAD units)
+    scan_step_s: float = 0.0005
+    starts: int = 3  # best scan minima refined
+    sigma_floor_px: float = 0.15  # residual scale never below this (detector bias, compression)
+    ci_inflation: float = 1.0  # multiplies the standard deviation (set from the accuracy bench)
+    max_rms_px: float = 3.0  # a fit worse than this is not a bounce
+
+
+@dataclass
+class Observations:
+    """2D ball centres with their own timestamps (frames may be missing)."""
+
+    frame: np.ndarray  # (n,) int
+    t_ns: np.ndarray  # (n,) int64
+    uv: np.ndarray  # (n, 2) distorted image px
+    radius_px: np.ndarray  # (n,)
+
+    def __len__(self) -> int:
+        return len(self.frame)
+
+    def subset(self, mask: np.ndarray) -> "Observations":
+        return Observations(self.frame[mask], self.t_ns[mask], self.uv[mask], self.radius_px[mask])
+
+
+@dataclass
+class BounceFit:
+    t_ns: int
+    frame: int  # the frame nearest the contact
+    x_mm: float
+    y_mm: float
+    distance_to_line_mm: float
+    sigma_mm: float  # total standard deviation of distance_to_line_mm
+    sigma_fit_mm: float
+    sigma_calib_mm: float
+    ci95_mm: tuple[float, float]
+    v_in_mm_s: np.ndarray
+    v_out_mm_s: np.ndarray
+    rms_px: float
+    n_in: int
+    n_out: int
+    outliers: list[int] = field(default_factory=list)  # frame numbers rejected
+    method: str = "ballistic"
+
+
+# --------------------------------------------------------------------------- model
+def _positions(p: np.ndarray, dt: np.ndarray, r_mm: float, k: float) -> np.ndarray:
+    """Ball centres (n, 3) at dt = t − t_c for parameters p = (t_c, x_c, y_c, v_in(3), v_out(3))."""
+    c = np.array([p[1], p[2], r_mm])
+    out = np.empty((len(dt), 3))
+    for sel, v in ((dt < 0, p[3:6]), (dt >= 0, p[6:9])):
+        d = dt[sel][:, None]
+        a = GRAVITY.copy()
+        jerk = np.zeros(3)
+        if k > 0:
+            s = float(np.linalg.norm(v))
+            a = GRAVITY - k * s * v
+            if s > 0:
+                jerk = -k * (s * a + (v @ a) / s * v)
+        out[sel] = c + v * d + 0.5 * a * d * d + jerk * d**3 / 6.0
+    return out
+
+
+class _Camera:
+    """Pinhole projection in ideal (undistorted) pixels of one calibration."""
+
+    def __init__(self, cal: Calibration) -> None:
+        self.K = np.asarray(cal.K, float)
+        self.R = cal.R
+        self.t = np.asarray(cal.tvec, float).reshape(3)
+
+    def project(self, X: np.ndarray, r_mm: float) -> np.ndarray:
+        pc = X @ self.R.T + self.t
+        # Centre of the sphere's outline ellipse: (x, y)·z / (z² − r²) (not the projected centre).
+        s = pc[:, 2] / (pc[:, 2] ** 2 - r_mm**2)
+        xn, yn = pc[:, 0] * s, pc[:, 1] * s
+        K = self.K
+        return np.column_stack([K[0, 0] * xn + K[0, 1] * yn + K[0, 2], K[1, 1] * yn + K[1, 2]])
+
+
+def _linear_solve(cam: _Camera, uv_ideal: np.ndarray, dt: np.ndarray, r_mm: float, w: np.ndarray) -> np.ndarray | None:
+    """(x_c, y_c, v_in, v_out) for a fixed t_c, no drag: DLT rows reweighted to ≈ pixel units."""
+    Kinv = np.linalg.inv(cam.K)
+    n = len(dt)
+    xn = (np.column_stack([uv_ideal, np.ones(n)]) @ Kinv.T)[:, :2]
+    R, t = cam.R, cam.t
+    rows, rhs = [], []
+    depth = None
+    for it in range(2):
+        rows.clear()
+        rhs.clear()
+        for i in range(n):
+            A = np.zeros((3, 8))
+            A[0, 0] = 1.0
+            A[1, 1] = 1.0
+            j = 2 if dt[i] < 0 else 5
+            A[:, j : j + 3] = np.eye(3) * dt[i]
+            b = np.array([0.0, 0.0, r_mm]) + 0.5 * GRAVITY * dt[i] ** 2
+            scale = w[i] * cam.K[0, 0] / (depth[i] if depth is not None else 1.0)
+            for a, row in ((xn[i, 0], 0), (xn[i, 1], 1)):
+                L = a * R[2] - R[row]
+                rows.append(scale * (L @ A))
+                rhs.append(-scale * (L @ b + a * t[2] - t[row]))
+        M, y = np.array(rows), np.array(rhs)
+        try:
+            theta = np.linalg.lstsq(M, y, rcond=None)[0]
+        except np.linalg.LinAlgError:
+            return None
+        p = np.concatenate([[0.0], theta])
+        X = _positions(p, dt, r_mm, 0.0)
+        depth = np.maximum((X @ R.T + t)[:, 2], 1.0)
+    return theta
+
+
+def _residuals(p: np.ndarray, cam: _Camera, uv: np.ndarray, t_s: np.ndarray, r_mm: float, k: float) -> np.ndarray:
+    X = _positions(p, t_s - p[0], r_mm, k)
+    return (cam.project(X, r_mm) - uv).ravel()
+
+
+# --------------------------------------------------------------------------- scanning
+def scan_contact_times(
+    cam: _Camera, uv_ideal: np.ndarray, t_s: np.ndarray, r_mm: float, t_lo: float, t_hi: float, step_s: float
+) -> list[tuple[float, float, np.ndarray]]:
+    """(rms_px, t_c, p) for every t_c on a grid, solved linearly."""
+    out = []
+    w = np.ones(len(t_s))
+    for tc in np.arange(t_lo, t_hi + 1e-12, step_s):
+        dt = t_s - tc
+        if np.sum(dt < 0) < 3 or np.sum(dt >= 0) < 3:
+            continue
+        theta = _linear_solve(cam, uv_ideal, dt, r_mm, w)
+        if theta is None:
+            continue
+        p = np.concatenate([[tc], theta])
+        r = _residuals(p, cam, uv_ideal, t_s, r_mm, 0.0).reshape(-1, 2)
+        out.append((float(np.sqrt(np.mean(np.sum(r * r, axis=1)))), float(tc), p))
+    return out
+
+
+def _local_minima(scan: list[tuple[float, float, np.ndarray]], k: int) -> list[np.ndarray]:
+    errs = np.array([s[0] for s in scan])
+    idx = [i for i in range(len(errs)) if (i == 0 or errs[i] <= errs[i - 1]) and (i == len(errs) - 1 or errs[i] <= errs[i + 1])]
+    idx.sort(key=lambda i: errs[i])
+    return [scan[i][2] for i in idx[:k]]
+
+
+def find_bounce_candidates(
+    obs: Observations, cal: Calibration, params: BallisticParams = BallisticParams(), max_rms_px: float | None = None
+) -> list[tuple[int, float]]:
+    """Splits (index of the last point before the contact, rms px) where two arcs meeting on the
+    court explain a window of the track, best local minima along the track. 3D-aware: it uses the
+    height (the ball must reach z = r) and the speed change, not only the 2D angle."""
+    n = len(obs)
+    if n < 2 * params.min_side_frames:
+        return []
+    cam = _Camera(cal)
+    uv = cal.undistort_px(obs.uv)
+    t_s = (obs.t_ns - obs.t_ns[0]).astype(float) * 1e-9
+    W = params.window_frames
+    errs = np.full(n, np.inf)
+    for k in range(params.min_side_frames - 1, n - params.min_side_frames):
+        lo, hi = max(0, k - W + 1), min(n, k + W + 1)
+        tc = 0.5 * (t_s[k] + t_s[k + 1])
+        dt = t_s[lo:hi] - tc
+        theta = _linear_solve(cam, uv[lo:hi], dt, params.ball_radius_mm, np.ones(hi - lo))
+        if theta is None:
+            continue
+        p = np.concatenate([[tc], theta])
+        if p[5] >= 0 or p[8] <= 0:  # must come down and go up again
+            continue
+        r = _residuals(p, cam, uv[lo:hi], t_s[lo:hi], params.ball_radius_mm, 0.0).reshape(-1, 2)
+        e = np.sqrt(np.sum(r * r, axis=1))
+        errs[k] = float(np.median(e))  # median: a hit or a stray point in the window does not hide it
+    limit = params.max_rms_px if max_rms_px is None else max_rms_px
+    cands = []
+    for k in range(n):
+        if not np.isfinite(errs[k]) or errs[k] > limit:
+            continue
+        lo, hi = max(0, k - 3), min(n, k + 4)
+        if errs[k] <= np.min(errs[lo:hi]):
+            cands.append((k, float(errs[k])))
+    # Neighbouring splits of one bounce: keep the best within half a window.
+    cands.sort(key=lambda c: c[1])
+    kept: list[tuple[int, float]] = []
+    for c in cands:
+        if all(abs(c[0] - q[0]) > W // 2 for q in kept):
+            kept.append(c)
+    return sorted(kept)
+
+
+# --------------------------------------------------------------------------- fit
+def fit_bounce(
+    obs: Observations,
+    cal: Calibration,
+    params: BallisticParams = BallisticParams(),
+    split_index: int | None = None,
+) -> BounceFit:
+    """Fit two ballistic arcs meeting on the court around the bounce after `split_index`."""
+    n = len(obs)
+    if n < 2 * params.min_side_frames:
+        raise BounceError(f"only {n} ball positions; the fit needs {2 * params.min_side_frames}", reason="too_few_points")
+    if split_index is None:
+        cands = find_bounce_candidates(obs, cal, params)
+        if not cands:
+            raise BounceError("no bounce on the court in the ball's track", hint="the ball may not touch the court in this clip", reason="no_bounce")
+        split_index = cands[-1][0]
+    W = params.window_frames
+    lo, hi = max(0, split_index - W + 1), min(n, split_index + W + 1)
+    win = obs.subset(np.arange(n)[lo:hi])
+    r_mm = params.ball_radius_mm
+    cam = _Camera(cal)
+    uv = cal.undistort_px(win.uv)
+    t0 = int(win.t_ns[0])
+    t_s = (win.t_ns - t0).astype(float) * 1e-9
+    k = split_index - lo
+    frame_dt = float(np.median(np.diff(t_s))) if len(t_s) > 1 else 0.02
+    scan = scan_contact_times(
+        cam, uv, t_s, r_mm, t_s[k] - 0.5 * frame_dt, t_s[k + 1] + 0.5 * frame_dt, params.scan_step_s
+    )
+    if not scan:
+        raise BounceError("the bounce has too few ball positions on one side", reason="ball_not_seen_at_bounce")
+    starts = _local_minima(scan, params.starts)
+
+    keep = np.ones(len(t_s), bool)
+    best = None
+    for _round in range(2):
+        for p0 in starts if best is None else [best.x]:
+            sol = _refine(p0, cam, uv, t_s, keep, params)
+            if best is None or sol.cost < best.cost:
+                best = sol
+        # Outlier rejection (paper 001 eq. 10 in robust form): drop points far beyond the spread.
+        r = _residuals(best.x, cam, uv, t_s, r_mm, params.drag_per_mm).reshape(-1, 2)
+        e = np.hypot(r[:, 0], r[:, 1])
+        scale = 1.4826 * np.median(e[keep]) + 1e-9
+        new_keep = keep & (e <= max(params.reject_sigma * scale, 2.0 * params.huber_px))
+        exposure_bent = np.abs(t_s - best.x[0]) < 0.5 * params.exposure_s
+        new_keep &= ~exposure_bent
+        dt = t_s - best.x[0]
+        if np.sum(new_keep & (dt < 0)) < params.min_side_frames - 1 or np.sum(new_keep & (dt >= 0)) < params.min_side_frames - 1:
+            break
+        if np.array_equal(new_keep, keep):
+            break
+        keep = new_keep
+        best = _refine(best.x, cam, uv, t_s, keep, params)
+    assert best is not None
+    p = best.x
+    dt = t_s - p[0]
+    n_in, n_out = int(np.sum(keep & (dt < 0))), int(np.sum(keep & (dt >= 0)))
+    if n_in < params.min_side_frames - 1 or n_out < params.min_side_frames - 1:
+        raise BounceError("the ball is not seen on both sides of the bounce", hint="the bounce may be outside the view", reason="ball_not_seen_at_bounce")
+    r = _residuals(p, cam, uv, t_s, r_mm, params.drag_per_mm).reshape(-1, 2)[keep]
+    rms = float(np.sqrt(np.mean(np.sum(r * r, axis=1))))
+    if rms > params.max_rms_px:
+        raise BounceError(f"no ballistic bounce fits the track (rms {rms:.1f} px)", reason="no_bounce")
+
+    sig_fit, sig_cal = _uncertainty(p, cam, cal, win, uv, t_s, keep, params, rms)
+    sigma = params.ci_inflation * math.hypot(sig_fit, sig_cal)
+    y = float(p[2])
+    t_c_ns = t0 + int(round(p[0] * 1e9))
+    nearest = int(win.frame[int(np.argmin(np.abs(win.t_ns - t_c_ns)))])
+    v_out = p[6:9]
+    fit = BounceFit(
+        t_ns=t_c_ns, frame=nearest, x_mm=float(p[1]), y_mm=y, distance_to_line_mm=y, sigma_mm=sigma,
+        sigma_fit_mm=sig_fit, sigma_calib_mm=sig_cal, ci95_mm=(y - Z95 * sigma, y + Z95 * sigma),
+        v_in_mm_s=p[3:6].copy(), v_out_mm_s=v_out.copy(), rms_px=rms, n_in=n_in, n_out=n_out,
+        outliers=[int(f) for f in win.frame[~keep]],
+    )
+    log_event(log, "bounce_fit", x_mm=round(fit.x_mm, 1), y_mm=round(y, 2), sigma_mm=round(sigma, 2), rms_px=round(rms, 3), n_in=n_in, n_out=n_out)
+    return fit
+
+
+def _refine(p0: np.ndarray, cam: _Camera, uv: np.ndarray, t_s: np.ndarray, keep: np.ndarray, params: BallisticParams):
+    r_mm, kd = params.ball_radius_mm, params.drag_per_mm
+    u, t = uv[keep], t_s[keep]
+    scale = np.array([1e-3, 10, 10, 100, 100, 100, 100, 100, 100.0])
+    return least_squares(
+        lambda p: _residuals(p, cam, u, t, r_mm, kd), p0, method="trf", loss="soft_l1",
+        f_scale=params.huber_px, x_scale=scale, max_nfev=200,
+    )
+
+
+def _uncertainty(
+    p: np.ndarray, cam: _Camera, cal: Calibration, win: Observations, uv: np.ndarray, t_s: np.ndarray,
+    keep: np.ndarray, params: BallisticParams, rms: float,
+) -> tuple[float, float]:
+    """Standard deviations of y_c from the fit and from the calibration (linearised)."""
+    r_mm, kd = params.ball_radius_mm, params.drag_per_mm
+    u, t = uv[keep], t_s[keep]
+
+    def res(q: np.ndarray) -> np.ndarray:
+        return _residuals(q, cam, u, t, r_mm, kd)
+
+    steps = np.array([1e-5, 0.05, 0.05, 0.5, 0.5, 0.5, 0.5, 0.5, 0.5])
+    J = np.column_stack([(res(p + e) - res(p - e)) / (2 * e[i]) for i, e in enumerate(np.diag(steps))])
+    JtJ = J.T @ J
+    try:
+        JtJ_inv = np.linalg.inv(JtJ)
+    except np.linalg.LinAlgError:
+        JtJ_inv = np.linalg.pinv(JtJ)
+    m = J.shape[0]
+    dof = max(m - len(p), 1)
+    sigma_px = max(math.sqrt(float(np.sum(res(p) ** 2)) / dof), params.sigma_floor_px)
+    sig_fit = sigma_px * math.sqrt(max(JtJ_inv[2, 2], 0.0))
+
+    if cal.param_cov is None:
+        return sig_fit, 0.0
+    # The calibration moves both the projection and the undistortion of the observations.
+    c0 = cal.params()
+    cstd = np.sqrt(np.maximum(np.diag(cal.param_cov), 1e-30))
+    obs_uv = win.uv[keep]
+    cols = []
+    for i in range(len(c0)):
+        h = np.zeros(len(c0))
+        h[i] = cstd[i]
+        rp = _cal_residuals(p, cal.with_params(c0 + h), obs_uv, t, r_mm, kd)
+        rm = _cal_residuals(p, cal.with_params(c0 - h), obs_uv, t, r_mm, kd)
+        cols.append((rp - rm) / (2 * cstd[i]))
+    Jc = np.column_stack(cols)
+    dp_dc = -JtJ_inv @ J.T @ Jc  # implicit-function sensitivity of the solution
+    g = dp_dc[2]
+    sig_cal = math.sqrt(max(float(g @ cal.param_cov @ g), 0.0))
+    return sig_fit, sig_cal
+
+
+def _cal_residuals(p: np.ndarray, cal: Calibration, obs_uv: np.ndarray, t_s: np.ndarray, r_mm: float, k: float) -> np.ndarray:
+    return _residuals(p, _Camera(cal), cal.undistort_px(obs_uv), t_s, r_mm, k)
+
+
+def observations_from_points(frames: Sequence[int], t_ns: Sequence[int], uv: np.ndarray, radius_px: Sequence[float] | None = None) -> Observations:
+    uv = np.asarray(uv, float).reshape(-1, 2)
+    r = np.zeros(len(uv)) if radius_px is None else np.asarray(radius_px, float)
+    return Observations(np.asarray(frames, int), np.asarray(t_ns, np.int64), uv, r)
