@@ -1,0 +1,216 @@
+"""One TS segment: gray frames → libx264 (PyAV) → MPEG-TS file + its index.
+
+Why it is built this way:
+- The muxer writes through `_CountingFile` (our file object over a raw fd) with
+  `flush_packets=1`, so after each `mux()` every byte of that frame is in the file (a reader
+  never lags a 256 KiB buffer) and the byte count before the call is the offset of the frame's
+  first TS packet (PAT/PMT included, which FFmpeg emits before every keyframe).
+- x264 runs with `repeat-headers` (SPS/PPS at every IDR), no B-frames (decode order = display
+  order, so an index record per packet is an index record per frame), fixed keyint, no scenecut.
+- PTS come from the sensor timestamps (90 kHz, relative to the segment's first frame), so a
+  dropped frame leaves a gap instead of shifting every later frame.
+- Frames are encoded as yuv420p with flat chroma: gray 4:0:0 H.264 does not play everywhere.
+"""
+
+from __future__ import annotations
+
+import errno
+import fractions
+import logging
+import os
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+import av
+import numpy as np
+
+from appliance.log import log_event
+from appliance.recording.errors import DiskFull
+from appliance.recording.index import IndexHeader, IndexRecord, IndexWriter, current_boot_id, pts_from_t_ns
+from appliance.recording.segments import SegmentFiles, hold
+
+log = logging.getLogger("appliance.recording.writer")
+
+TIME_BASE = fractions.Fraction(1, 90_000)
+
+
+@dataclass(frozen=True)
+class EncoderSettings:
+    preset: str = "veryfast"
+    crf: int = 18
+    bitrate_kbps: int = 0  # 0: constant quality (crf)
+    gop_s: float = 0.5
+
+    @classmethod
+    def from_config(cls, rec_cfg: object) -> "EncoderSettings":
+        return cls(
+            preset=str(getattr(rec_cfg, "preset", cls.preset)),
+            crf=int(getattr(rec_cfg, "crf", cls.crf)),
+            bitrate_kbps=int(getattr(rec_cfg, "bitrate_kbps", cls.bitrate_kbps)),
+            gop_s=float(getattr(rec_cfg, "gop_s", cls.gop_s)),
+        )
+
+    def keyint(self, fps: float) -> int:
+        return max(1, round(self.gop_s * fps))
+
+    def x264_params(self, fps: float) -> str:
+        k = self.keyint(fps)
+        return f"keyint={k}:min-keyint={k}:scenecut=0:bframes=0:repeat-headers=1"
+
+
+@dataclass(frozen=True, slots=True)
+class FrameMeta:
+    seq: int
+    t_ns: int
+    wall_ns: int
+    exposure_us: float
+    gain_db: float
+    submit_ns: int = 0  # CLOCK_MONOTONIC when the recorder got it (for the lag figure)
+
+
+class _CountingFile:
+    """Write-only file object over a raw fd; counts bytes; turns ENOSPC into DiskFull."""
+
+    def __init__(self, fd: int) -> None:
+        self.fd = fd
+        self.bytes_written = 0
+
+    def write(self, data: bytes) -> int:
+        view = memoryview(data)
+        while view:
+            try:
+                n = os.write(self.fd, view)
+            except OSError as exc:
+                if exc.errno in (errno.ENOSPC, errno.EDQUOT):
+                    raise DiskFull(f"disk full writing fd {self.fd}", hint="the ring prunes old segments") from exc
+                raise
+            self.bytes_written += n
+            view = view[n:]
+        return len(data)
+
+
+def gray_to_yuv420p(gray: np.ndarray) -> av.VideoFrame:
+    h, w = gray.shape
+    buf = np.empty((h * 3 // 2, w), np.uint8)
+    buf[:h] = gray
+    buf[h:] = 128
+    return av.VideoFrame.from_ndarray(buf, format="yuv420p")
+
+
+class SegmentWriter:
+    """Encodes frames into one segment. Not thread-safe: one worker thread drives it."""
+
+    def __init__(
+        self, files: SegmentFiles, width: int, height: int, fps: float, enc: EncoderSettings, base_t_ns: int
+    ) -> None:
+        if width % 2 or height % 2:
+            raise ValueError(f"frame size {width}x{height}: H.264 4:2:0 needs even sizes")
+        self.files = files
+        self.width, self.height, self.fps = width, height, fps
+        self.base_t_ns = base_t_ns
+        self.frames_written = 0
+        self.first_t_ns: int | None = None
+        self.last_t_ns: int | None = None
+        self.last_record: IndexRecord | None = None
+        self.last_submit_ns = 0
+        self._last_pts = -1
+        self._pending: dict[int, FrameMeta] = {}
+        self._closed = False
+        self._fd = os.open(files.ts, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o644)
+        hold(self._fd)  # held open: the ring must not delete it under us
+        self._out = _CountingFile(self._fd)
+        self._index = IndexWriter(files.idx, IndexHeader(width, height, fps, current_boot_id(), base_t_ns))
+        self._container = av.open(self._out, mode="w", format="mpegts", options={"flush_packets": "1"})
+        stream = self._container.add_stream("libx264", rate=fractions.Fraction(fps).limit_denominator(1001))
+        stream.width, stream.height, stream.pix_fmt = width, height, "yuv420p"
+        stream.time_base = TIME_BASE
+        cc = stream.codec_context
+        cc.time_base = TIME_BASE
+        cc.gop_size = enc.keyint(fps)
+        opts = {"preset": enc.preset, "profile": "high", "x264-params": enc.x264_params(fps)}
+        if enc.bitrate_kbps > 0:
+            cc.bit_rate = enc.bitrate_kbps * 1000
+        else:
+            opts["crf"] = str(enc.crf)
+        cc.options = opts
+        self._stream = stream
+
+    @property
+    def bytes_written(self) -> int:
+        return self._out.bytes_written
+
+    @property
+    def pending(self) -> int:
+        """Frames inside the encoder (lookahead) that have no index record yet."""
+        return len(self._pending)
+
+    def write(self, gray: np.ndarray, meta: FrameMeta) -> list[IndexRecord]:
+        """Encode one frame; returns the index records of the frames muxed by this call."""
+        pts = pts_from_t_ns(meta.t_ns, self.base_t_ns)
+        if pts <= self._last_pts:  # two timestamps within 11 µs: keep PTS strictly increasing
+            pts = self._last_pts + 1
+        self._last_pts = pts
+        frame = gray_to_yuv420p(gray)
+        frame.pts = pts
+        frame.time_base = TIME_BASE
+        self._pending[pts] = meta
+        if self.first_t_ns is None:
+            self.first_t_ns = meta.t_ns
+        self.last_t_ns = meta.t_ns
+        return self._mux(self._stream.encode(frame))
+
+    def close(self) -> list[IndexRecord]:
+        """Flush the encoder, finish the file. Idempotent."""
+        if self._closed:
+            return []
+        records = self._mux(self._stream.encode(None))
+        self._container.close()
+        self._finish()
+        return records
+
+    def abandon(self) -> None:
+        """After a failed write (disk full): cut the file back to the last indexed frame."""
+        if self._closed:
+            return
+        try:
+            self._container.close()
+        except Exception:  # the muxer already failed; its trailer cannot be written anyway
+            pass
+        end = self.last_record.offset + self.last_record.nbytes if self.last_record else 0
+        try:
+            os.ftruncate(self._fd, end)
+        except OSError:
+            pass
+        log_event(log, "segment_abandoned", logging.WARNING, path=str(self.files.ts), kept_bytes=end,
+                  lost_in_encoder=len(self._pending))
+        self._finish()
+
+    def _finish(self) -> None:
+        self._closed = True
+        self._pending.clear()
+        self._index.close()
+        os.close(self._fd)  # releases the hold
+
+    def _mux(self, packets: list[av.Packet]) -> list[IndexRecord]:
+        out = []
+        for packet in packets:
+            offset = self._out.bytes_written
+            self._container.mux(packet)
+            meta = self._pending.pop(int(packet.pts))
+            rec = IndexRecord(
+                seq=meta.seq, pts=int(packet.pts), t_ns=meta.t_ns, wall_ns=meta.wall_ns, offset=offset,
+                nbytes=self._out.bytes_written - offset, keyframe=bool(packet.is_keyframe),
+                exposure_us=meta.exposure_us, gain_db=meta.gain_db,
+            )
+            self._index.append(rec)
+            self.last_record = rec
+            self.last_submit_ns = meta.submit_ns
+            self.frames_written += 1
+            out.append(rec)
+        return out
+
+
+def wall_ns_for(t_ns: int) -> int:
+    """CLOCK_REALTIME of a CLOCK_MONOTONIC instant (the sensor time of a frame)."""
+    return time.time_ns() - (time.clock_gettime_ns(time.CLOCK_MONOTONIC) - t_ns)
