@@ -86,6 +86,18 @@ def _contact_from_center_px(cal: Calibration, center_px: np.ndarray, radius_px: 
     return g + away / max(d, 1e-9) * ball_radius_mm * math.tan(psi / 2.0)
 
 
+def _split_cost(t_s: np.ndarray, uv: np.ndarray, k: int, window: int) -> float:
+    lo, hi = max(0, k - window + 1), min(len(t_s), k + window + 1)
+    if k + 1 - lo < 3 or hi - (k + 1) < 3:
+        return float("inf")
+    cost = 0.0
+    for a, b in ((lo, k + 1), (k + 1, hi)):
+        for i in range(2):
+            c = np.polyfit(t_s[a:b], uv[a:b, i], 2 if b - a >= 4 else 1)
+            cost += float(np.sum((np.polyval(c, t_s[a:b]) - uv[a:b, i]) ** 2))
+    return cost
+
+
 def begira_fit(
     obs: Observations,
     cal: Calibration,
@@ -102,9 +114,11 @@ def begira_fit(
     t_s = (obs.t_ns - t0).astype(float) * 1e-9
     uv = cal.undistort_px(obs.uv)  # the paper undistorts the frames first
     if split_index is None:
-        k = split_by_velocity_angle(uv, t_s) - 1
+        j = split_by_velocity_angle(uv, t_s)
     else:
-        k = split_by_velocity_angle(uv, t_s, split_index - 2, split_index + 2) - 1
+        j = split_by_velocity_angle(uv, t_s, split_index - 2, split_index + 2)
+    # The vertex of the largest turn belongs to one side or the other: keep the better fit.
+    k = min((j - 1, j), key=lambda kk: _split_cost(t_s, uv, kk, window_frames))
     lo, hi = max(0, k - window_frames + 1), min(n, k + window_frames + 1)
     if k + 1 - lo < 3 or hi - (k + 1) < 3:
         raise BounceError("the ball is not seen on both sides of the bounce", reason="ball_not_seen_at_bounce")

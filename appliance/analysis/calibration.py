@@ -518,7 +518,8 @@ def calibrate_intrinsics(images: Sequence[np.ndarray], board: BoardSpec, min_vie
             f"the board was found in {len(objs)} of {len(images)} images; {min_views} needed",
             hint="check the board spec (inner corners for a chessboard) and take sharper, fuller views",
         )
-    rms, K, dist, _, _ = cv2.calibrateCamera(objs, imgs, size, None, None)
+    # k3 stays fixed: with a handful of views it only soaks up noise.
+    rms, K, dist, _, _ = cv2.calibrateCamera(objs, imgs, size, None, None, flags=cv2.CALIB_FIX_K3)
     log_event(log, "intrinsics_calibrated", views=len(objs), rms_px=round(float(rms), 3))
     return Intrinsics(K=K, dist=np.asarray(dist, float).ravel(), rms_px=float(rms), image_size=size, views_used=len(objs))
 
@@ -563,6 +564,8 @@ def pose_look_at(camera_mm: Sequence[float], target_mm: Sequence[float]) -> tupl
     fwd = np.asarray(target_mm, float) - c
     fwd /= np.linalg.norm(fwd)
     right = np.cross(fwd, [0.0, 0.0, 1.0])
+    if np.linalg.norm(right) < 1e-9:  # looking straight up or down: any heading will do
+        right = np.array([1.0, 0.0, 0.0])
     right /= np.linalg.norm(right)
     down = np.cross(fwd, right)
     R = np.vstack([right, down, fwd])  # rows: camera x, y, z axes in court coordinates

@@ -1,0 +1,277 @@
+"""The measurement pipeline: frames → detector → tracker → bounce fit → verdict, timed per stage.
+
+`measure_frames` takes plain arrays so the daemon can hand it what the recorder's reader gives;
+`measure_clip` decodes a TS clip with PyAV (frame times from the PTS). Every way a measurement
+can fail on real footage ends in a NO_BOUNCE with a reason, or a typed error with a hint.
+"""
+
+from __future__ import annotations
+
+import logging
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Sequence
+
+import numpy as np
+
+from appliance.analysis.bounce import BallisticParams, BounceError, BounceFit, Observations, find_bounce_candidates, fit_bounce
+from appliance.analysis.calibration import Calibration
+from appliance.analysis.verdict import NO_BOUNCE, decide
+from appliance.errors import CourtsideError, UsageError
+from appliance.log import log_event
+
+log = logging.getLogger("courtside.analysis.measure")
+
+METHODS = ("ballistic", "begira2d")
+
+
+class ClipError(CourtsideError):
+    """The clip cannot be decoded."""
+
+
+@dataclass(frozen=True)
+class CourtGeometry:
+    """What the measurement needs of the court (CourtConfig has these fields)."""
+
+    line_width_mm: float = 50.0
+    ball_diameter_mm: float = 63.0
+    contact_radius_mm: float = 12.0
+    line_touch: str = "in"
+
+    @classmethod
+    def from_config(cls, court: Any, **overrides: float | str | None) -> "CourtGeometry":
+        vals = {k: getattr(court, k, getattr(cls, k)) for k in ("line_width_mm", "ball_diameter_mm", "contact_radius_mm", "line_touch")}
+        vals.update({k: v for k, v in overrides.items() if v is not None})
+        return cls(**vals)  # type: ignore[arg-type]
+
+
+@dataclass
+class Measurement:
+    verdict: str  # IN | OUT | TOO_CLOSE_TO_CALL | NO_BOUNCE
+    bounce: BounceFit | None
+    bounces: list[BounceFit] = field(default_factory=list)  # every bounce measured, in time order
+    reason: str | None = None
+    timings_ms: dict[str, float] = field(default_factory=dict)
+    track_uv: np.ndarray | None = None  # (n, 2) the ball's track, for the report
+    track_frames: np.ndarray | None = None
+    margin_mm: float | None = None
+
+    def to_json(self) -> dict[str, Any]:
+        return {
+            "verdict": self.verdict,
+            "bounce": None if self.bounce is None else bounce_json(self.bounce),
+            "bounces": [bounce_json(b) for b in self.bounces],
+            "reason": self.reason,
+            "timings_ms": {k: round(v, 2) for k, v in self.timings_ms.items()},
+        }
+
+
+def bounce_json(b: BounceFit) -> dict[str, Any]:
+    return {
+        "t_ns": int(b.t_ns),
+        "frame": int(b.frame),
+        "x_mm": round(b.x_mm, 2),
+        "y_mm": round(b.y_mm, 2),
+        "distance_to_line_mm": round(b.distance_to_line_mm, 2),
+        "ci95_mm": [round(b.ci95_mm[0], 2), round(b.ci95_mm[1], 2)],
+        "method": b.method,
+    }
+
+
+# --------------------------------------------------------------------------- stages
+def _no_bounce(reason: str, timings: dict[str, float], **kw: Any) -> Measurement:
+    log_event(log, "measure_no_bounce", reason=reason)
+    return Measurement(verdict=NO_BOUNCE, bounce=None, reason=reason, timings_ms=timings, **kw)
+
+
+def _two_balls(tracks: list[Any], min_overlap: int = 10) -> bool:
+    """A second moving ball seen over the same frames as the first, almost as well."""
+    if len(tracks) < 2:
+        return False
+    a = {p.frame for p in tracks[0].points}
+    for other in tracks[1:]:
+        b = {p.frame for p in other.points}
+        if len(a & b) >= min_overlap and other.score >= 0.6 * tracks[0].score:
+            uv_a = np.array([[p.u, p.v] for p in tracks[0].points if p.frame in b])
+            uv_b = np.array([[p.u, p.v] for p in other.points if p.frame in a])
+            if len(uv_a) == len(uv_b) and np.median(np.hypot(*(uv_a - uv_b).T)) > 10.0:
+                return True
+    return False
+
+
+def _observations(points: Sequence[Any]) -> Observations:
+    return Observations(
+        frame=np.array([p.frame for p in points], int),
+        t_ns=np.array([p.t_ns for p in points], np.int64),
+        uv=np.array([[p.u, p.v] for p in points], float).reshape(-1, 2),
+        radius_px=np.array([p.radius_px for p in points], float),
+    )
+
+
+def _seen_at(obs: Observations, t_ns: int, frame_dt_ns: float, max_gap_frames: float = 3.0) -> bool:
+    before = obs.t_ns[obs.t_ns <= t_ns]
+    after = obs.t_ns[obs.t_ns > t_ns]
+    if not len(before) or not len(after):
+        return False
+    return (after[0] - before[-1]) <= max_gap_frames * frame_dt_ns
+
+
+def measure_track(
+    points: Sequence[Any],
+    calibration: Calibration,
+    court: CourtGeometry,
+    method: str = "ballistic",
+    params: BallisticParams | None = None,
+    timings: dict[str, float] | None = None,
+) -> Measurement:
+    """Bounces and verdict from the ball's track (TrackPoint-like: frame, t_ns, u, v, radius_px)."""
+    if method not in METHODS:
+        raise UsageError(f"unknown method {method!r}", hint=f"use one of {', '.join(METHODS)}")
+    timings = {} if timings is None else timings
+    t0 = time.perf_counter()
+    obs = _observations(sorted(points, key=lambda p: p.t_ns))
+    prm = params or BallisticParams(ball_radius_mm=court.ball_diameter_mm / 2.0)
+    track_uv, track_frames = obs.uv, obs.frame
+    if len(obs) < 2 * prm.min_side_frames:
+        timings["fit"] = (time.perf_counter() - t0) * 1e3
+        return _no_bounce("no_ball", timings, track_uv=track_uv, track_frames=track_frames)
+    frame_dt = float(np.median(np.diff(obs.t_ns)))
+    cands = find_bounce_candidates(obs, calibration, prm)
+    fits: list[BounceFit] = []
+    last_error: BounceError | None = None
+    for k, _err in cands:
+        try:
+            if method == "ballistic":
+                fits.append(fit_bounce(obs, calibration, prm, split_index=k))
+            else:
+                from appliance.analysis.begira2d import begira_fit
+
+                fits.append(begira_fit(obs, calibration, prm.ball_radius_mm, split_index=k, window_frames=prm.window_frames))
+        except BounceError as exc:
+            last_error = exc
+    timings["fit"] = (time.perf_counter() - t0) * 1e3
+    extra = {"track_uv": track_uv, "track_frames": track_frames}
+    if not fits:
+        gaps = np.diff(obs.t_ns) > 3 * frame_dt
+        if last_error is not None and last_error.reason == "ball_not_seen_at_bounce" or np.any(gaps):
+            return _no_bounce("ball_not_seen_at_bounce", timings, **extra)
+        return _no_bounce(last_error.reason if last_error else "no_bounce", timings, **extra)
+    fits.sort(key=lambda f: f.t_ns)
+    last = fits[-1]
+    if not _seen_at(obs, last.t_ns, frame_dt):
+        return _no_bounce("ball_not_seen_at_bounce", timings, bounces=fits, **extra)
+    w, h = calibration.image_size
+    cuv = calibration.project(np.array([[last.x_mm, last.y_mm, 0.0]]))[0]
+    if not (0 <= cuv[0] < w and 0 <= cuv[1] < h):
+        return _no_bounce("ball_not_seen_at_bounce", timings, bounces=fits, **extra)
+    if not calibration.covers(last.x_mm, last.y_mm):
+        return _no_bounce("outside_calibrated_area", timings, bounces=fits, **extra)
+    t1 = time.perf_counter()
+    v = decide(last.distance_to_line_mm, last.ci95_mm, court.line_width_mm, court.contact_radius_mm, court.line_touch)
+    timings["verdict"] = (time.perf_counter() - t1) * 1e3
+    log_event(log, "measured", verdict=v.call, distance_mm=round(last.distance_to_line_mm, 2), ci95=f"{last.ci95_mm[0]:.1f}..{last.ci95_mm[1]:.1f}", method=method)
+    return Measurement(verdict=v.call, bounce=last, bounces=fits, reason=None, timings_ms=timings, margin_mm=v.margin_mm, **extra)
+
+
+def measure_frames(
+    frames: Sequence[np.ndarray],
+    t_ns: Sequence[int],
+    calibration: Calibration,
+    court: CourtGeometry,
+    method: str = "ballistic",
+    detector: Any = None,
+    params: BallisticParams | None = None,
+    model_path: str | None = None,
+    threads: int = 1,
+    timings: dict[str, float] | None = None,
+) -> Measurement:
+    """Gray frames (h, w) uint8 with their sensor times → Measurement."""
+    timings = {} if timings is None else timings
+    if len(frames) == 0:
+        return _no_bounce("no_frames", timings)
+    h, w = frames[0].shape[:2]
+    calibration.check_image_size(w, h)
+    t0 = time.perf_counter()
+    if detector is None:
+        from appliance.analysis.detector import BallDetector
+
+        detector = BallDetector(model_path or None, threads=threads)
+    detections = detector.detect(frames)
+    timings["detect"] = (time.perf_counter() - t0) * 1e3
+    return measure_detections(detections, t_ns, calibration, court, method, params, timings)
+
+
+def measure_detections(
+    detections: list[list[Any]],
+    t_ns: Sequence[int],
+    calibration: Calibration,
+    court: CourtGeometry,
+    method: str = "ballistic",
+    params: BallisticParams | None = None,
+    timings: dict[str, float] | None = None,
+) -> Measurement:
+    from appliance.analysis.tracker import candidate_tracks
+
+    timings = {} if timings is None else timings
+    t0 = time.perf_counter()
+    tracks = candidate_tracks(detections, list(t_ns))
+    timings["track"] = (time.perf_counter() - t0) * 1e3
+    if not tracks:
+        return _no_bounce("no_ball", timings)
+    if _two_balls(tracks):
+        return _no_bounce("two_balls", timings)
+    return measure_track(tracks[0].points, calibration, court, method, params, timings)
+
+
+# --------------------------------------------------------------------------- clips
+def decode_clip(path: str | Path) -> tuple[list[np.ndarray], np.ndarray]:
+    """Gray frames and their times (ns, from the PTS) of a TS clip."""
+    import av
+
+    p = Path(path)
+    if not p.exists():
+        raise ClipError(f"no clip at {p}", hint="give the path of a .ts clip (courtside clip cuts one)")
+    frames: list[np.ndarray] = []
+    times: list[int] = []
+    try:
+        with av.open(str(p)) as container:
+            if not container.streams.video:
+                raise ClipError(f"{p} has no video stream", hint="give a clip recorded by courtside")
+            stream = container.streams.video[0]
+            tb = stream.time_base
+            for frame in container.decode(stream):
+                if frame.pts is None:
+                    continue
+                frames.append(frame.to_ndarray(format="gray"))
+                times.append(int(round(float(frame.pts * tb) * 1e9)))
+    except ClipError:
+        raise
+    except (av.error.FFmpegError, OSError, ValueError) as exc:
+        if not frames:
+            raise ClipError(f"cannot decode {p}: {exc}", hint="the file is not a playable video; cut the clip again") from exc
+        log_event(log, "clip_truncated", path=str(p), frames=len(frames), error=str(exc), level=logging.WARNING)
+    if not frames:
+        raise ClipError(f"{p} holds no decodable frame", hint="the clip may be empty or corrupt; cut it again")
+    order = np.argsort(times, kind="stable")
+    return [frames[i] for i in order], np.array(times, np.int64)[order]
+
+
+def measure_clip(
+    path: str | Path,
+    calibration: Calibration,
+    court: CourtGeometry,
+    method: str = "ballistic",
+    detector: Any = None,
+    params: BallisticParams | None = None,
+    model_path: str | None = None,
+    threads: int = 1,
+) -> tuple[Measurement, list[np.ndarray]]:
+    """Decode and measure a clip; returns the measurement and the frames (for the report)."""
+    timings: dict[str, float] = {}
+    t0 = time.perf_counter()
+    frames, t_ns = decode_clip(path)
+    timings["decode"] = (time.perf_counter() - t0) * 1e3
+    m = measure_frames(frames, t_ns, calibration, court, method, detector, params, model_path, threads, timings)
+    m.timings_ms["total"] = (time.perf_counter() - t0) * 1e3
+    return m, frames

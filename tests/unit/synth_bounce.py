@@ -1,0 +1,75 @@
+"""Synthetic bounce observations for the measurement tests: a posed camera, court marks with
+click noise, and ballistic flights through a chosen contact, projected with pixel noise."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import cv2
+import numpy as np
+
+from appliance.analysis.bounce import GRAVITY, Observations
+from appliance.analysis.calibration import Calibration, Marks, calibrate_from_marks, pose_look_at
+
+W, H = 1280, 720
+K_TRUE = np.array([[1100.0, 0, 639.5], [0, 1100.0, 359.5], [0, 0, 1.0]])
+DIST_TRUE = np.array([-0.05, 0.02, 0, 0, 0])
+BALL_R = 31.5
+
+
+def true_camera() -> Calibration:
+    rv, tv = pose_look_at([-1500.0, 2500.0, 3000.0], [4500.0, 0.0, 0.0])
+    return Calibration(K_TRUE, DIST_TRUE, rv, tv, (W, H), 0.0, 0.0)
+
+
+def court_marks(cam: Calibration, rng: np.random.Generator, noise_px: float = 0.5) -> Marks:
+    xs, ys = np.meshgrid(np.arange(0.0, 9001.0, 750.0), [-2000.0, -1000.0, -50.0, 0.0, 1000.0, 2000.0])
+    court = np.column_stack([xs.ravel(), ys.ravel()])
+    uv = cam.project(np.column_stack([court, np.zeros(len(court))]))
+    ok = (uv[:, 0] > 2) & (uv[:, 0] < W - 3) & (uv[:, 1] > 2) & (uv[:, 1] < H - 3)
+    return Marks((W, H), court[ok], uv[ok] + rng.normal(0.0, noise_px, (int(ok.sum()), 2)))
+
+
+def calibrated(rng: np.random.Generator) -> Calibration:
+    return calibrate_from_marks(court_marks(true_camera(), rng))
+
+
+@dataclass
+class Shot:
+    x_mm: float
+    y_mm: float
+    v_in: np.ndarray
+    v_out: np.ndarray
+
+
+def centres(shot: Shot, t_s: np.ndarray) -> np.ndarray:
+    c = np.array([shot.x_mm, shot.y_mm, BALL_R])
+    v = np.where((t_s < 0)[:, None], shot.v_in, shot.v_out)
+    return c + v * t_s[:, None] + 0.5 * GRAVITY * (t_s**2)[:, None]
+
+
+def silhouette_px(cam: Calibration, X: np.ndarray) -> np.ndarray:
+    """Distorted pixel of the sphere outline's centre (what a good detector reports)."""
+    pc = X @ cam.R.T + cam.tvec
+    s = pc[:, 2] / (pc[:, 2] ** 2 - BALL_R**2)
+    n = np.column_stack([pc[:, 0] * s, pc[:, 1] * s, np.ones(len(pc))])
+    return cv2.projectPoints(n, np.zeros(3), np.zeros(3), cam.K, cam.dist)[0].reshape(-1, 2)
+
+
+def random_shot(rng: np.random.Generator) -> Shot:
+    ang = rng.uniform(0, 2 * np.pi)
+    speed = rng.uniform(6000.0, 18000.0)
+    v_in = np.array([speed * np.cos(ang), speed * np.sin(ang), -rng.uniform(3000.0, 7000.0)])
+    return Shot(rng.uniform(1500.0, 8500.0), rng.uniform(-200.0, 200.0), v_in, v_in * np.array([0.8, 0.8, -0.6]))
+
+
+def observe(shot: Shot, rng: np.random.Generator, noise_px: float = 0.3, n_side: int = 12, fps: float = 50.0,
+            t0_ns: int = 5_000_000_000, drop: tuple[int, ...] = ()) -> Observations:
+    cam = true_camera()
+    idx = np.arange(-n_side, n_side)
+    t_s = (idx + rng.uniform(0.05, 0.95)) / fps
+    uv = silhouette_px(cam, centres(shot, t_s)) + rng.normal(0.0, noise_px, (len(t_s), 2))
+    keep = np.array([i not in drop for i in range(len(idx))])
+    frames = idx - idx[0]
+    r = cam.K[0, 0] * BALL_R / np.linalg.norm(centres(shot, t_s) @ cam.R.T + cam.tvec, axis=1)
+    return Observations(frames[keep], (t0_ns + np.round(t_s * 1e9)).astype(np.int64)[keep], uv[keep], r[keep])

@@ -1,0 +1,98 @@
+import numpy as np
+import pytest
+
+from appliance.analysis.begira2d import begira_fit, split_by_velocity_angle
+from appliance.analysis.bounce import BallisticParams, BounceError, Observations, find_bounce_candidates, fit_bounce
+from synth_bounce import BALL_R, Shot, calibrated, observe, random_shot, true_camera
+
+PARAMS = BallisticParams(ball_radius_mm=BALL_R)
+
+
+@pytest.fixture(scope="module")
+def cal():
+    return calibrated(np.random.default_rng(11))
+
+
+def test_ballistic_fit_is_accurate_and_its_interval_honest(cal):
+    rng = np.random.default_rng(12)
+    errors, z = [], []
+    for _ in range(16):
+        shot = random_shot(rng)
+        fit = fit_bounce(observe(shot, rng, noise_px=0.3), cal, PARAMS)
+        errors.append(fit.distance_to_line_mm - shot.y_mm)
+        z.append(errors[-1] / fit.sigma_mm)
+        assert fit.ci95_mm[0] < fit.distance_to_line_mm < fit.ci95_mm[1]
+        assert abs(fit.x_mm - shot.x_mm) < 60.0
+    e = np.abs(errors)
+    # NOTES: 0.3 px centres give about 2 mm mean for a one-camera fit of this geometry
+    assert e.mean() < 3.0 and e.max() < 10.0
+    assert np.mean(np.abs(z) < 1.96) >= 0.75  # 16 draws: loose but not vacuous
+    assert np.mean(np.abs(z) < 1.0) <= 0.95  # intervals not absurdly wide
+
+
+def test_perfect_centres_leave_only_the_calibration_error(cal):
+    rng = np.random.default_rng(13)
+    shot = Shot(5000.0, 40.0, np.array([9000.0, -1500.0, -5000.0]), np.array([7200.0, -1200.0, 3000.0]))
+    fit = fit_bounce(observe(shot, rng, noise_px=0.0), cal, PARAMS)
+    assert abs(fit.distance_to_line_mm - 40.0) < 3.0
+    assert fit.rms_px < 0.2
+    assert fit.sigma_calib_mm > 0.0
+    exact = fit_bounce(observe(shot, rng, noise_px=0.0), true_camera(), PARAMS)  # no calibration error at all
+    assert abs(exact.distance_to_line_mm - 40.0) < 0.2
+    assert abs(exact.t_ns - 5_000_000_000) < 50_000  # contact time within 50 µs
+
+
+def test_ball_flying_at_the_camera_and_dropped_frames(cal):
+    rng = np.random.default_rng(14)
+    # Towards the camera (which is at x = -1500): the 2D track barely bends at the bounce.
+    shot = Shot(6000.0, -60.0, np.array([-14000.0, 300.0, -4000.0]), np.array([-11000.0, 240.0, 2500.0]))
+    obs = observe(shot, rng, noise_px=0.3, drop=(5, 9, 14, 17))
+    fit = fit_bounce(obs, cal, PARAMS)
+    assert abs(fit.distance_to_line_mm + 60.0) < 6.0
+
+
+def test_outliers_are_rejected(cal):
+    rng = np.random.default_rng(15)
+    shot = Shot(4000.0, 10.0, np.array([8000.0, 2000.0, -5000.0]), np.array([6400.0, 1600.0, 3000.0]))
+    obs = observe(shot, rng, noise_px=0.3)
+    clean = fit_bounce(obs, cal, PARAMS)
+    obs.uv[[3, 15]] += [[25.0, -18.0], [-30.0, 12.0]]  # a shoe, a reflection
+    dirty = fit_bounce(obs, cal, PARAMS)
+    assert sorted(dirty.outliers) == [int(obs.frame[3]), int(obs.frame[15])]
+    assert abs(dirty.distance_to_line_mm - clean.distance_to_line_mm) < 1.5
+
+
+def test_no_bounce_in_a_single_arc(cal):
+    rng = np.random.default_rng(16)
+    shot = Shot(4000.0, 0.0, np.array([8000.0, 0.0, -3000.0]), np.array([8000.0, 0.0, -3000.0]))
+    obs = observe(shot, rng, noise_px=0.3)
+    early = obs.subset(obs.t_ns < 5_000_000_000 - 20_000_000)  # only the descent, never touching
+    assert find_bounce_candidates(early, cal, PARAMS) == []
+    with pytest.raises(BounceError):
+        fit_bounce(early, cal, PARAMS)
+
+
+def test_two_bounces_are_both_found(cal):
+    rng = np.random.default_rng(17)
+    a = observe(Shot(2500.0, -50.0, np.array([7000.0, 0.0, -5000.0]), np.array([6000.0, 0.0, 4400.0])), rng, n_side=12)
+    # the second bounce of the same ball, 0.9 s later
+    v2 = np.array([6000.0, 0.0, -4400.0])
+    b = observe(Shot(2500.0 + 6000.0 * 0.9 * 0 + 2500.0, 80.0, v2, v2 * np.array([0.9, 0.9, -0.5])), rng, n_side=12, t0_ns=5_900_000_000)
+    obs = Observations(np.concatenate([a.frame, b.frame + 45]), np.concatenate([a.t_ns, b.t_ns]),
+                       np.vstack([a.uv, b.uv]), np.concatenate([a.radius_px, b.radius_px]))
+    cands = find_bounce_candidates(obs, cal, PARAMS)
+    assert len(cands) == 2
+    last = fit_bounce(obs, cal, PARAMS, split_index=cands[-1][0])
+    assert abs(last.distance_to_line_mm - 80.0) < 6.0
+
+
+def test_begira_baseline_finds_the_split_and_a_rough_distance(cal):
+    rng = np.random.default_rng(18)
+    shot = Shot(3000.0, 50.0, np.array([9000.0, -500.0, -6000.0]), np.array([7200.0, -400.0, 3600.0]))
+    obs = observe(shot, rng, noise_px=0.2)
+    t_s = (obs.t_ns - obs.t_ns[0]) * 1e-9
+    assert split_by_velocity_angle(cal.undistort_px(obs.uv), t_s) in (11, 12)  # the contact lies between them
+    fit = begira_fit(obs, cal, BALL_R)
+    assert fit.method == "begira2d"
+    assert abs(fit.distance_to_line_mm - 50.0) < 40.0  # paper 001's method: centimetre class
+    assert fit.ci95_mm[0] < fit.ci95_mm[1]
