@@ -1,0 +1,100 @@
+import numpy as np
+import pytest
+
+from appliance.analysis.calibration import CalibrationError
+from appliance.analysis.detector import Detection
+from appliance.analysis.measure import ClipError, CourtGeometry, decode_clip, measure_detections, measure_frames, measure_track
+from appliance.analysis.tracker import TrackPoint
+from synth_bounce import BALL_R, Shot, calibrated, observe
+
+COURT = CourtGeometry(line_width_mm=50.0, ball_diameter_mm=2 * BALL_R, contact_radius_mm=12.0, line_touch="in")
+
+
+@pytest.fixture(scope="module")
+def cal():
+    return calibrated(np.random.default_rng(21))
+
+
+def _points(obs):
+    return [TrackPoint(int(f), int(t), float(u), float(v), float(r), 0.9) for f, t, (u, v), r in zip(obs.frame, obs.t_ns, obs.uv, obs.radius_px)]
+
+
+def _shot(y):
+    return Shot(4500.0, y, np.array([10000.0, 1000.0, -5000.0]), np.array([8000.0, 800.0, 2800.0]))
+
+
+def test_clear_out_and_clear_in(cal):
+    rng = np.random.default_rng(22)
+    m = measure_track(_points(observe(_shot(60.0), rng)), cal, COURT)
+    assert m.verdict == "OUT" and abs(m.bounce.distance_to_line_mm - 60.0) < 8.0
+    doc = m.to_json()
+    assert set(doc) == {"verdict", "bounce", "bounces", "reason", "timings_ms"}
+    assert set(doc["bounce"]) == {"t_ns", "frame", "x_mm", "y_mm", "distance_to_line_mm", "ci95_mm", "method"}
+    assert doc["reason"] is None and "fit" in doc["timings_ms"]
+    m = measure_track(_points(observe(_shot(-80.0), rng)), cal, COURT)
+    assert m.verdict == "IN"
+    m = measure_track(_points(observe(_shot(-80.0), rng)), cal, COURT, method="begira2d")
+    assert m.bounce.method == "begira2d" and m.verdict in ("IN", "TOO_CLOSE_TO_CALL")
+
+
+def test_close_call_is_too_close(cal):
+    rng = np.random.default_rng(23)
+    m = measure_track(_points(observe(_shot(12.0), rng, noise_px=0.5)), cal, COURT)  # on the boundary
+    assert m.verdict == "TOO_CLOSE_TO_CALL"
+    assert m.bounce.ci95_mm[0] < 12.0 < m.bounce.ci95_mm[1]
+
+
+def test_no_bounce_reasons(cal):
+    rng = np.random.default_rng(24)
+    assert measure_detections([[] for _ in range(30)], list(range(0, 600_000_000, 20_000_000)), cal, COURT).reason == "no_ball"
+    # The frames around the contact are missing: the ball was not seen at the bounce.
+    obs = observe(_shot(30.0), rng, drop=(8, 9, 10, 11, 12, 13, 14))
+    m = measure_track(_points(obs), cal, COURT)
+    assert m.verdict == "NO_BOUNCE" and m.reason == "ball_not_seen_at_bounce"
+    # Calibrated on marks far from the bounce only.
+    small = calibrated(np.random.default_rng(25))
+    small.marks_court_mm = small.marks_court_mm[small.marks_court_mm[:, 0] <= 1500.0]
+    m = measure_track(_points(observe(_shot(30.0), rng)), small, COURT)
+    assert m.verdict == "NO_BOUNCE" and m.reason == "outside_calibrated_area"
+
+
+def test_two_balls_in_view(cal):
+    rng = np.random.default_rng(26)
+    a = observe(_shot(30.0), rng)
+    b = observe(Shot(6500.0, -900.0, np.array([-9000.0, 500.0, -4000.0]), np.array([-7000.0, 400.0, 2500.0])), rng)
+    dets = [[Detection(i, *a.uv[i], 5.0, 0.95), Detection(i, *b.uv[i], 5.0, 0.93)] for i in range(len(a))]
+    m = measure_detections(dets, a.t_ns.tolist(), cal, COURT)
+    assert m.verdict == "NO_BOUNCE" and m.reason == "two_balls"
+
+
+def test_frames_of_another_size_are_refused(cal):
+    with pytest.raises(CalibrationError) as exc:
+        measure_frames([np.zeros((480, 640), np.uint8)] * 3, [0, 1, 2], cal, COURT, detector=object())
+    assert exc.value.hint
+
+
+def test_decode_clip_errors_and_times(tmp_path):
+    bad = tmp_path / "bad.ts"
+    bad.write_bytes(b"\x47garbage" * 1000)
+    with pytest.raises(ClipError):
+        decode_clip(bad)
+    with pytest.raises(ClipError):
+        decode_clip(tmp_path / "missing.ts")
+    import av
+
+    path = tmp_path / "ok.ts"
+    with av.open(str(path), "w", format="mpegts") as out:
+        st = out.add_stream("libx264", rate=50)
+        st.width, st.height, st.pix_fmt = 64, 48, "yuv420p"
+        for i in range(6):
+            f = av.VideoFrame.from_ndarray(np.full((48, 64), 40 * i, np.uint8), format="gray").reformat(format="yuv420p")
+            f.pts = i * 1800  # 50 fps on the 90 kHz clock
+            from fractions import Fraction
+            f.time_base = Fraction(1, 90000)
+            for p in st.encode(f):
+                out.mux(p)
+        for p in st.encode():
+            out.mux(p)
+    frames, t_ns = decode_clip(path)
+    assert len(frames) == 6 and frames[0].shape == (48, 64)
+    assert np.allclose(np.diff(t_ns), 20_000_000, atol=20_000)
