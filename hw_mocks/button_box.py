@@ -162,6 +162,7 @@ class Faults:
     to_host: float = 0.0
     to_box: float = 0.0
     noise: float = 0.0  # probability of a burst of random bytes before a box frame
+    drop_trigger_copies: int = 0  # lose the first N copies of every TRIGGER (forces resends)
     seed: int = 0
     damaged_to_host: int = 0
     damaged_to_box: int = 0
@@ -239,6 +240,8 @@ class VirtualButtonBox:
         self._pending_rx = bytearray()
         self.presses = []  # a reboot forgets the old script
         self._next_obs = 0
+        self._trigger_frames_left: dict[bytes, int] = {}
+        self._paused_at: int | None = None
 
     def unplug(self) -> None:
         """Cable pulled: the tty vanishes (reads on the host fail) and so does the symlink."""
@@ -276,6 +279,18 @@ class VirtualButtonBox:
         with self._lock:
             return self.sim.clock.now_ms > self.sim.button.end_ms + 2 * DEBOUNCE_MS and not self.sim.fw.pending
 
+    def pause(self) -> None:
+        """The firmware hangs (no heartbeats, no answers) but the USB port stays."""
+        with self._lock:
+            if self._paused_at is None:
+                self._paused_at = time.monotonic_ns()
+
+    def resume(self) -> None:
+        with self._lock:
+            if self._paused_at is not None:
+                self._t0_ns += time.monotonic_ns() - self._paused_at  # the box clock stood still
+                self._paused_at = None
+
     # ------------------------------------------------------------------ thread
     def start(self) -> "VirtualButtonBox":
         self._stop.clear()
@@ -298,7 +313,7 @@ class VirtualButtonBox:
     def _run(self) -> None:
         while not self._stop.is_set():
             with self._lock:
-                fd = self.master_fd
+                fd = self.master_fd if self._paused_at is None else -1
                 if fd >= 0:
                     self._read_host(fd)
                     target_ms = (time.monotonic_ns() - self._t0_ns) * self.speed / 1e6
@@ -348,6 +363,16 @@ class VirtualButtonBox:
 
     def _write_box(self, frame: bytes) -> None:
         f = self.faults
+        if f.drop_trigger_copies and frame in self._trigger_frames_left:
+            left = self._trigger_frames_left[frame]
+            if left > 0:
+                self._trigger_frames_left[frame] = left - 1
+                return
+        elif f.drop_trigger_copies:
+            msgs = P.Decoder(self.version).feed(frame)
+            if msgs and msgs[0]["type"] == P.TRIGGER:
+                self._trigger_frames_left[frame] = f.drop_trigger_copies - 1
+                return
         if f.noise and f.rng.random() < f.noise:
             frame = bytes(f.rng.randrange(256) for _ in range(f.rng.randint(1, 12))) + frame
         if f.to_host and f.rng.random() < f.to_host:
