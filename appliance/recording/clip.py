@@ -17,7 +17,7 @@ import av
 from appliance.log import log_event
 from appliance.recording.errors import NoRecording, RecordingError
 from appliance.recording.index import IndexHeader, IndexRecord, pts_from_t_ns, write_index_file
-from appliance.recording.reader import _OPEN_OPTIONS, TS_PACKET, BoundedReader, plan_window
+from appliance.recording.reader import _OPEN_OPTIONS, BoundedReader, clip_to_file, plan_window
 from appliance.recording.segments import hold
 from appliance.recording.writer import TIME_BASE, _CountingFile
 
@@ -61,8 +61,11 @@ def write_clip(
             src_fd = os.open(part.seg.ts, os.O_RDONLY)
             try:
                 hold(src_fd)
-                st_size = os.fstat(src_fd).st_size
-                end = min(part.end_offset, st_size - st_size % TS_PACKET)
+                clipped = clip_to_file(part, src_fd)
+                if clipped is None:
+                    continue
+                part = clipped
+                end = part.end_offset
                 recs = part.index.records
                 # Whole GOPs from the keyframe: frames before `wanted` are needed to decode.
                 by_pts = {int(p): i for i, p in enumerate(recs["pts"][part.first : part.stop], start=part.first)}

@@ -134,9 +134,27 @@ def _open_held(seg: SegmentFiles, stack: ExitStack) -> int | None:
     return fd
 
 
-def _decode_part(part: WindowPart, fd: int) -> Iterator[DecodedFrame]:
+def clip_to_file(part: WindowPart, fd: int) -> WindowPart | None:
+    """Drop records whose bytes are not (all) in the file: a TS cut shorter than its index."""
     size = os.fstat(fd).st_size
-    end = min(part.end_offset, size - size % TS_PACKET)
+    usable = size - size % TS_PACKET
+    recs = part.index.records
+    ends = recs["offset"][: part.stop] + recs["nbytes"][: part.stop]
+    stop = int(np.searchsorted(ends, usable, "right"))
+    if stop < part.stop:
+        log_event(log, "segment_truncated", logging.WARNING, path=str(part.seg.ts), ts_bytes=size,
+                  index_frames=len(recs), readable_frames=stop)
+    if stop <= part.wanted:
+        return None
+    return WindowPart(part.seg, part.index, part.first, part.wanted, stop)
+
+
+def _decode_part(part: WindowPart, fd: int) -> Iterator[DecodedFrame]:
+    clipped = clip_to_file(part, fd)
+    if clipped is None:
+        return
+    part = clipped
+    end = part.end_offset
     recs = part.index.records
     by_pts = {int(p): i for i, p in enumerate(recs["pts"][part.first : part.stop], start=part.first)}
     with av.open(BoundedReader(fd, part.start_offset, end), format="mpegts", options=_OPEN_OPTIONS) as container:

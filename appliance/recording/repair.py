@@ -174,7 +174,7 @@ def _merge(
     hdr = old.header
     prev: IndexRecord | None = None
     for k, f in enumerate(complete):
-        end = complete[k + 1].offset if k + 1 < len(complete) else None
+        end = frames[k + 1].offset if k + 1 < len(frames) else None
         r = by_pts.get(f.pts)
         if r is not None and int(r["offset"]) == f.offset:
             rec = IndexRecord.from_row(r)
