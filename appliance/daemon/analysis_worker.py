@@ -1,0 +1,180 @@
+"""The analysis worker: its own process at lower CPU priority, so capture and recording never wait
+for decoding, detection or fitting. Jobs go in one at a time (the queue of waiting triggers lives
+in the supervisor, where it can be reported and a job cancelled); results come back as messages:
+
+    {"id", "stage": "measured", "result": {...}}   once the verdict is known (announce it now)
+    {"id", "stage": "replay", "path", "render_ms"}  once the replay clip is written
+    {"id", "stage": "error", "error", "hint"}       the job failed; the worker goes on
+"""
+
+from __future__ import annotations
+
+import logging
+import multiprocessing as mp
+import os
+import queue
+import threading
+import time
+from dataclasses import dataclass, field
+from typing import Any, Callable
+
+from appliance.config import Config
+from appliance.log import log_event
+
+log = logging.getLogger("courtside.daemon.analysis")
+
+
+@dataclass
+class AnalysisJob:
+    id: int
+    t_trigger_ns: int  # press time on CLOCK_MONOTONIC
+    source: str  # button | console | cli
+    cameras: list[str]
+    before_s: float
+    after_s: float
+    out_dir: str
+    meta: dict[str, Any] = field(default_factory=dict)
+
+
+def _child_main(cfg: Config, jobs: "mp.Queue[Any]", results: "mp.Queue[Any]", nice: int) -> None:
+    try:
+        os.nice(nice)
+    except OSError:
+        pass
+    from appliance.log import setup_logging
+
+    setup_logging(cfg.logging.level, cfg.logging.modules)
+    from appliance.daemon.pipeline import run_job  # heavy imports happen here, in the child
+
+    while True:
+        item = jobs.get()
+        if item is None:
+            return
+        kind, payload = item
+        if kind == "config":
+            cfg = payload
+            continue
+        job: AnalysisJob = payload
+        try:
+            for message in run_job(job, cfg):
+                results.put({"id": job.id, **message})
+        except Exception as exc:
+            from appliance.errors import CourtsideError
+
+            hint = exc.hint if isinstance(exc, CourtsideError) else "see the daemon's log"
+            if not isinstance(exc, CourtsideError):
+                logging.getLogger("courtside.daemon.analysis").error("analysis_failed", exc_info=True)
+            results.put({"id": job.id, "stage": "error", "error": str(exc), "hint": hint})
+        results.put({"id": job.id, "stage": "done"})
+
+
+class AnalysisWorker:
+    """Runs jobs in a child process; restarts it if it dies; results arrive on `on_message`."""
+
+    def __init__(self, cfg: Config, on_message: Callable[[dict[str, Any]], None]) -> None:
+        self.cfg = cfg
+        self.on_message = on_message
+        self._ctx = mp.get_context("spawn")  # no fork of a process full of capture threads
+        self._proc: Any = None
+        self._jobs: Any = None
+        self._results: Any = None
+        self._reader: threading.Thread | None = None
+        self._stop = threading.Event()
+        self.current: AnalysisJob | None = None
+        self._started_at = 0.0
+        self.restarts = 0
+        self.done = 0
+        self._lock = threading.Lock()
+
+    @property
+    def pid(self) -> int | None:
+        return self._proc.pid if self._proc is not None else None
+
+    @property
+    def alive(self) -> bool:
+        return self._proc is not None and self._proc.is_alive()
+
+    @property
+    def busy(self) -> bool:
+        return self.current is not None
+
+    def start(self) -> None:
+        self._jobs = self._ctx.Queue(maxsize=4)
+        self._results = self._ctx.Queue()
+        env_notify = os.environ.pop("NOTIFY_SOCKET", None)  # the child must never talk to systemd
+        try:
+            self._proc = self._ctx.Process(
+                target=_child_main, args=(self.cfg, self._jobs, self._results, self.cfg.analysis.nice),
+                name="courtside-analysis", daemon=True,
+            )
+            self._proc.start()
+        finally:
+            if env_notify is not None:
+                os.environ["NOTIFY_SOCKET"] = env_notify
+        if self._reader is None:
+            self._reader = threading.Thread(target=self._read, name="analysis-results", daemon=True)
+            self._reader.start()
+        log_event(log, "analysis_worker_started", pid=self._proc.pid, nice=self.cfg.analysis.nice)
+
+    def submit(self, job: AnalysisJob) -> None:
+        with self._lock:
+            if self.current is not None:
+                raise RuntimeError("the worker takes one job at a time")
+            self.current = job
+            self._started_at = time.monotonic()
+        self._jobs.put(("job", job))
+
+    def update_config(self, cfg: Config) -> None:
+        self.cfg = cfg
+        if self.alive:
+            self._jobs.put(("config", cfg))
+
+    def check(self) -> None:
+        """From the supervisor loop: a dead child is restarted and its job reported failed."""
+        if self._stop.is_set() or self._proc is None or self._proc.is_alive():
+            return
+        code = self._proc.exitcode
+        log_event(log, "analysis_worker_died", logging.ERROR, exitcode=code)
+        job = self.current
+        self.restarts += 1
+        self.start()
+        if job is not None:
+            self._deliver({"id": job.id, "stage": "error", "error": f"the analysis process died (exit {code})",
+                           "hint": "the next trigger is served by a fresh process; see the log"})
+            self._deliver({"id": job.id, "stage": "done"})
+
+    def _read(self) -> None:
+        while not self._stop.is_set():
+            try:
+                msg = self._results.get(timeout=0.2)
+            except queue.Empty:
+                continue
+            except (EOFError, OSError):
+                time.sleep(0.2)
+                continue
+            self._deliver(msg)
+
+    def _deliver(self, msg: dict[str, Any]) -> None:
+        if msg.get("stage") == "done":
+            with self._lock:
+                if self.current is not None and self.current.id == msg.get("id"):
+                    self.current = None
+                    self.done += 1
+        try:
+            self.on_message(msg)
+        except Exception:
+            log.error("analysis_message_handler_failed", exc_info=True)
+
+    def stop(self, timeout_s: float = 5.0) -> None:
+        self._stop.set()
+        if self._proc is not None:
+            try:
+                self._jobs.put_nowait(None)
+            except Exception:
+                pass
+            self._proc.join(timeout_s)
+            if self._proc.is_alive():
+                self._proc.terminate()
+                self._proc.join(2.0)
+        if self._reader is not None:
+            self._reader.join(1.0)

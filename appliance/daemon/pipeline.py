@@ -1,0 +1,167 @@
+"""One trigger's work, run inside the analysis process: wait for the "after" part to be recorded,
+extract the window from every camera on the line, measure each, pick the call, write the report,
+then the replay clip. Yields messages for the supervisor (see analysis_worker)."""
+
+from __future__ import annotations
+
+import logging
+import time
+from pathlib import Path
+from typing import Any, Iterator
+
+import numpy as np
+
+from appliance.config import CameraConfig, Config
+from appliance.daemon.analysis_worker import AnalysisJob
+from appliance.errors import CourtsideError
+from appliance.log import log_event
+
+log = logging.getLogger("courtside.daemon.pipeline")
+
+GRAVITY_MM_S2 = np.array([0.0, 0.0, -9810.0])
+RECORD_WAIT_EXTRA_S = 3.0  # beyond after_s: encoder lag, a reopening camera
+
+
+class NothingRecorded(CourtsideError):
+    """No camera had recorded the moment of the trigger."""
+
+
+_calibrations: dict[str, tuple[float, Any]] = {}
+_detector: Any = None
+
+
+def _calibration(cam: CameraConfig) -> Any:
+    from appliance.analysis.calibration import load_calibration
+
+    path = Path(cam.calibration)
+    mtime = path.stat().st_mtime if path.exists() else -1.0
+    cached = _calibrations.get(cam.calibration)
+    if cached is None or cached[0] != mtime:
+        _calibrations[cam.calibration] = (mtime, load_calibration(path))
+    return _calibrations[cam.calibration][1]
+
+
+def _get_detector(cfg: Config) -> Any:
+    global _detector
+    if _detector is None:
+        from appliance.analysis.detector import BallDetector
+
+        _detector = BallDetector(cfg.analysis.model or None, threads=cfg.analysis.threads)
+    return _detector
+
+
+def trajectory_samples(b: Any, ball_radius_mm: float, before_s: float = 0.6, after_s: float = 0.4,
+                       n: int = 201) -> tuple[np.ndarray, np.ndarray]:
+    """The fitted two-arc flight around the contact, sampled for the replay (no drag)."""
+    dt = np.linspace(-before_s, after_s, n)
+    c = np.array([b.x_mm, b.y_mm, ball_radius_mm])
+    v_in = np.asarray(b.v_in_mm_s, float)
+    v_out = np.asarray(b.v_out_mm_s, float)
+    d = dt[:, None]
+    pos = np.where(d < 0, c + v_in * d + 0.5 * GRAVITY_MM_S2 * d * d, c + v_out * d + 0.5 * GRAVITY_MM_S2 * d * d)
+    pos[:, 2] = np.maximum(pos[:, 2], ball_radius_mm)
+    return (int(b.t_ns) + (dt * 1e9).astype(np.int64)), pos
+
+
+def _measure_camera(cfg: Config, cam: CameraConfig, job: AnalysisJob) -> dict[str, Any]:
+    from appliance.analysis.measure import CourtGeometry, measure_frames
+    from appliance.recording.reader import extract, wait_until_recorded
+
+    timings: dict[str, float] = {}
+    t0 = time.perf_counter()
+    t_from = job.t_trigger_ns - int(job.before_s * 1e9)
+    t_to = job.t_trigger_ns + int(job.after_s * 1e9)
+    recorded = wait_until_recorded(cfg.recording.dir, cam.name, t_to, job.after_s + RECORD_WAIT_EXTRA_S)
+    timings["wait_recorded"] = (time.perf_counter() - t0) * 1e3
+    t1 = time.perf_counter()
+    decoded = extract(cfg.recording.dir, cam.name, t_from, t_to)
+    timings["extract"] = (time.perf_counter() - t1) * 1e3
+    frames = [d.gray for d in decoded]
+    t_ns = [int(d.record.t_ns) for d in decoded]
+    out: dict[str, Any] = {"camera": cam.name, "frames": len(frames), "complete": bool(recorded),
+                           "t_first_ns": t_ns[0], "t_last_ns": t_ns[-1]}
+    if not cam.calibration:
+        out.update(verdict="NOT_CALIBRATED", reason=f"camera {cam.name} has no calibration", timings_ms=timings)
+        return out
+    cal = _calibration(cam)
+    court = CourtGeometry.from_config(cfg.court)
+    m = measure_frames(frames, t_ns, cal, court, cfg.analysis.method, detector=_get_detector(cfg),
+                       threads=cfg.analysis.threads, timings=timings)
+    timings["total"] = (time.perf_counter() - t0) * 1e3
+    out.update(m.to_json())
+    out["timings_ms"] = {k: round(v, 1) for k, v in timings.items()}
+    out["_m"] = m
+    out["_frames"] = frames
+    out["_cal"] = cal
+    return out
+
+
+def _pick(per_camera: list[dict[str, Any]]) -> dict[str, Any] | None:
+    """The camera whose call is most certain: a bounce with the narrowest interval."""
+    with_bounce = [r for r in per_camera if r.get("bounce")]
+    if not with_bounce:
+        return None
+    return min(with_bounce, key=lambda r: r["bounce"]["ci95_mm"][1] - r["bounce"]["ci95_mm"][0])
+
+
+def run_job(job: AnalysisJob, cfg: Config) -> Iterator[dict[str, Any]]:
+    t0 = time.perf_counter()
+    cams = [c for c in cfg.cameras if c.name in job.cameras]
+    per_camera: list[dict[str, Any]] = []
+    for cam in cams:
+        try:
+            per_camera.append(_measure_camera(cfg, cam, job))
+        except CourtsideError as exc:
+            log_event(log, "camera_not_measured", logging.WARNING, id=job.id, camera=cam.name, error=str(exc))
+            per_camera.append({"camera": cam.name, "verdict": "NOT_MEASURED", "reason": exc.message})
+    if not any(r.get("frames") for r in per_camera):
+        raise NothingRecorded(f"no camera had recorded the moment of trigger #{job.id}",
+                              hint="check `courtside status`: are the cameras streaming?")
+    best = _pick(per_camera)
+    chosen = best or next((r for r in per_camera if r.get("frames")), per_camera[0])
+    out_dir = Path(job.out_dir)
+    stem = f"{job.id:06d}"
+    result: dict[str, Any] = {
+        "verdict": chosen.get("verdict"),
+        "camera": chosen.get("camera"),
+        "reason": chosen.get("reason"),
+        "bounce": chosen.get("bounce"),
+        "distance_to_line_mm": chosen["bounce"]["distance_to_line_mm"] if chosen.get("bounce") else None,
+        "ci95_mm": chosen["bounce"]["ci95_mm"] if chosen.get("bounce") else None,
+        "cameras": [{k: v for k, v in r.items() if not k.startswith("_")} for r in per_camera],
+        "timings_ms": dict(chosen.get("timings_ms") or {}),
+        "report": None,
+        "replay": None,
+    }
+    m = chosen.get("_m")
+    if m is not None and cfg.outputs.report:
+        from appliance.outputs.report import render_report
+
+        t1 = time.perf_counter()
+        path = out_dir / f"{stem}_report.png"
+        try:
+            render_report(m, chosen["_frames"], chosen["_cal"], cfg.court.line_width_mm, cfg.court.contact_radius_mm,
+                          cfg.court.ball_diameter_mm, out_path=path)
+            result["report"] = str(path)
+        except Exception as exc:  # the verdict matters more than its picture
+            log.warning("report_failed", exc_info=True, extra={"id_": job.id})
+            result["report_error"] = str(exc)
+        result["timings_ms"]["report"] = round((time.perf_counter() - t1) * 1e3, 1)
+    replay_path = out_dir / f"{stem}_replay.mp4"
+    want_replay = cfg.outputs.replay and m is not None and m.bounce is not None
+    if want_replay:
+        result["replay"] = str(replay_path)  # written next; the file appears complete or not at all
+    result["timings_ms"]["trigger_to_verdict"] = round((time.perf_counter() - t0) * 1e3, 1)
+    yield {"stage": "measured", "result": result}
+    if want_replay:
+        from appliance.outputs.replay import ReplayInput, ReplaySettings, render_replay
+
+        b = m.bounce
+        t_traj, xyz = trajectory_samples(b, cfg.court.ball_diameter_mm / 2)
+        inp = ReplayInput(t_traj, xyz, int(b.t_ns), b.x_mm, b.y_mm, b.distance_to_line_mm,
+                          (float(b.ci95_mm[0]), float(b.ci95_mm[1])), m.verdict, cfg.court.line_width_mm,
+                          cfg.court.ball_diameter_mm, cfg.court.contact_radius_mm,
+                          title=f"COURTSIDE REPLAY #{job.id}  {chosen.get('camera')}")
+        s = ReplaySettings(width=cfg.outputs.replay_width, height=cfg.outputs.replay_height, fps=cfg.outputs.replay_fps)
+        res = render_replay(inp, replay_path, s)
+        yield {"stage": "replay", "path": str(res.path), "render_ms": round(res.render_ms, 1), "frames": res.frames}

@@ -1,0 +1,560 @@
+"""The appliance daemon's supervisor: starts every part, keeps them running, serves triggers.
+
+Parts: one CaptureService (+ its Recorder) per camera, the button bridge, the operator console,
+the analysis worker process, and the status socket. The main thread runs a 4 Hz loop that
+dispatches queued triggers, restarts dead parts, updates systemd's STATUS= and sends WATCHDOG=1 —
+only while every part is alive and making progress.
+
+Health for the watchdog means "supervised and working", not "every camera present": an unplugged
+camera is being reopened by a live thread (degraded, shown in STATUS), while a hung thread makes
+the daemon unhealthy so systemd restarts it.
+"""
+
+from __future__ import annotations
+
+import collections
+import dataclasses
+import logging
+import os
+import signal
+import threading
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Callable
+
+from appliance.config import CameraConfig, Config, load_config
+from appliance.daemon.analysis_worker import AnalysisJob, AnalysisWorker
+from appliance.daemon.notify import Notifier
+from appliance.daemon.sinks import RecorderBank
+from appliance.daemon.status_socket import StatusServer
+from appliance.daemon.watchdog import CaptureService, Opener, default_opener
+from appliance.errors import ConfigError, CourtsideError, UsageError
+from appliance.log import log_event
+from appliance.outputs.events import EventLog
+from drivers.base import monotonic_ns
+
+log = logging.getLogger("courtside.daemon")
+
+LED_FOR_VERDICT = {"IN": "in", "OUT": "out", "TOO_CLOSE_TO_CALL": "too_close"}
+READY_GRACE_S = 60.0  # READY=1 anyway after this, degraded, so one dead camera cannot block the rest
+
+
+@dataclass
+class TriggerRecord:
+    id: int
+    t_ns: int
+    source: str
+    state: str = "queued"  # queued | analysing | done | cancelled | failed
+    t_received_ns: int = 0
+    result: dict[str, Any] | None = None
+    error: str | None = None
+    event_written: bool = False
+
+
+class _RecentLog(logging.Handler):
+    """Warnings and errors kept for the console's `log` command."""
+
+    def __init__(self, n: int = 200) -> None:
+        super().__init__(logging.WARNING)
+        self.lines: collections.deque[str] = collections.deque(maxlen=n)
+
+    def emit(self, record: logging.LogRecord) -> None:
+        ts = time.strftime("%H:%M:%S", time.localtime(record.created))
+        fields = " ".join(f"{k}={v}" for k, v in record.__dict__.items()
+                          if k in ("camera", "error", "reason", "path", "id"))
+        self.lines.append(f"{ts} {record.levelname.lower()} {record.getMessage()} {fields}".rstrip())
+
+
+class Supervisor:
+    def __init__(self, cfg: Config, *, opener: Opener = default_opener, notifier: Notifier | None = None,
+                 bridge_factory: Callable[..., Any] | None = None,
+                 console_factory: Callable[..., Any] | None = None) -> None:
+        self.cfg = cfg
+        self.opener = opener
+        self.notifier = notifier or Notifier()
+        self._bridge_factory = bridge_factory
+        self._console_factory = console_factory
+        self.events = EventLog(cfg.outputs.dir)
+        self.recorders = RecorderBank(cfg.recording, cfg.cameras)
+        self.captures: dict[str, CaptureService] = {}
+        self.worker = AnalysisWorker(cfg, self._on_analysis)
+        self.socket = StatusServer(cfg.daemon.socket)
+        self.bridge: Any = None
+        self.console: Any = None
+        self.armed = True
+        self._lock = threading.RLock()
+        self._next_id = self._first_free_id()
+        self.triggers: dict[int, TriggerRecord] = {}
+        self.pending: collections.deque[int] = collections.deque()
+        self.finished: list[int] = []
+        self._stop = threading.Event()
+        self._reload = threading.Event()
+        self._wake = threading.Event()
+        self._ready_sent = False
+        self._started_mono = time.monotonic()
+        self.recent = _RecentLog()
+        self.rejected_triggers = 0
+        self.listeners: list[Callable[[str, dict[str, Any]], None]] = []  # (kind, payload) for tests/console
+
+    # ------------------------------------------------------------------ lifecycle
+    def _first_free_id(self) -> int:
+        """Trigger ids continue across restarts, so events.jsonl ids stay unique."""
+        last = 0
+        for ev in self.events.read():
+            if isinstance(ev.get("id"), int):
+                last = max(last, ev["id"])
+        return last + 1
+
+    def start(self) -> None:
+        logging.getLogger().addHandler(self.recent)
+        Path(self.cfg.outputs.dir).mkdir(parents=True, exist_ok=True)
+        self._check_recordings_dir()
+        self.socket.start()
+        self._register_commands()
+        self.worker.start()
+        for cam in self.cfg.cameras:
+            self._start_capture(cam)
+        self._start_bridge()
+        self._start_console()
+        self.notifier.status(f"starting: {len(self.captures)} cameras")
+        log_event(log, "daemon_started", cameras=len(self.captures), pid=os.getpid(), config=self.cfg.source)
+
+    def _check_recordings_dir(self) -> None:
+        d = Path(self.cfg.recording.dir)
+        try:
+            d.mkdir(parents=True, exist_ok=True)
+        except OSError as exc:
+            raise ConfigError(f"recording.dir {d} cannot be created: {exc.strerror}",
+                              hint="create it and give the courtside user write access",
+                              problems=[f"recording.dir: {d}: {exc.strerror}"]) from None
+        if not os.access(d, os.W_OK):
+            raise ConfigError(f"recording.dir {d} is not writable", hint="chown it to the courtside user",
+                              problems=[f"recording.dir: {d}: not writable"])
+
+    def _start_capture(self, cam: CameraConfig) -> None:
+        svc = CaptureService(cam, self.recorders, no_frames_s=self.cfg.daemon.watchdog_no_frames_s,
+                             backoff_max_s=self.cfg.daemon.reopen_backoff_max_s, opener=self.opener)
+        self.captures[cam.name] = svc
+        self.recorders.add_camera(cam)
+        svc.start()
+
+    def _start_bridge(self) -> None:
+        port = self.cfg.trigger.port
+        if not port:
+            return
+        factory = self._bridge_factory or _default_bridge_factory
+        try:
+            self.bridge = factory(self.cfg.trigger, self._on_button_trigger, self._on_button_cancel)
+            self.bridge.start()
+        except CourtsideError as exc:
+            log_event(log, "button_box_unavailable", logging.WARNING, port=port, error=str(exc))
+        except ImportError:
+            log_event(log, "button_bridge_not_installed", logging.WARNING)
+            self.bridge = None
+
+    def _start_console(self) -> None:
+        port = self.cfg.console.port
+        if not port:
+            return
+        factory = self._console_factory or _default_console_factory
+        try:
+            from appliance.daemon.backend import SupervisorBackend
+
+            self.console = factory(self.cfg.console, SupervisorBackend(self))
+            self.console.start()
+        except CourtsideError as exc:
+            log_event(log, "console_unavailable", logging.WARNING, port=port, error=str(exc))
+        except ImportError:
+            log_event(log, "console_not_installed", logging.WARNING)
+            self.console = None
+
+    def run(self) -> int:
+        """Main loop in the main thread until SIGTERM/SIGINT; returns the exit code."""
+        self._install_signals()
+        self.start()
+        try:
+            while not self._stop.is_set():
+                self._tick()
+                self._wake.wait(0.25)
+                self._wake.clear()
+        finally:
+            self.shutdown()
+        return 0
+
+    def _install_signals(self) -> None:
+        if threading.current_thread() is not threading.main_thread():
+            return
+        signal.signal(signal.SIGTERM, lambda *_: self.request_stop())
+        signal.signal(signal.SIGINT, lambda *_: self.request_stop())
+        signal.signal(signal.SIGHUP, lambda *_: self.request_reload())
+
+    def request_stop(self) -> None:
+        self._stop.set()
+        self._wake.set()
+
+    def request_reload(self) -> None:
+        self._reload.set()
+        self._wake.set()
+
+    def shutdown(self) -> None:
+        self.notifier.stopping()
+        log_event(log, "daemon_stopping")
+        for part in (self.bridge, self.console):
+            if part is not None:
+                try:
+                    part.stop()
+                except Exception:
+                    log.error("part_stop_failed", exc_info=True)
+        for svc in self.captures.values():
+            svc.stop()
+        self.recorders.close()  # flushes encoders, closes segments and indexes
+        self.worker.stop()
+        self.socket.stop()
+        logging.getLogger().removeHandler(self.recent)
+        log_event(log, "daemon_stopped")
+
+    # ------------------------------------------------------------------ the loop
+    def _tick(self) -> None:
+        if self._reload.is_set():
+            self._reload.clear()
+            self.reload()
+        self.worker.check()
+        self._dispatch()
+        healthy, summary = self.health()
+        if not self._ready_sent:
+            streaming = all(s.ever_streamed.is_set() for s in self.captures.values())
+            if streaming or time.monotonic() - self._started_mono > READY_GRACE_S:
+                self.notifier.ready(summary)
+                self._ready_sent = True
+                log_event(log, "daemon_ready", status=summary)
+        else:
+            self.notifier.status(summary)
+        if healthy and self.notifier.watchdog_due():
+            self.notifier.watchdog()
+
+    def health(self) -> tuple[bool, str]:
+        """(every part alive and progressing, one-line STATUS text)."""
+        problems: list[str] = []
+        streaming = 0
+        for name, svc in self.captures.items():
+            alive = svc._thread is not None and svc._thread.is_alive()
+            if not alive:
+                problems.append(f"{name} capture thread dead")
+            elif svc.healthy:
+                streaming += 1
+            if not self.recorders.healthy(name):
+                problems.append(f"{name} recorder dead")
+        if not self.worker.alive:
+            problems.append("analysis process down")
+        degraded = [n for n, s in self.captures.items() if not s.healthy]
+        text = f"{streaming}/{len(self.captures)} cameras streaming"
+        if degraded:
+            text += " (reconnecting: " + ", ".join(degraded) + ")"
+        text += f"; queue {len(self.pending)}"
+        last = self.last_verdict()
+        if last:
+            text += f"; last #{last['id']} {last.get('verdict')}"
+        if problems:
+            text = "UNHEALTHY: " + "; ".join(problems) + "; " + text
+        return (not problems, text)
+
+    # ------------------------------------------------------------------ triggers
+    def _on_button_trigger(self, ev: Any) -> None:
+        t_ns = int(getattr(ev, "t_host_ns", 0) or monotonic_ns())
+        try:
+            self.trigger("button", t_ns, meta={"box_seq": getattr(ev, "seq", None)})
+        except CourtsideError as exc:
+            log_event(log, "trigger_rejected", logging.WARNING, source="button", error=str(exc))
+
+    def _on_button_cancel(self, ev: Any = None) -> None:
+        try:
+            self.cancel_last("button")
+        except CourtsideError as exc:
+            log_event(log, "cancel_rejected", logging.WARNING, source="button", error=str(exc))
+
+    def trigger(self, source: str, t_ns: int | None = None, meta: dict[str, Any] | None = None) -> dict[str, Any]:
+        """Queue a measurement of the moment `t_ns` (default: now). Never blocks."""
+        now = monotonic_ns()
+        if not self.armed:
+            self.rejected_triggers += 1
+            raise UsageError("the appliance is disarmed", hint="type `arm` on the console first")
+        with self._lock:
+            if len(self.pending) >= self.cfg.analysis.max_queue:
+                self.rejected_triggers += 1
+                raise UsageError(f"{len(self.pending)} triggers are already waiting",
+                                 hint="wait for the queue to drain (see status)")
+            rec = TriggerRecord(self._next_id, int(t_ns or now), source, t_received_ns=now)
+            self._next_id += 1
+            self.triggers[rec.id] = rec
+            self.pending.append(rec.id)
+            position = len(self.pending) + (1 if self.worker.busy else 0)
+        log_event(log, "trigger", id=rec.id, source=source, t_ns=rec.t_ns, queue=len(self.pending),
+                  **(meta or {}))
+        self._led("measuring")
+        self._emit("trigger", {"id": rec.id, "source": source, "position": position})
+        self._wake.set()
+        return {"id": rec.id, "t_ns": rec.t_ns, "position": position}
+
+    def cancel_last(self, source: str) -> dict[str, Any]:
+        """Long press: the latest trigger that is not already cancelled is withdrawn."""
+        with self._lock:
+            live = [r for r in self.triggers.values() if r.state != "cancelled"]
+            if not live:
+                raise UsageError("nothing to cancel", hint="no trigger was received yet")
+            rec = max(live, key=lambda r: r.id)
+            previous = rec.state
+            rec.state = "cancelled"
+            if rec.id in self.pending:
+                self.pending.remove(rec.id)
+        if previous in ("done", "failed"):
+            # Already published: the event log records the withdrawal, never rewrites history.
+            self.events.append({"kind": "cancel", "id": rec.id, "source": source, "t_ns": monotonic_ns()})
+        elif previous == "queued":
+            self._write_event(rec, {"kind": "verdict", "verdict": "CANCELLED"})
+        log_event(log, "trigger_cancelled", id=rec.id, source=source, was=previous)
+        self._announce(f"#{rec.id} cancelled")
+        self._led("idle")
+        self._emit("cancel", {"id": rec.id, "was": previous})
+        return {"id": rec.id, "was": previous}
+
+    def _dispatch(self) -> None:
+        with self._lock:
+            if self.worker.busy or not self.pending or not self.worker.alive:
+                return
+            rec = self.triggers[self.pending.popleft()]
+            rec.state = "analysing"
+        cams = [c.name for c in self.cfg.cameras if c.name in self.captures]
+        job = AnalysisJob(rec.id, rec.t_ns, rec.source, cams, self.cfg.trigger.before_s, self.cfg.trigger.after_s,
+                          self.cfg.outputs.dir)
+        self.worker.submit(job)
+        log_event(log, "analysis_started", id=rec.id, pid=self.worker.pid)
+
+    def _on_analysis(self, msg: dict[str, Any]) -> None:
+        """Runs on the worker's reader thread."""
+        rec = self.triggers.get(int(msg.get("id", -1)))
+        if rec is None:
+            return
+        stage = msg.get("stage")
+        if stage == "measured":
+            result = msg["result"]
+            rec.result = result
+            if rec.state == "cancelled":
+                self._write_event(rec, {"kind": "verdict", **result, "cancelled": True})
+                return
+            rec.state = "done"
+            self._write_event(rec, {"kind": "verdict", **result})  # durable before it is announced
+            self._announce(_verdict_line(rec.id, result))
+            self._led(LED_FOR_VERDICT.get(str(result.get("verdict")), "idle"))
+            self._emit("verdict", {"id": rec.id, **result})
+        elif stage == "replay":
+            self.events.append({"kind": "replay", "id": rec.id, "path": msg.get("path"),
+                                "render_ms": msg.get("render_ms")})
+            self._emit("replay", {"id": rec.id, "path": msg.get("path")})
+        elif stage == "error":
+            rec.error = str(msg.get("error"))
+            if rec.state != "cancelled":
+                rec.state = "failed"
+            self._write_event(rec, {"kind": "verdict", "verdict": "ERROR", "reason": rec.error,
+                                    "hint": msg.get("hint")})
+            self._announce(f"#{rec.id} not measured: {rec.error}")
+            self._led("fault")
+            self._emit("error", {"id": rec.id, "error": rec.error})
+        elif stage == "done":
+            self._wake.set()
+
+    def _write_event(self, rec: TriggerRecord, body: dict[str, Any]) -> None:
+        if rec.event_written and body.get("kind") == "verdict":
+            return
+        event = {"id": rec.id, "source": rec.source, "t_trigger_ns": rec.t_ns,
+                 "t_received_ns": rec.t_received_ns, "wall_time": time.time(), **body}
+        try:
+            self.events.append(event)
+            rec.event_written = True
+        except CourtsideError as exc:
+            log_event(log, "event_not_written", logging.ERROR, id=rec.id, error=str(exc))
+
+    def _announce(self, line: str) -> None:
+        log_event(log, "announce", text=line)
+        console = self.console
+        if console is not None:
+            for name in ("announce", "notify", "broadcast"):
+                fn = getattr(console, name, None)
+                if fn is not None:
+                    try:
+                        fn(line)
+                    except Exception:
+                        log.warning("console_announce_failed", exc_info=True)
+                    break
+
+    def _led(self, pattern: str) -> None:
+        bridge = self.bridge
+        if bridge is None:
+            return
+        try:
+            bridge.set_led(pattern)
+        except Exception as exc:  # a box that is gone gets its LED when it returns
+            log_event(log, "led_failed", logging.DEBUG, pattern=pattern, error=str(exc))
+
+    def _emit(self, kind: str, payload: dict[str, Any]) -> None:
+        for fn in list(self.listeners):
+            try:
+                fn(kind, payload)
+            except Exception:
+                log.warning("listener_failed", exc_info=True)
+
+    # ------------------------------------------------------------------ queries and controls
+    def last_verdict(self) -> dict[str, Any] | None:
+        done = [r for r in self.triggers.values() if r.state == "done" and r.result]
+        if not done:
+            return None
+        r = max(done, key=lambda r: r.id)
+        return {"id": r.id, **(r.result or {})}
+
+    def verdict(self, n: int) -> dict[str, Any] | None:
+        r = self.triggers.get(n)
+        if r is None:
+            for ev in self.events.read():
+                if ev.get("id") == n and ev.get("kind") == "verdict":
+                    return ev
+            return None
+        return {"id": r.id, "state": r.state, "error": r.error, **(r.result or {})}
+
+    def set_control(self, camera: str, name: str, value: float) -> float:
+        svc = self.captures.get(camera)
+        if svc is None:
+            raise UsageError(f"no camera named {camera!r}", hint="cameras: " + ", ".join(self.captures))
+        return svc.set_control(name, value)
+
+    def status(self) -> dict[str, Any]:
+        healthy, summary = self.health()
+        cams = []
+        for name, svc in self.captures.items():
+            st = dataclasses.asdict(svc.status())
+            st["recorder"] = self.recorders.stats(name)
+            cams.append(st)
+        bridge = None
+        if self.bridge is not None:
+            try:
+                bs = self.bridge.status()
+                bridge = dataclasses.asdict(bs) if dataclasses.is_dataclass(bs) else bs
+            except Exception as exc:
+                bridge = {"state": "error", "error": str(exc)}
+        with self._lock:
+            queue_ids = list(self.pending)
+        return {
+            "healthy": healthy, "summary": summary, "pid": os.getpid(), "armed": self.armed,
+            "uptime_s": round(time.monotonic() - self._started_mono, 1), "config": self.cfg.source,
+            "cameras": cams,
+            "button_box": bridge if self.cfg.trigger.port else {"state": "not configured"},
+            "console": {"port": self.cfg.console.port or None, "running": self.console is not None},
+            "analysis": {"pid": self.worker.pid, "alive": self.worker.alive,
+                         "busy": self.worker.current.id if self.worker.current else None,
+                         "queue": len(queue_ids), "queue_ids": queue_ids, "queue_capacity": self.cfg.analysis.max_queue,
+                         "done": self.worker.done, "restarts": self.worker.restarts,
+                         "rejected": self.rejected_triggers},
+            "last_verdict": self.last_verdict(),
+            "events": str(self.events.path),
+        }
+
+    # ------------------------------------------------------------------ reload
+    def reload(self) -> None:
+        """SIGHUP: re-read the config; apply what can change live without stopping the recording."""
+        self.notifier.reloading()
+        try:
+            new = load_config(self.cfg.source)
+        except ConfigError as exc:
+            log_event(log, "reload_rejected", logging.ERROR, error=str(exc), problems="; ".join(exc.problems))
+            self._announce(f"config reload refused: {exc.message}")
+            self.notifier.ready()
+            return
+        old = self.cfg
+        old_cams = {c.name: c for c in old.cameras}
+        new_cams = {c.name: c for c in new.cameras}
+        for name in set(old_cams) - set(new_cams):
+            self.captures.pop(name).stop()
+            self.recorders.close_camera(name)
+        for name, cam in new_cams.items():
+            prev = old_cams.get(name)
+            if prev is None:
+                self._start_capture(cam)
+                continue
+            structural = dataclasses.replace(prev, exposure_us=cam.exposure_us, gain_db=cam.gain_db, fps=cam.fps)
+            if structural != cam:
+                # Another device or frame size: restart this camera alone, into a new segment.
+                self.captures.pop(name).stop()
+                self.recorders.close_camera(name)
+                self._start_capture(cam)
+                continue
+            svc = self.captures[name]
+            svc.cfg = cam
+            for ctl, v_old, v_new in (("exposure_us", prev.exposure_us, cam.exposure_us),
+                                      ("gain_db", prev.gain_db, cam.gain_db), ("frame_rate_hz", prev.fps, cam.fps)):
+                if v_old != v_new:
+                    try:
+                        svc.set_control(ctl, v_new)
+                    except CourtsideError as exc:
+                        log_event(log, "reload_control_failed", logging.WARNING, camera=name, control=ctl,
+                                  error=str(exc))
+        self.cfg = new
+        self.recorders.rec_cfg = new.recording
+        self.worker.update_config(new)
+        if new.trigger != old.trigger:
+            if self.bridge is not None:
+                self.bridge.stop()
+                self.bridge = None
+            self._start_bridge()
+        if new.console != old.console:
+            if self.console is not None:
+                self.console.stop()
+                self.console = None
+            self._start_console()
+        log_event(log, "config_reloaded", cameras=len(self.captures))
+        self.notifier.ready()
+
+    # ------------------------------------------------------------------ socket commands
+    def _register_commands(self) -> None:
+        s = self.socket
+        s.register("status", lambda req: self.status())
+        s.register("trigger", lambda req: self.trigger(str(req.get("source", "cli")), req.get("t_ns")))
+        s.register("cancel", lambda req: self.cancel_last(str(req.get("source", "cli"))))
+        s.register("last", lambda req: self.last_verdict())
+        s.register("verdict", lambda req: self.verdict(int(req.get("n", 0))))
+        s.register("set", lambda req: self.set_control(str(req["camera"]), str(req["name"]), float(req["value"])))
+        s.register("arm", lambda req: self._set_armed(True))
+        s.register("disarm", lambda req: self._set_armed(False))
+        s.register("reload", lambda req: (self.request_reload(), {"reloading": True})[1])
+        s.register("log", lambda req: list(self.recent.lines)[-int(req.get("n", 20)):])
+
+    def _set_armed(self, armed: bool) -> dict[str, Any]:
+        self.armed = armed
+        self._led("armed" if armed else "idle")
+        log_event(log, "armed" if armed else "disarmed")
+        return {"armed": armed}
+
+
+def _verdict_line(trigger_id: int, result: dict[str, Any]) -> str:
+    from appliance.outputs.replay import verdict_text
+
+    verdict = str(result.get("verdict"))
+    d = result.get("distance_to_line_mm")
+    if d is None:
+        return f"#{trigger_id} {verdict}" + (f": {result['reason']}" if result.get("reason") else "")
+    ci = result.get("ci95_mm") or [None, None]
+    text = f"#{trigger_id} {verdict_text(verdict, float(d))}"
+    if ci[0] is not None:
+        text += f" (95% {ci[0]:+.0f}..{ci[1]:+.0f} mm, {result.get('camera', '')})"
+    return text
+
+
+def _default_bridge_factory(trigger_cfg: Any, on_trigger: Callable[[Any], None], on_cancel: Callable[[Any], None]) -> Any:
+    from firmware_bridge.bridge import ButtonBridge
+
+    return ButtonBridge(trigger_cfg.port, on_trigger=on_trigger, on_cancel=on_cancel, baud=trigger_cfg.baud,
+                        heartbeat_timeout_s=trigger_cfg.heartbeat_timeout_s)
+
+
+def _default_console_factory(console_cfg: Any, backend: Any) -> Any:
+    from appliance.console import Console
+
+    return Console(console_cfg.port, backend)
