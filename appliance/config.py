@@ -66,6 +66,7 @@ class CameraConfig:
     line: str = _f("main", "which court line this camera watches")
     calibration: str = _f("", "calibration file written by `courtside calibrate` (empty: not calibrated)")
     usb_reset: bool = _f(True, "reset the USB port of a hung USB camera")
+    gain_db_per_unit: float = _f(0.1, "V4L2 only: dB per step of the camera's gain control (V4L2 defines no unit)", minimum=0.001, maximum=10.0)
     sim: SimConfig = field(default_factory=SimConfig)
 
 
