@@ -1,0 +1,81 @@
+"""Trigger to verdict for a 3 s 720p50 window (150 frames): decode + detect + track + fit, split by
+stage, p95 over repeats (target ≤ 1.0 s on the 2-core machine). Baseline in the same run: the
+same pipeline with paper 001's 2D fit (begira2d) in place of the ballistic fit."""
+
+from __future__ import annotations
+
+import logging
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+REPEATS = 5
+
+
+def _write_clip(path: Path) -> tuple[object, object]:
+    from bench.accuracy import _encode_decode  # noqa: F401  (same encoder settings)
+    import av
+    from fractions import Fraction
+
+    from appliance.analysis.calibration import calibrate_from_marks, marks_from_json
+    from hw_mocks.presets import make_world
+
+    world = make_world("begira", 7, players=1, t_contact_s=2.5)
+    cal = calibrate_from_marks(marks_from_json(world.marks(0.5, np.random.default_rng(7), include_intrinsics=True)))
+    t_ns = [int(1.0e9) + i * 20_000_000 for i in range(150)]
+    with av.open(str(path), "w", format="mpegts") as out:
+        st = out.add_stream("libx264", rate=50)
+        st.width, st.height, st.pix_fmt = 1280, 720, "yuv420p"
+        st.codec_context.gop_size = 25
+        st.codec_context.options = {"preset": "veryfast", "crf": "18"}
+        for t in t_ns:
+            f = av.VideoFrame.from_ndarray(world.render(t), format="gray").reformat(format="yuv420p")
+            f.pts, f.time_base = (t - t_ns[0]) * 9 // 100_000, Fraction(1, 90000)
+            for p in st.encode(f):
+                out.mux(p)
+        for p in st.encode():
+            out.mux(p)
+    return world, cal
+
+
+def main() -> int:
+    logging.disable(logging.INFO)
+    from appliance.analysis.measure import CourtGeometry, measure_clip
+    from appliance.errors import CourtsideError
+
+    try:
+        from appliance.analysis.detector import BallDetector
+
+        detector = BallDetector()
+    except CourtsideError as exc:
+        print(f"bench_measure: skipped: {exc}")
+        return 1
+    with tempfile.TemporaryDirectory() as d:
+        clip = Path(d) / "window.ts"
+        world, cal = _write_clip(clip)
+        court = CourtGeometry(line_width_mm=50.0, ball_diameter_mm=63.0)
+        rows = {}
+        for method in ("ballistic", "begira2d"):
+            runs = []
+            for _ in range(REPEATS):
+                t0 = time.perf_counter()
+                m, _ = measure_clip(clip, cal, court, method=method, detector=detector)
+                runs.append(((time.perf_counter() - t0) * 1e3, m))
+            rows[method] = runs
+    for method, runs in rows.items():
+        total = np.array([r[0] for r in runs])
+        stages = {k: np.median([r[1].timings_ms.get(k, 0.0) for r in runs]) for k in ("decode", "detect", "track", "fit", "verdict")}
+        m = runs[-1][1]
+        print(f"{method:10s} trigger-to-verdict 150 frames 720p50: p95 {np.percentile(total, 95):.0f} ms, median {np.median(total):.0f} ms "
+              f"({', '.join(f'{k} {v:.0f}' for k, v in stages.items())} ms) -> {m.verdict}"
+              + (f" {m.bounce.distance_to_line_mm:+.1f} mm" if m.bounce else f" ({m.reason})"))
+    ratio = np.percentile([r[0] for r in rows["ballistic"]], 95) / np.percentile([r[0] for r in rows["begira2d"]], 95)
+    print(f"ratio ballistic / begira2d (p95): {ratio:.2f}; target <= 1000 ms p95")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
