@@ -1,0 +1,125 @@
+"""`courtside measure` end to end on a small synthetic clip; the ONNX detector is replaced by a
+classical bright-blob detector so the test exercises decode → track → fit → verdict → JSON/report."""
+
+import json
+from fractions import Fraction
+
+import av
+import cv2
+import numpy as np
+import pytest
+
+from appliance.analysis.detector import Detection
+from appliance.cli import main
+from synth_bounce import BALL_R, H, W, Shot, calibrated, centres, silhouette_px, true_camera
+
+
+class BlobDetector:
+    def __init__(self, *args, **kwargs):
+        pass
+
+    def detect(self, frames, roi=None):
+        out = []
+        for i, f in enumerate(frames):
+            mask = (f > 140).astype(np.uint8)
+            n, _, stats, _ = cv2.connectedComponentsWithStats(mask)
+            dets = []
+            for j in range(1, n):
+                x, y, w, h, area = stats[j]
+                if area < 4:
+                    continue
+                patch = np.clip(f[y - 2:y + h + 2, x - 2:x + w + 2].astype(float) - 50.0, 0, None)
+                yy, xx = np.mgrid[y - 2:y + h + 2, x - 2:x + w + 2]
+                s = patch.sum()
+                dets.append(Detection(i, float((xx * patch).sum() / s), float((yy * patch).sum() / s), float(np.sqrt(area / np.pi)), 0.9))
+            out.append(dets)
+        return out
+
+
+def _clip(path, shot, n=24):
+    cam = true_camera()
+    t_s = (np.arange(-n // 2, n // 2) + 0.37) / 50.0
+    uv = silhouette_px(cam, centres(shot, t_s))
+    r = cam.K[0, 0] * BALL_R / np.linalg.norm(centres(shot, t_s) @ cam.R.T + cam.tvec, axis=1)
+    with av.open(str(path), "w", format="mpegts") as out:
+        st = out.add_stream("libx264", rate=50)
+        st.width, st.height, st.pix_fmt = W, H, "yuv420p"
+        st.codec_context.options = {"preset": "ultrafast", "crf": "18"}
+        for k, (p, rad) in enumerate(zip(uv, r)):
+            img = np.full((H, W), 50, np.uint8)
+            cv2.circle(img, (int(round(p[0] * 16)), int(round(p[1] * 16))), int(round(rad * 16)), 230, -1, cv2.LINE_AA, shift=4)
+            f = av.VideoFrame.from_ndarray(img, format="gray").reformat(format="yuv420p")
+            f.pts, f.time_base = int(round((t_s[k] - t_s[0] + 1.0) * 90000)), Fraction(1, 90000)
+            for pk in st.encode(f):
+                out.mux(pk)
+        for pk in st.encode():
+            out.mux(pk)
+
+
+@pytest.fixture()
+def setup(tmp_path, monkeypatch):
+    import appliance.analysis.detector as det
+
+    monkeypatch.setattr(det, "BallDetector", BlobDetector)
+    cal = calibrated(np.random.default_rng(31))
+    cal.save(tmp_path / "calib.json")
+    return tmp_path
+
+
+def test_measure_json_and_report(setup, capsys):
+    clip = setup / "clip.ts"
+    _clip(clip, Shot(4000.0, 70.0, np.array([9000.0, 800.0, -5000.0]), np.array([7200.0, 640.0, 3000.0])))
+    rc = main(["measure", str(clip), "--calibration", str(setup / "calib.json"), "--json", "--report", str(setup / "r.png"),
+               "--ball-diameter-mm", str(2 * BALL_R)])
+    assert rc == 0
+    doc = json.loads(capsys.readouterr().out)
+    assert doc["verdict"] == "OUT", doc
+    assert abs(doc["bounce"]["distance_to_line_mm"] - 70.0) < 10.0
+    assert doc["bounce"]["method"] == "ballistic"
+    assert doc["reason"] is None
+    assert {"decode", "detect", "track", "fit", "total"} <= set(doc["timings_ms"])
+    img = cv2.imread(str(setup / "r.png"))
+    assert img is not None and img.shape[0] > 500
+    rc = main(["measure", str(clip), "--calibration", str(setup / "calib.json"), "--method", "begira2d"])
+    assert rc == 0
+    assert "begira2d" in capsys.readouterr().out
+
+
+def test_measure_errors_never_a_traceback(setup, capsys):
+    (setup / "bad.ts").write_bytes(b"not a video at all" * 100)
+    rc = main(["measure", str(setup / "bad.ts"), "--calibration", str(setup / "calib.json")])
+    err = capsys.readouterr().err
+    assert rc != 0 and "cannot decode" in err and "Traceback" not in err
+    small = setup / "small.ts"
+    with av.open(str(small), "w", format="mpegts") as out:
+        st = out.add_stream("libx264", rate=50)
+        st.width, st.height, st.pix_fmt = 320, 240, "yuv420p"
+        noise = np.random.default_rng(33)
+        for i in range(10):
+            img = noise.integers(0, 255, (240, 320), dtype=np.uint8)
+            f = av.VideoFrame.from_ndarray(img, format="gray").reformat(format="yuv420p")
+            f.pts, f.time_base = i * 1800, Fraction(1, 90000)
+            for pk in st.encode(f):
+                out.mux(pk)
+        for pk in st.encode():
+            out.mux(pk)
+    rc = main(["measure", str(small), "--calibration", str(setup / "calib.json")])
+    err = capsys.readouterr().err
+    assert rc != 0 and "1280x720" in err and "Traceback" not in err
+    rc = main(["measure", str(small), "--calibration", str(setup / "nope.json")])
+    assert rc != 0 and "no calibration file" in capsys.readouterr().err
+
+
+def test_calibrate_cli_writes_and_checks(setup, capsys):
+    from synth_bounce import court_marks
+
+    m = court_marks(true_camera(), np.random.default_rng(32))
+    (setup / "marks.json").write_text(json.dumps({"image_size": [W, H], "marks": [
+        {"court_mm": c.tolist(), "image_px": i.tolist()} for c, i in zip(m.court_mm, m.image_px)]}))
+    rc = main(["calibrate", "--marks", str(setup / "marks.json"), "--out", str(setup / "c.json")])
+    assert rc == 0 and "RMS" in capsys.readouterr().out
+    cv2.imwrite(str(setup / "frame.png"), np.full((H, W), 60, np.uint8))
+    rc = main(["calibrate", "check", "--calibration", str(setup / "c.json"), str(setup / "frame.png"), "--out", str(setup / "o.png")])
+    assert rc == 0 and cv2.imread(str(setup / "o.png")) is not None
+    rc = main(["calibrate", "--marks", str(setup / "marks.json"), "--out", str(setup / "c2.json"), "--image-size", "1920x1080"])
+    assert rc != 0 and "1920x1080" in capsys.readouterr().err
