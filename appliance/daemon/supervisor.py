@@ -372,7 +372,7 @@ class Supervisor:
             self.events.append(event)
             rec.event_written = True
         except CourtsideError as exc:
-            log_event(log, "event_not_written", logging.ERROR, id=rec.id, error=str(exc))
+            log_event(log, "event_not_written", logging.ERROR, trigger=rec.id, error=str(exc))
 
     def _announce(self, line: str) -> None:
         log_event(log, "announce", text=line)

@@ -203,6 +203,9 @@ class CaptureService:
                 return f"lost: {exc}"
             except CameraError as exc:
                 return f"error: {exc}"
+            except Exception as exc:  # a driver bug must not end capture: log it and reopen
+                log.error("capture_read_failed", exc_info=True, extra={"camera": self.cfg.name})
+                return f"driver error: {exc!r}"
             now = time.monotonic()
             self._last_frame_mono = now
             self.ever_streamed.set()

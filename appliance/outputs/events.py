@@ -50,7 +50,7 @@ class EventLog:
             try:
                 self.dir.mkdir(parents=True, exist_ok=True)
                 new = not self.path.exists()
-                fd = os.open(self.path, os.O_WRONLY | os.O_APPEND | os.O_CREAT | os.O_CLOEXEC, 0o640)
+                fd = os.open(self.path, os.O_RDWR | os.O_APPEND | os.O_CREAT | os.O_CLOEXEC, 0o640)
                 try:
                     # A torn previous line (power cut) must not swallow this one: start on a fresh line.
                     if not new and _ends_without_newline(fd):

@@ -26,7 +26,7 @@ class PluggableCamera(Camera):
         PluggableCamera.plugged.setdefault(name, True)
 
     def open(self) -> None:
-        if not PluggableCamera.plugged[self.name]:
+        if not PluggableCamera.plugged.get(self.name, True):
             raise CameraUnavailable(f"{self.name} not connected")
         self._open = True
 
@@ -41,7 +41,7 @@ class PluggableCamera(Camera):
         pass
 
     def read(self, timeout_s: float = 1.0) -> Frame:
-        if not PluggableCamera.plugged[self.name]:
+        if not PluggableCamera.plugged.get(self.name, True):
             raise CameraLost(f"{self.name} unplugged")
         delay = self._next - time.monotonic()
         if delay > timeout_s:

@@ -1,0 +1,218 @@
+"""The daemon's supervision end to end with real recorders, the real analysis process, the real
+socket and a fake service manager: READY/STATUS/WATCHDOG, trigger queueing and cancel,
+events.jsonl, camera unplug → reopen into a new segment, live controls, reload, clean stop."""
+
+from __future__ import annotations
+
+import json
+import shutil
+import socket
+import subprocess
+import threading
+import time
+from pathlib import Path
+from typing import Any, Iterator
+
+import pytest
+
+from appliance.config import parse_config
+from appliance.daemon.notify import Notifier
+from appliance.daemon.status_socket import DaemonError, request
+from appliance.daemon.supervisor import Supervisor
+from appliance.outputs.events import read_events
+from tests.e2e.fakes import PluggableCamera
+
+
+def _config(tmp: Path, **daemon: Any) -> dict[str, Any]:
+    return {
+        "cameras": [{"name": "a", "driver": "mock", "width": 160, "height": 96, "fps": 25}],
+        "recording": {"dir": str(tmp / "rec"), "segment_s": 30, "preset": "ultrafast"},
+        "trigger": {"port": "", "before_s": 0.6, "after_s": 0.2},
+        "console": {"port": ""},
+        "outputs": {"dir": str(tmp / "out"), "replay": False},
+        "daemon": {"socket": str(tmp / "d.sock"), "watchdog_no_frames_s": 1.0, "reopen_backoff_max_s": 1.0, **daemon},
+    }
+
+
+class Daemon:
+    def __init__(self, tmp: Path, notify_addr: str | None = None) -> None:
+        PluggableCamera.plugged.clear()
+        self.tmp = tmp
+        self.cfg_path = tmp / "courtside.toml"
+        self.data = _config(tmp)
+        self.write_config()
+        from appliance.config import load_config
+
+        cfg = load_config(self.cfg_path)
+        notifier = Notifier(address=notify_addr or "", watchdog_usec="1000000" if notify_addr else "",
+                            watchdog_pid="")
+        self.sup = Supervisor(cfg, opener=lambda c: PluggableCamera(c.name, fps=c.fps), notifier=notifier)
+        self.seen: list[tuple[float, str, dict[str, Any]]] = []
+        self.sup.listeners.append(lambda kind, p: self.seen.append((time.monotonic(), kind, p)))
+        self.thread = threading.Thread(target=self.sup.run, daemon=True)
+        self.sock = str(tmp / "d.sock")
+
+    def write_config(self) -> None:
+        lines = []
+        for cam in self.data["cameras"]:
+            lines.append("[[cameras]]")
+            lines += [f"{k} = {json.dumps(v)}" for k, v in cam.items()]
+        for section in ("recording", "trigger", "console", "outputs", "daemon"):
+            lines.append(f"[{section}]")
+            lines += [f"{k} = {json.dumps(v)}" for k, v in self.data[section].items()]
+        self.cfg_path.write_text("\n".join(lines) + "\n")
+
+    def __enter__(self) -> "Daemon":
+        self.thread.start()
+        _until(lambda: Path(self.sock).exists(), 10)
+        _until(lambda: "a" in self.sup.captures and self.sup.captures["a"].ever_streamed.is_set(), 10)
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.sup.request_stop()
+        self.thread.join(30)
+        assert not self.thread.is_alive()
+
+    def wait_kind(self, kind: str, n: int = 1, timeout: float = 20.0) -> list[dict[str, Any]]:
+        _until(lambda: len([s for s in self.seen if s[1] == kind]) >= n, timeout)
+        return [p for _, k, p in self.seen if k == kind]
+
+
+def _until(cond: Any, timeout: float) -> None:
+    deadline = time.monotonic() + timeout
+    while not cond():
+        if time.monotonic() > deadline:
+            raise AssertionError("condition not reached in time")
+        time.sleep(0.05)
+
+
+@pytest.fixture(autouse=True)
+def _clean_plugs() -> Iterator[None]:
+    yield
+    PluggableCamera.plugged.clear()
+
+
+def test_ready_status_and_watchdog_only_while_healthy(tmp_path: Path) -> None:
+    addr = str(tmp_path / "notify.sock")
+    mgr = socket.socket(socket.AF_UNIX, socket.SOCK_DGRAM)
+    mgr.bind(addr)
+    mgr.settimeout(0.1)
+    got: list[tuple[float, str]] = []
+    stop = threading.Event()
+
+    def listen() -> None:
+        while not stop.is_set():
+            try:
+                got.append((time.monotonic(), mgr.recv(4096).decode()))
+            except socket.timeout:
+                pass
+
+    listener = threading.Thread(target=listen, daemon=True)
+    listener.start()
+    with Daemon(tmp_path, notify_addr=addr) as d:
+        t0 = time.monotonic()
+        time.sleep(3.0)
+        healthy = [m for m in got if m[0] >= t0]
+        ready = [m for _, m in got if m.startswith("READY=1")]
+        assert len(ready) == 1 and "1/1 cameras streaming" in ready[0]
+        pings = [t for t, m in healthy if m == "WATCHDOG=1"]
+        # WATCHDOG_USEC = 1 s → a ping every 0.5 s (the loop ticks at 4 Hz).
+        assert 4 <= len(pings) <= 8, pings
+        assert max(b - a for a, b in zip(pings, pings[1:])) < 0.9
+        # A dead capture thread is a part that no longer works: no more pings, STATUS says why.
+        d.sup.captures["a"]._stop.set()
+        _until(lambda: not d.sup.captures["a"]._thread.is_alive(), 5)
+        t1 = time.monotonic() + 0.3
+        time.sleep(2.0)
+        later = [m for t, m in got if t >= t1]
+        assert "WATCHDOG=1" not in later
+        assert any(m.startswith("STATUS=UNHEALTHY") and "a capture thread dead" in m for m in later)
+    stop.set()
+    listener.join(2)
+    assert got[-1][1] == "STOPPING=1"
+    mgr.close()
+
+
+def test_triggers_queue_in_order_events_are_durable_and_cancel_is_recorded(tmp_path: Path) -> None:
+    with Daemon(tmp_path) as d:
+        time.sleep(1.0)
+        r1 = request(d.sock, "trigger", source="cli")
+        r2 = request(d.sock, "trigger", source="cli")  # arrives while #1 is being analysed
+        assert (r1["id"], r2["id"]) == (1, 2)
+        st = request(d.sock, "status")
+        assert st["analysis"]["queue"] + (1 if st["analysis"]["busy"] else 0) >= 1
+        verdicts = d.wait_kind("verdict", 2)
+        assert [v["id"] for v in verdicts] == [1, 2]
+        # Every verdict was in events.jsonl before it was announced to listeners.
+        events = [e for e in read_events(tmp_path / "out") if e["kind"] == "verdict"]
+        assert [e["id"] for e in events] == [1, 2]
+        for e in events:
+            assert e["cameras"][0]["frames"] >= 0.6 * 25 * 0.8  # the window before the press was extracted
+            assert e["cameras"][0]["complete"] is True  # the "after" part was waited for
+            assert e["t_trigger_ns"] <= e["cameras"][0]["t_last_ns"]
+        res = request(d.sock, "cancel", source="cli")
+        assert res == {"id": 2, "was": "done"}
+        assert any(e["kind"] == "cancel" and e["id"] == 2 for e in read_events(tmp_path / "out"))
+        # Disarmed: a trigger is refused with a hint, not lost silently.
+        request(d.sock, "disarm")
+        with pytest.raises(DaemonError, match="disarmed"):
+            request(d.sock, "trigger")
+        request(d.sock, "arm")
+
+
+def test_unplugged_camera_is_reopened_into_a_new_segment_and_the_next_trigger_works(tmp_path: Path) -> None:
+    with Daemon(tmp_path) as d:
+        time.sleep(1.0)
+        PluggableCamera.plugged["a"] = False
+        _until(lambda: d.sup.captures["a"].status().state == "reconnecting", 5)
+        assert "reconnecting: a" in request(d.sock, "status")["summary"]
+        time.sleep(1.0)
+        PluggableCamera.plugged["a"] = True
+        _until(lambda: d.sup.captures["a"].status().reopens == 1 and d.sup.captures["a"].healthy, 10)
+        time.sleep(1.0)
+        rec = request(d.sock, "status")["cameras"][0]["recorder"]
+        assert rec["segments_started"] == 2
+        request(d.sock, "trigger")
+        (v,) = d.wait_kind("verdict", 1)
+        ev = next(e for e in read_events(tmp_path / "out") if e.get("id") == v["id"])
+        assert ev["cameras"][0]["frames"] > 10
+
+
+def test_controls_apply_live_and_sighup_reload_keeps_recording(tmp_path: Path) -> None:
+    with Daemon(tmp_path) as d:
+        applied = request(d.sock, "set", camera="a", name="gain_db", value=6.0)
+        assert applied == pytest.approx(6.0)
+        with pytest.raises(DaemonError, match="out of range"):
+            request(d.sock, "set", camera="a", name="exposure_us", value=1e7)
+        before = request(d.sock, "status")["cameras"][0]
+        d.data["cameras"][0]["exposure_us"] = 1000.0
+        d.write_config()
+        d.sup.request_reload()
+        _until(lambda: request(d.sock, "status")["cameras"][0]["exposure_us"] == 1000.0, 5)
+        after = request(d.sock, "status")["cameras"][0]
+        assert after["reopens"] == 0 and after["recorder"]["segments_started"] == before["recorder"]["segments_started"]
+        # A broken file is refused; the daemon keeps its running config.
+        d.cfg_path.write_text("[[cameras]]\nname = 3\n")
+        d.sup.request_reload()
+        time.sleep(0.8)
+        assert request(d.sock, "status")["healthy"]
+
+
+@pytest.mark.skipif(shutil.which("ffprobe") is None, reason="ffprobe not installed")
+def test_stop_closes_every_segment_decodable(tmp_path: Path) -> None:
+    with Daemon(tmp_path) as d:
+        time.sleep(1.0)
+        PluggableCamera.plugged["a"] = False  # a second segment, so more than one file is checked
+        time.sleep(1.5)
+        PluggableCamera.plugged["a"] = True
+        _until(lambda: d.sup.captures["a"].status().reopens == 1, 10)
+        time.sleep(1.0)
+    segs = sorted((tmp_path / "rec" / "a").glob("*.ts"))
+    assert len(segs) == 2
+    for seg in segs:
+        out = subprocess.run(["ffprobe", "-v", "error", "-count_frames", "-select_streams", "v:0", "-show_entries",
+                              "stream=nb_read_frames", "-of", "csv=p=0", str(seg)],
+                             capture_output=True, text=True, timeout=60)
+        assert out.returncode == 0 and out.stderr.strip() == "", out.stderr
+        assert int(out.stdout.split()[0]) > 10
+    assert not (tmp_path / "d.sock").exists()
