@@ -732,3 +732,36 @@ class V4L2Camera(Camera):
     def controls_available(self) -> dict[str, tuple[int, int, int]]:
         """Raw V4L2 controls found: key → (min, max, step) in device units."""
         return {key: (c.minimum, c.maximum, c.step) for key, c in self._ctrls.items()}
+
+
+@dataclass(frozen=True)
+class NodeInfo:
+    path: str
+    card: str
+    driver: str
+    bus_info: str
+    capture: bool  # a streaming capture node (not a UVC metadata node)
+    stable_name: str = ""
+
+
+def query_node(path: str) -> NodeInfo:
+    """QUERYCAP only (open, ask, close): for listing without touching the format or controls."""
+    try:
+        fd = os.open(path, os.O_RDWR | os.O_NONBLOCK)
+    except OSError as exc:
+        raise V4L2Camera(path, path)._open_error(exc) from None
+    cap = k.v4l2_capability()
+    try:
+        fcntl.ioctl(fd, k.VIDIOC_QUERYCAP, cap)
+    except OSError as exc:
+        raise CameraUnavailable(f"{path} is not a V4L2 device ({exc.strerror})") from None
+    finally:
+        os.close(fd)
+    caps = cap.device_caps if cap.capabilities & k.V4L2_CAP_DEVICE_CAPS else cap.capabilities
+    return NodeInfo(
+        path,
+        cap.card.decode(errors="replace"),
+        cap.driver.decode(errors="replace"),
+        cap.bus_info.decode(errors="replace"),
+        bool(caps & k.V4L2_CAP_VIDEO_CAPTURE and caps & k.V4L2_CAP_STREAMING),
+    )
