@@ -1,0 +1,198 @@
+"""Training and evaluation samples for the ball detector, rendered from the synthetic court world.
+
+Each scene draws a court, lighting, camera, ball and distractors at random (wide variation: court
+albedo and texture, light direction and strength, exposure, gain, noise, ball size and albedo,
+players walking across the line, a bright patch, a second ball lying still), renders a short clip
+of consecutive frames around a bounce, and on a share of the scenes round-trips the clip through
+libx264 at the recorder's settings (real H.264 artefacts, not a JPEG-like imitation). Crops are cut
+where the detector would look (its motion proposals) plus jittered crops on the ball, so the
+negatives are the hard ones the product meets: limbs, shoes, shadows, compression noise.
+"""
+
+from __future__ import annotations
+
+import io
+from dataclasses import dataclass
+
+import av
+import numpy as np
+
+from appliance.analysis.detector import CROP, STRIDE, DetectorParams, crop_stack, propose
+from hw_mocks.camera_model import PinholeCamera
+from hw_mocks.physics import BallParams, Flight
+from hw_mocks.scene import CourtWorld, PlayerSpec, SceneConfig
+
+FPS = 50.0
+
+
+@dataclass
+class Clip:
+    frames: list[np.ndarray]  # uint8 (h, w)
+    centers: list[tuple[float, float] | None]  # truth centre of a visible, unoccluded ball
+    radii: list[float | None]
+    blur_px: list[float]  # the ball's travel during the exposure
+    distance_mm: list[float]  # camera to ball
+    h264: bool
+    seed: int
+
+
+def random_scene(seed: int, width: int = 1280, height: int = 720) -> tuple[SceneConfig, float]:
+    """A random scene and the time (s) of its bounce."""
+    rng = np.random.default_rng([seed, 0xBA11])
+    cam_h = rng.uniform(2000, 4200)
+    cam_x = -rng.uniform(1500, 4500)
+    cam_y = rng.uniform(-1500, 1500)
+    target = (rng.uniform(3000, 6000), rng.uniform(-400, 400), 0.0)
+    focal = rng.uniform(0.62, 1.05) * width
+    dist = np.array([rng.uniform(-0.15, 0.05), rng.uniform(-0.05, 0.05), 0, 0, 0]) if rng.random() < 0.5 else None
+    cam = PinholeCamera.look_at((cam_x, cam_y, cam_h), target, focal, width, height, dist=dist)
+    ball = BallParams(diameter_mm=rng.uniform(40, 75), restitution=rng.uniform(0.45, 0.75), drag_k=rng.choice([0.0, 1.5e-5]))
+    t_c = 1.0
+    speed = rng.uniform(4000, 25000)
+    heading = rng.uniform(-0.6, 0.6) + (np.pi if rng.random() < 0.4 else 0.0)
+    vin = (speed * np.cos(heading), speed * np.sin(heading) * 0.5, -rng.uniform(1500, 8000))
+    contact = (rng.uniform(500, 9000), rng.uniform(-300, 300))
+    flight = Flight.through_bounce(contact, t_c, vin, params=ball, t_start_s=t_c - 0.8, t_end_s=t_c + 0.8)
+    players: list[PlayerSpec] = []
+    for k in range(int(rng.choice([0, 0, 1, 2, 3]))):
+        y = rng.uniform(-2500, 2500)
+        x = rng.uniform(500, 8000)
+        players.append(PlayerSpec((x, y), (x + rng.uniform(-3000, 3000), y + rng.uniform(-2000, 2000)),
+                                  speed_mm_s=rng.uniform(500, 4000), height_mm=rng.uniform(1550, 1950),
+                                  shirt_albedo=rng.uniform(0.1, 0.95), trousers_albedo=rng.uniform(0.05, 0.9),
+                                  phase_s=rng.uniform(0, 5)))
+    exposure_us = float(rng.choice([500, 1000, 2000, 2000, 4000, 8000]))
+    gain_db = float(rng.uniform(0, 18))
+    court_albedo = float(rng.uniform(0.15, 0.5))
+    # Court grey level 45..140 DN whatever the exposure and gain: the camera is set up by a person.
+    lighting = float(rng.uniform(45, 140)) / (court_albedo * exposure_us / 1000.0 * 10 ** (gain_db / 20))
+    cfg = SceneConfig(
+        camera=cam,
+        fps=FPS,
+        exposure_us=exposure_us,
+        gain_db=gain_db,
+        seed=int(seed),
+        preset="training",
+        court_albedo=court_albedo,
+        court_texture=float(rng.uniform(0.02, 0.3)),
+        line_width_mm=float(rng.choice([50.0, 50.0, 80.0])),
+        line_albedo=float(min(rng.uniform(0.55, 0.95), 2.6 * court_albedo)),
+        lighting=lighting,
+        ambient=float(rng.uniform(0.3, 0.85)),
+        light_dir=(float(rng.uniform(-0.6, 0.6)), float(rng.uniform(-0.6, 0.6)), 1.0),
+        light_variation=float(rng.uniform(0.0, 0.3)),
+        ball=ball,
+        ball_albedo=float(rng.uniform(0.45, 0.95)),
+        flights=[flight],
+        players=tuple(players),
+        patch_xy_mm=(float(rng.uniform(500, 8000)), float(rng.uniform(-800, 800))) if rng.random() < 0.3 else None,
+        resting_ball_xy_mm=(float(rng.uniform(500, 8000)), float(rng.uniform(-800, 800))) if rng.random() < 0.3 else None,
+        noise=float(rng.uniform(0.5, 2.0)),
+    )
+    return cfg, t_c
+
+
+def h264_roundtrip(frames: list[np.ndarray], crf: int = 18, preset: str = "veryfast") -> list[np.ndarray]:
+    """Encode grey frames with libx264 (recorder defaults) into MPEG-TS in memory and decode them."""
+    h, w = frames[0].shape
+    buf = io.BytesIO()
+    with av.open(buf, mode="w", format="mpegts") as out:
+        st = out.add_stream("libx264", rate=int(FPS))
+        st.width, st.height, st.pix_fmt = w, h, "yuv420p"
+        st.codec_context.options = {"preset": preset, "crf": str(crf)}
+        for f in frames:
+            vf = av.VideoFrame.from_ndarray(np.repeat(f[:, :, None], 3, axis=2), format="rgb24")
+            for pkt in st.encode(vf.reformat(format="yuv420p")):
+                out.mux(pkt)
+        for pkt in st.encode(None):
+            out.mux(pkt)
+    buf.seek(0)
+    decoded: list[np.ndarray] = []
+    with av.open(buf, format="mpegts") as inp:
+        for fr in inp.decode(video=0):
+            decoded.append(fr.to_ndarray(format="gray").copy())
+    return decoded
+
+
+def render_clip(seed: int, n_frames: int = 12, h264_share: float = 0.5, width: int = 1280, height: int = 720) -> Clip:
+    cfg, t_c = random_scene(seed, width, height)
+    rng = np.random.default_rng([seed, 0xC11B])
+    world = CourtWorld(cfg)
+    t0 = t_c + rng.uniform(-0.45, 0.45 - n_frames / FPS)
+    times = [int(round((t0 + k / FPS) * 1e9)) for k in range(n_frames)]
+    frames = [world.render(t) for t in times]
+    centers: list[tuple[float, float] | None] = []
+    radii: list[float | None] = []
+    blur: list[float] = []
+    dist: list[float] = []
+    exp_s = cfg.exposure_us * 1e-6
+    for t in times:
+        tr = world.frame_truth(t)
+        ok = tr.visible and not tr.occluded and tr.center_px is not None
+        centers.append(tr.center_px if ok else None)
+        radii.append(tr.radius_px if ok else None)
+        if tr.center_mm is not None and ok:
+            ends = cfg.flights[0].position(np.array([t / 1e9 - exp_s / 2, t / 1e9 + exp_s / 2]))
+            px = cfg.camera.project(ends)
+            blur.append(float(np.linalg.norm(px[1] - px[0])) if np.all(np.isfinite(px)) else 0.0)
+            dist.append(float(np.linalg.norm(np.array(tr.center_mm) - cfg.camera.center_mm)))
+        else:
+            blur.append(0.0)
+            dist.append(0.0)
+    h264 = bool(rng.random() < h264_share)
+    if h264:
+        frames = h264_roundtrip(frames, crf=int(rng.choice([18, 18, 23, 28])))
+    return Clip(frames, centers, radii, blur, dist, h264, seed)
+
+
+def heat_target(cx: float, cy: float, sigma_cells: float = 0.8) -> tuple[np.ndarray, np.ndarray, tuple[int, int] | None]:
+    """Gaussian heatmap (G, G), offset (2, G, G) and the positive cell for a centre at crop coords."""
+    g = CROP // STRIDE
+    heat = np.zeros((g, g), np.float32)
+    off = np.zeros((2, g, g), np.float32)
+    qx, qy = (cx + 0.5) / STRIDE, (cy + 0.5) / STRIDE  # in cells
+    gx, gy = int(np.floor(qx)), int(np.floor(qy))
+    if not (0 <= gx < g and 0 <= gy < g):
+        return heat, off, None
+    ys, xs = np.mgrid[0:g, 0:g]
+    heat[:] = np.exp(-((xs + 0.5 - qx) ** 2 + (ys + 0.5 - qy) ** 2) / (2 * sigma_cells**2))
+    heat[gy, gx] = 1.0
+    off[0, gy, gx] = qx - gx
+    off[1, gy, gx] = qy - gy
+    return heat, off, (gy, gx)
+
+
+def clip_samples(clip: Clip, rng: np.random.Generator, jitter_pos: int = 2, n_random: int = 1) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """Crops (N,3,C,C) uint8, heatmaps (N,G,G), offsets (N,2,G,G), positive mask (N,G,G)."""
+    frames = clip.frames
+    h, w = frames[0].shape
+    props = propose(frames, (0, 0, w, h), DetectorParams())
+    X, H, O, M = [], [], [], []
+    for i in range(1, len(frames) - 1):
+        origins: list[tuple[int, int]] = []
+        for u, v in props[i]:
+            origins.append((int(round(u)) - CROP // 2, int(round(v)) - CROP // 2))
+        c = clip.centers[i]
+        if c is not None:
+            for _ in range(jitter_pos):
+                j = rng.integers(-14, 15, size=2)
+                origins.append((int(round(c[0])) - CROP // 2 + int(j[0]), int(round(c[1])) - CROP // 2 + int(j[1])))
+        for _ in range(n_random):
+            origins.append((int(rng.integers(0, w - CROP)), int(rng.integers(0, h - CROP))))
+        for ox, oy in origins:
+            X.append(crop_stack(frames, i, ox, oy).astype(np.uint8))
+            if c is not None:
+                heat, off, cell = heat_target(c[0] - ox, c[1] - oy)
+            else:
+                heat, off, cell = heat_target(-100, -100)
+            mask = np.zeros_like(heat)
+            if cell is not None:
+                mask[cell] = 1.0
+            H.append(heat)
+            O.append(off)
+            M.append(mask)
+    if not X:
+        g = CROP // STRIDE
+        return (np.zeros((0, 3, CROP, CROP), np.uint8), np.zeros((0, g, g), np.float32),
+                np.zeros((0, 2, g, g), np.float32), np.zeros((0, g, g), np.float32))
+    return np.stack(X), np.stack(H), np.stack(O), np.stack(M)
