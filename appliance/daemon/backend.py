@@ -1,74 +1,59 @@
-"""The operator console's view of the appliance: the ConsoleBackend the console calls into."""
+"""The operator console's view of the appliance: appliance.console.ConsoleBackend on a Supervisor."""
 
 from __future__ import annotations
 
 from typing import Any
 
-from appliance.daemon.cli_status import format_status
-from appliance.errors import UsageError
-from appliance.units import parse_fps, parse_gain_db, parse_shutter_us
-
-CONTROL_ALIASES = {"shutter": "exposure_us", "exposure": "exposure_us", "exposure_us": "exposure_us",
-                   "gain": "gain_db", "gain_db": "gain_db", "fps": "frame_rate_hz", "frame_rate_hz": "frame_rate_hz"}
-
 
 class SupervisorBackend:
-    """Implements the console's backend protocol on top of a running Supervisor."""
-
     def __init__(self, supervisor: Any) -> None:
         self.sup = supervisor
 
-    def status(self) -> str:
-        return format_status(self.sup.status())
+    def status(self) -> dict[str, Any]:
+        st = self.sup.status()
+        cams = {}
+        recording: dict[str, Any] = {}
+        for c in st["cameras"]:
+            cams[c["name"]] = {"fps": c["fps"], "drops": c["frames_dropped"], "exposure_us": c["exposure_us"],
+                               "gain_db": c["gain_db"], "state": c["state"]}
+            r = c.get("recorder") or {}
+            if r:
+                recording[c["name"]] = (f"segment {r.get('segment_path')}, queue {r.get('queue_depth')}/"
+                                        f"{r.get('queue_capacity')}, disk free {(r.get('disk_free_bytes') or 0) / 1e9:.1f} GB")
+        a = st["analysis"]
+        recording["analysis"] = f"queue {a['queue']}/{a['queue_capacity']}, busy {a['busy'] or '-'}"
+        box = st.get("button_box") or {}
+        return {"armed": st["armed"], "cameras": cams, "recording": recording,
+                "button_box": {k: v for k, v in box.items() if not isinstance(v, (dict, list))},
+                "last_verdict": self._console_verdict(st.get("last_verdict"))}
 
-    def status_dict(self) -> dict[str, Any]:
-        return self.sup.status()
-
-    def arm(self) -> str:
+    def arm(self) -> None:
         self.sup._set_armed(True)
-        return "armed"
 
-    def disarm(self) -> str:
+    def disarm(self) -> None:
         self.sup._set_armed(False)
-        return "disarmed"
 
     def trigger(self) -> str:
         res = self.sup.trigger("console")
         return f"trigger #{res['id']} queued (position {res['position']})"
 
-    def cancel(self) -> str:
-        res = self.sup.cancel_last("console")
-        return f"#{res['id']} cancelled"
+    def last_verdict(self) -> dict[str, Any] | None:
+        return self._console_verdict(self.sup.last_verdict())
 
-    def last_verdict(self) -> str:
-        v = self.sup.last_verdict()
-        return "no verdict yet" if v is None else _verdict_text(v)
+    def verdict(self, n: int) -> dict[str, Any] | None:
+        return self._console_verdict(self.sup.verdict(int(n)))
 
-    def verdict(self, n: int) -> str:
-        v = self.sup.verdict(int(n))
-        if v is None:
-            raise UsageError(f"no verdict #{n}", hint="`last` shows the newest")
-        return _verdict_text(v)
+    def set_control(self, camera: str, name: str, value: float) -> float:
+        return float(self.sup.set_control(camera, name, float(value)))
 
-    def set_control(self, camera: str, name: str, value: Any) -> str:
-        key = CONTROL_ALIASES.get(name)
-        if key is None:
-            raise UsageError(f"unknown control {name!r}", hint="shutter, gain or fps")
-        if isinstance(value, str):
-            value = {"exposure_us": parse_shutter_us, "gain_db": parse_gain_db, "frame_rate_hz": parse_fps}[key](value)
-        applied = self.sup.set_control(camera, key, float(value))
-        unit = {"exposure_us": "us", "gain_db": "dB", "frame_rate_hz": "fps"}[key]
-        return f"{camera} {name} = {applied:g} {unit}"
-
-    def recent_log(self, n: int = 20) -> list[str]:
+    def recent_log(self, n: int) -> list[str]:
         return list(self.sup.recent.lines)[-int(n):]
 
-
-def _verdict_text(v: dict[str, Any]) -> str:
-    from appliance.daemon.supervisor import _verdict_line
-
-    if v.get("state") in ("failed", "cancelled"):
-        return f"#{v['id']} {v['state']}" + (f": {v['error']}" if v.get("error") else "")
-    if v.get("state") in ("queued", "analysing"):
-        return f"#{v['id']} {v['state']}"
-    return _verdict_line(int(v["id"]), v)
+    @staticmethod
+    def _console_verdict(v: dict[str, Any] | None) -> dict[str, Any] | None:
+        if not v or v.get("distance_to_line_mm") is None:
+            return None if not v else {"n": v["id"], "call": str(v.get("verdict")), "distance_mm": float("nan"),
+                                       "interval_mm": [float("nan"), float("nan")], "camera": v.get("camera")}
+        call = "TOO_CLOSE" if v.get("verdict") == "TOO_CLOSE_TO_CALL" else str(v.get("verdict"))
+        return {"n": v["id"], "call": call, "distance_mm": float(v["distance_to_line_mm"]),
+                "interval_mm": list(v.get("ci95_mm") or [0.0, 0.0]), "camera": v.get("camera")}

@@ -378,14 +378,10 @@ class Supervisor:
         log_event(log, "announce", text=line)
         console = self.console
         if console is not None:
-            for name in ("announce", "notify", "broadcast"):
-                fn = getattr(console, name, None)
-                if fn is not None:
-                    try:
-                        fn(line)
-                    except Exception:
-                        log.warning("console_announce_failed", exc_info=True)
-                    break
+            try:
+                console.write(("\r\n" + line + "\r\n").encode())
+            except Exception:  # a console cable that is out must not stop the verdict
+                log.warning("console_announce_failed", exc_info=True)
 
     def _led(self, pattern: str) -> None:
         bridge = self.bridge
@@ -557,4 +553,4 @@ def _default_bridge_factory(trigger_cfg: Any, on_trigger: Callable[[Any], None],
 def _default_console_factory(console_cfg: Any, backend: Any) -> Any:
     from appliance.console import Console
 
-    return Console(console_cfg.port, backend)
+    return Console(console_cfg.port, backend, baud=console_cfg.baud)
