@@ -178,7 +178,9 @@ class FakeV4L2Device:
         gain_control: str = "gain",
         paced: bool = False,
         access_denied: bool = False,
+        record: bool = True,
     ) -> None:
+        """`record=False` keeps no ioctl log or per-frame truth (for long runs and benchmarks)."""
         self.path = path
         self.aliases = aliases
         self.card = card
@@ -195,6 +197,7 @@ class FakeV4L2Device:
         self.control_delay_frames = control_delay_frames
         self.paced = paced
         self.access_denied = access_denied
+        self.record = record
         gain_cid = k.V4L2_CID_GAIN if gain_control == "gain" else k.V4L2_CID_ANALOGUE_GAIN
         self.controls: dict[int, FakeControl] = {
             k.V4L2_CID_EXPOSURE_AUTO: FakeControl(k.V4L2_CID_EXPOSURE_AUTO, "Auto Exposure", 0, 3, 1, 3, 3, 3, True),
@@ -321,7 +324,8 @@ class FakeV4L2Device:
                 buf.flags |= k.V4L2_BUF_FLAG_ERROR
             buf.state = "done"
             self.done.append(buf.index)
-            self.truth.append({"sequence": seq, "t_mid_ns": t_mid, "exposure_us": exposure_us, "gain_db": gain_db})
+            if self.record:
+                self.truth.append({"sequence": seq, "t_mid_ns": t_mid, "exposure_us": exposure_us, "gain_db": gain_db})
             return True
 
     def _render_into(self, buf: _Buffer, t_mid: int, exposure_us: float, gain_db: float) -> None:
@@ -373,7 +377,8 @@ class FakeV4L2Device:
             self.log.append((name, {"errno": "ENOTTY"}))
             raise _err(errno.ENOTTY)
         details: dict[str, Any] = {}
-        self.log.append((name, details))
+        if self.record:
+            self.log.append((name, details))
         try:
             handler(fd, arg, details)
         except OSError as exc:
