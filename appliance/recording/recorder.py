@@ -79,10 +79,12 @@ class Recorder:
         self._last_disk_try = 0.0
         self._last_drop_log = 0.0
         self._closed_bytes = 0
+        self._closed_frames = 0
         self._last_t_ns: int | None = None
         self._lag_ms = 0.0
         self._free = 0
-        self._n = dict(submitted=0, written=0, dropped_queue=0, dropped_disk=0, dropped_nonmono=0,
+        self._rate_bps = 0.0
+        self._n = dict(submitted=0, dropped_queue=0, dropped_disk=0, dropped_nonmono=0,
                        segments=0, disk_full_events=0, errors=0)
         self._last_error: str | None = None
 
@@ -160,6 +162,7 @@ class Recorder:
         seg = self._seg
         with self._lock:
             n = dict(self._n)
+            n["written"] = self._closed_frames + (seg.frames_written if seg else 0)
             seg_bytes = seg.bytes_written if seg else 0
             return RecorderStats(
                 camera=self.camera_name, segment_path=str(seg.files.ts) if seg else None,
@@ -209,7 +212,10 @@ class Recorder:
             frame.t_ns - seg.first_t_ns >= self.segment_ns or (w, h) != (seg.width, seg.height)
         ):
             self._close_segment()
-            seg = None
+            seg = self._seg  # None, also when closing found the disk full
+            if self._disk_full_since is not None:
+                self._count("dropped_disk")
+                return
         if seg is not None and seg.last_t_ns is not None and frame.t_ns <= seg.last_t_ns:
             self._count("dropped_nonmono")
             log_event(log, "frame_time_backwards", logging.WARNING, camera=self.camera_name, t_ns=frame.t_ns,
@@ -221,14 +227,12 @@ class Recorder:
             if seg is None:
                 seg = self._open_segment(w, h, frame.t_ns, wall_ns)
             records = seg.write(gray, meta)
-        except DiskFull:
-            self._on_disk_full()
+        except (DiskFull, OSError) as exc:
+            if not _is_disk_full(exc):
+                raise
+            # A failed write leaves this frame among the encoder's pending ones; a failed open does not.
+            self._on_disk_full(extra_lost=0 if self._seg is not None else 1)
             return
-        except OSError as exc:
-            if exc.errno in (errno.ENOSPC, errno.EDQUOT):
-                self._on_disk_full()
-                return
-            raise
         self._account(records)
 
     def _open_segment(self, w: int, h: int, t_ns: int, wall_ns: int) -> SegmentWriter:
@@ -254,12 +258,13 @@ class Recorder:
         try:
             self._account(seg.close())
         except (DiskFull, OSError) as exc:
-            if not isinstance(exc, DiskFull) and exc.errno not in (errno.ENOSPC, errno.EDQUOT):
+            if not _is_disk_full(exc):
                 raise
-            self._on_disk_full()
+            self._on_disk_full(extra_lost=0)
             return
         with self._lock:
             self._closed_bytes += seg.bytes_written
+            self._closed_frames += seg.frames_written
             self._seg = None
         log_event(log, "segment_closed", camera=self.camera_name, path=str(seg.files.ts), frames=seg.frames_written,
                   bytes=seg.bytes_written)
@@ -271,6 +276,7 @@ class Recorder:
         seg.abandon()
         with self._lock:
             self._closed_bytes += seg.last_record.offset + seg.last_record.nbytes if seg.last_record else 0
+            self._closed_frames += seg.frames_written
             self._seg = None
 
     def _account(self, records: list[IndexRecord]) -> None:
@@ -279,7 +285,6 @@ class Recorder:
         now = time.clock_gettime_ns(time.CLOCK_MONOTONIC)
         last = records[-1]
         with self._lock:
-            self._n["written"] += len(records)
             self._last_t_ns = last.t_ns
         seg = self._seg
         if seg is not None and seg.last_submit_ns:
@@ -304,17 +309,23 @@ class Recorder:
             return 0
 
     def _room_wanted(self) -> int:
-        """Free bytes to ask for after ENOSPC: a few seconds of the current bitrate, ≥ 1 MiB."""
+        """Free bytes to ask for after ENOSPC: a few seconds of the current bitrate (≥ 256 KiB),
+        but never more than a tenth of the filesystem (a tiny disk must still record)."""
         seg = self._seg
-        rate = 0.0
         if seg is not None and seg.first_t_ns is not None and seg.last_t_ns and seg.last_t_ns > seg.first_t_ns:
-            rate = seg.bytes_written / ((seg.last_t_ns - seg.first_t_ns) / 1e9)
-        return max(1 << 20, int(rate * 5))
+            self._rate_bps = seg.bytes_written / ((seg.last_t_ns - seg.first_t_ns) / 1e9)
+        try:
+            st = os.statvfs(self.cam_dir)
+            cap = st.f_blocks * st.f_frsize // 10
+        except OSError:
+            cap = 1 << 20
+        return min(max(256 << 10, int(self._rate_bps * 3)), cap)
 
-    def _on_disk_full(self) -> None:
+    def _on_disk_full(self, extra_lost: int) -> None:
         want = self._room_wanted()
+        lost = extra_lost + (self._seg.pending if self._seg is not None else 0)  # x264's lookahead is lost
         self._abandon_segment()
-        self._count("dropped_disk")
+        self._count("dropped_disk", lost)
         with self._lock:
             self._n["disk_full_events"] += 1
         freed = self._prune(need_free_bytes=want)
@@ -346,3 +357,7 @@ class Recorder:
     def _count(self, key: str, n: int = 1) -> None:
         with self._lock:
             self._n[key] += n
+
+
+def _is_disk_full(exc: BaseException) -> bool:
+    return isinstance(exc, DiskFull) or getattr(exc, "errno", None) in (errno.ENOSPC, errno.EDQUOT)

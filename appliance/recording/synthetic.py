@@ -24,7 +24,10 @@ class SyntheticFrame:
 
 
 class SyntheticSource:
-    def __init__(self, width: int = 320, height: int = 180, fps: float = 50.0, seed: int = 0, t0_ns: int = 0) -> None:
+    def __init__(
+        self, width: int = 320, height: int = 180, fps: float = 50.0, seed: int = 0, t0_ns: int = 0, noise: int = 0
+    ) -> None:
+        self.noise, self.seed = noise, seed  # noise: ± grey levels of per-frame sensor noise (big frames)
         rng = np.random.default_rng(seed)
         coarse = rng.integers(0, 256, (height // 8 + 2, width // 8 + 2)).astype(np.float32)
         big = np.kron(coarse, np.ones((8, 8), np.float32))[:height, :width]
@@ -43,6 +46,9 @@ class SyntheticSource:
         cy = self.height // 2 + int(self.height / 4 * np.sin(seq / 9.0))
         r = max(3, self.height // 20)
         img[(self._xx - cx) ** 2 + (self._yy - cy) ** 2 <= r * r] = 250
+        if self.noise:
+            n = np.random.default_rng((self.seed, seq)).integers(-self.noise, self.noise + 1, img.shape)
+            img = np.clip(img.astype(np.int16) + n, 0, 255).astype(np.uint8)
         return img
 
     def t_ns(self, seq: int) -> int:

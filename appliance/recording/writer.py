@@ -120,7 +120,11 @@ class SegmentWriter:
         self._fd = os.open(files.ts, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o644)
         hold(self._fd)  # held open: the ring must not delete it under us
         self._out = _CountingFile(self._fd)
-        self._index = IndexWriter(files.idx, IndexHeader(width, height, fps, current_boot_id(), base_t_ns))
+        try:
+            self._index = IndexWriter(files.idx, IndexHeader(width, height, fps, current_boot_id(), base_t_ns))
+        except BaseException:
+            os.close(self._fd)
+            raise
         self._container = av.open(self._out, mode="w", format="mpegts", options={"flush_packets": "1"})
         stream = self._container.add_stream("libx264", rate=fractions.Fraction(fps).limit_denominator(1001))
         stream.width, stream.height, stream.pix_fmt = width, height, "yuv420p"
@@ -185,6 +189,9 @@ class SegmentWriter:
         log_event(log, "segment_abandoned", logging.WARNING, path=str(self.files.ts), kept_bytes=end,
                   lost_in_encoder=len(self._pending))
         self._finish()
+        if self.last_record is None:  # nothing usable in it: do not leave empty segments behind
+            for p in (self.files.idx, self.files.ts):
+                p.unlink(missing_ok=True)
 
     def _finish(self) -> None:
         self._closed = True
