@@ -90,7 +90,7 @@ def resolve_camera(args: argparse.Namespace, cam: str) -> CameraConfig:
         # Keep the device's current size and rate; let `set`/`grab` change only what is asked.
         return CameraConfig(name=os.path.basename(cam), driver="v4l2", address=cam, width=0, height=0, fps=0.0)
     if _is_address(cam):
-        return CameraConfig(name=cam.replace(".", "_"), driver="aravis", address=cam, width=0, height=0)
+        return CameraConfig(name=cam.replace(".", "_"), driver="aravis", address=cam, width=0, height=0, fps=0.0)
     cfg = _config(args, required=False)
     if cfg is None:
         raise UsageError(

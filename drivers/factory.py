@@ -20,8 +20,9 @@ log = logging.getLogger("courtside.drivers.factory")
 DRIVERS = ("v4l2", "aravis", "mock")
 
 
-def make_camera(cam: CameraConfig) -> Camera:
-    """The Camera for `cam`, not yet opened."""
+def make_camera(cam: CameraConfig, apply_controls: bool = True) -> Camera:
+    """The Camera for `cam`, not yet opened. Without apply_controls an Aravis camera keeps its
+    exposure and gain (that driver sets them while opening); fps 0 keeps the camera's rate."""
     if cam.driver == "v4l2":
         from drivers.v4l2 import V4L2Camera
 
@@ -43,9 +44,9 @@ def make_camera(cam: CameraConfig) -> Camera:
             name=cam.name,
             width=cam.width,
             height=cam.height,
-            fps=cam.fps,
-            exposure_us=cam.exposure_us,
-            gain_db=cam.gain_db,
+            fps=cam.fps if cam.fps > 0 else None,
+            exposure_us=cam.exposure_us if apply_controls else None,
+            gain_db=cam.gain_db if apply_controls else None,
             pixel_format=cam.pixel_format,
             packet_size=cam.packet_size,
             trigger_mode=cam.trigger_mode,
@@ -82,7 +83,7 @@ def _make_mock(cam: CameraConfig) -> Camera:
 
 def open_camera(cam: CameraConfig, apply_controls: bool = True) -> Camera:
     """Make and open the camera for `cam`; with apply_controls, set its exposure and gain."""
-    camera = make_camera(cam)
+    camera = make_camera(cam, apply_controls)
     camera.open()
     if apply_controls and cam.driver != "aravis":  # the Aravis driver applies them while opening
         try:

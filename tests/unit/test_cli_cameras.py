@@ -118,3 +118,39 @@ def test_without_sim_the_product_does_not_import_hw_mocks():
     root = Path(__file__).resolve().parents[2]
     res = subprocess.run([sys.executable, "-c", code], cwd=root, capture_output=True, text=True, timeout=60)
     assert "RC 0 False" in res.stdout, res.stdout + res.stderr
+
+
+def test_factory_builds_each_driver_lazily():
+    from appliance.config import CameraConfig
+    from appliance.errors import ConfigError
+    from drivers.factory import make_camera
+    from drivers.v4l2 import V4L2Camera
+
+    cam = make_camera(CameraConfig(name="a", driver="v4l2", address="/dev/video0", gain_db_per_unit=0.5, field_split=True))
+    assert isinstance(cam, V4L2Camera) and cam.gain_db_per_unit == 0.5 and cam.field_split
+    with pytest.raises(ConfigError, match="unknown driver"):
+        make_camera(CameraConfig(name="a", driver="usb"))
+
+
+def test_mock_camera_from_config_through_the_cli(tmp_path):
+    pytest.importorskip("hw_mocks.camera")
+    cfg = tmp_path / "courtside.toml"
+    cfg.write_text('[[cameras]]\nname = "sim1"\ndriver = "mock"\nexposure_us = 1000\ngain_db = 3\n[cameras.sim]\npreset = "rally"\nseed = 2\n')
+    out = tmp_path / "m"
+    assert main(["--config", str(cfg), "cameras", "grab", "sim1", "-n", "2", "--out", str(out)]) == 0
+    meta = json.loads((out / "frames.json").read_text())
+    assert meta["camera"]["driver"] == "mock"
+    assert [(f["exposure_us"], f["gain_db"]) for f in meta["frames"]] == [(1000.0, 3.0)] * 2
+    assert cv2.imread(str(out / "frame_0000.png"), cv2.IMREAD_GRAYSCALE).shape == (720, 1280)
+
+
+def test_an_ip_address_is_an_aravis_camera_left_as_it_is():
+    import argparse
+
+    from drivers.cli_cameras import resolve_camera
+    from drivers.factory import make_camera
+
+    cfg = resolve_camera(argparse.Namespace(config="/nonexistent.toml"), "192.168.50.10")
+    assert cfg.driver == "aravis" and cfg.address == "192.168.50.10"
+    cam = make_camera(cfg, apply_controls=False)  # constructing it touches no network
+    assert cam.driver == "aravis" and cam.fps is None and cam.exposure_us is None and cam.gain_db is None
