@@ -507,7 +507,9 @@ class CourtWorld:
         if np.any(pc[:, 2] <= r * 1.5):
             return None
         px = cam.project(centers_mm)
-        rad = cam.sphere_radius_px(centers_mm, r).max() * 1.3 + margin_px
+        # off-axis the outline stretches radially by about 1 + tan²θ
+        tan2 = ((pc[:, 0] ** 2 + pc[:, 1] ** 2) / pc[:, 2] ** 2).max()
+        rad = cam.sphere_radius_px(centers_mm, r).max() * (1.0 + tan2) * 1.15 + margin_px
         x0 = int(np.floor(px[:, 0].min() - rad))
         x1 = int(np.ceil(px[:, 0].max() + rad)) + 1
         y0 = int(np.floor(px[:, 1].min() - rad))
