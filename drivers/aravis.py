@@ -668,7 +668,7 @@ class AravisCamera(Camera):
         return box.get("result")
 
     def _run_queued_calls(self) -> None:
-        while True:
+        while not self._calls.empty():
             try:
                 fn, done, box = self._calls.get_nowait()
             except queue.Empty:

@@ -176,11 +176,38 @@ def lost_and_back() -> dict[str, Any]:
     return out
 
 
+def software_trigger() -> dict[str, Any]:
+    out: dict[str, Any] = {}
+    with FakeGvCamera(ADDRESS):
+        cam = _camera(trigger_mode="software")
+        cam.open()
+        cam.start()
+        try:
+            cam.read(0.4)
+            out["untriggered"] = "frame"
+        except FrameTimeout:
+            out["untriggered"] = "timeout"
+        seqs = []
+        for _ in range(3):
+            cam.trigger()
+            seqs.append(cam.read(2.0).seq)
+        try:
+            cam.read(0.3)
+            out["after"] = "frame"
+        except FrameTimeout:
+            out["after"] = "timeout"
+        out["seqs"] = seqs
+        out["extra_trigger_mode"] = cam.stats().extra.get("trigger_mode")
+        cam.close()
+    return out
+
+
 SCENARIOS: dict[str, Callable[[], dict[str, Any]]] = {
     "controls": controls,
     "acquire": acquire,
     "lossy": lossy,
     "lossy_resend": lambda: lossy(seconds=2.0, packet_resend=True),
+    "software_trigger": software_trigger,
     "lost_and_back": lost_and_back,
 }
 

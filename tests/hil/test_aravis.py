@@ -113,3 +113,10 @@ def test_killed_camera_is_lost_fast_and_picked_up_again(report: dict[str, Any]) 
     assert r["after"] == list(range(20))  # new session, sequence restarts
     assert (np.diff(r["after_t_ns"]) > 0).all()
     assert r["stats_after"]["errors"] == 1
+
+
+def test_software_trigger_gives_one_frame_per_trigger(report: dict[str, Any]) -> None:
+    r = _scenario(report, "software_trigger")
+    assert r["untriggered"] == "timeout" and r["after"] == "timeout"
+    assert r["seqs"] == [0, 1, 2]
+    assert r["extra_trigger_mode"] == "software"
