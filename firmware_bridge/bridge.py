@@ -14,13 +14,16 @@ import threading
 import time
 from collections import deque
 from dataclasses import dataclass
-from typing import Callable
+from typing import TYPE_CHECKING, Callable
 
 import serial
 
 from appliance.errors import HardwareUnavailable, UsageError
 from appliance.log import log_event
 from firmware_bridge import protocol as P
+
+if TYPE_CHECKING:
+    from appliance.config import TriggerConfig
 
 log = logging.getLogger("courtside.button")
 
@@ -120,6 +123,12 @@ class ButtonBridge:
         self._box_rx_corrupt = 0
         self._ever_connected = False
         self._reset_link()
+
+    @classmethod
+    def from_config(cls, cfg: "TriggerConfig", on_trigger: Callable[[TriggerEvent], None],
+                    on_cancel: Callable[[TriggerEvent], None] | None = None) -> "ButtonBridge":
+        """From the [trigger] section (a real port; `port = "sim"` is the daemon's to wire up)."""
+        return cls(cfg.port, on_trigger, on_cancel, baud=cfg.baud, heartbeat_timeout_s=cfg.heartbeat_timeout_s)
 
     # ------------------------------------------------------------------ public
     def start(self) -> None:

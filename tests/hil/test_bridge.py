@@ -173,3 +173,23 @@ def test_a_failing_callback_does_not_kill_the_bridge(rig) -> None:
     box.press(hold_ms=30)
     wait_for(lambda: len(calls) == 2, 3.0)
     assert bridge.status().connected
+
+
+def test_cli_button_against_the_virtual_box(capsys: pytest.CaptureFixture[str]) -> None:
+    import argparse
+
+    from firmware_bridge import cli_button
+
+    parser = argparse.ArgumentParser()
+    parser.add_argument("--config", default="/nonexistent")
+    cli_button.add_arguments(parser)
+    assert cli_button.run(parser.parse_args(["--sim", "--press", "2", "--led", "out"])) == 0
+    out = capsys.readouterr().out
+    assert "courtside-box" in out and out.count("TRIGGER seq=") == 2 and "triggers 2" in out
+
+
+def test_bridge_from_config() -> None:
+    from appliance.config import TriggerConfig
+
+    bridge = ButtonBridge.from_config(TriggerConfig(port="/dev/null-box", heartbeat_timeout_s=5.0), lambda ev: None)
+    assert bridge.port == "/dev/null-box" and bridge.heartbeat_timeout_ns == 5_000_000_000
