@@ -459,6 +459,7 @@ class AravisCamera(Camera):
     # ------------------------------------------------------------------ frames
     def read(self, timeout_s: float = 1.0) -> Frame:
         if self._lost.is_set():
+            self._release_lost()
             raise self._lost_error()
         if not self._streaming or self._stream is None:
             raise CameraError(f"{self.name} is not streaming", hint="call start() before read()")
@@ -481,6 +482,7 @@ class AravisCamera(Camera):
             if self._lost.is_set():
                 if buffer is not None:
                     stream.push_buffer(buffer)
+                self._release_lost()
                 raise self._lost_error()
             now = monotonic_ns()
             if buffer is None:
@@ -607,6 +609,12 @@ class AravisCamera(Camera):
             self._account_error()
             log_event(log, "aravis_camera_lost", level=logging.WARNING, camera=self.name,
                       address=self.address, reason=reason)
+
+    def _release_lost(self) -> None:
+        """Hand a lost camera's Aravis objects to the reaper now, on the owning thread, so that
+        a caller who drops this object instead of closing it does not freeze in their dispose."""
+        if self._cam is not None:
+            self.close()
 
     def _lost_error(self) -> CameraLost:
         return CameraLost(f"camera {self.name} at {self.address} was lost ({self._lost_reason})",

@@ -157,6 +157,9 @@ def lost_and_back() -> dict[str, Any]:
     except CameraLost:
         out["still_lost"] = True
     t0 = time.monotonic()
+    cam.close()  # the dead session's teardown must not block the caller
+    out["close_after_lost_s"] = time.monotonic() - t0
+    t0 = time.monotonic()
     try:
         cam.reconnect(timeout_s=0.3)
         out["reconnect_while_dead"] = "reconnected?!"

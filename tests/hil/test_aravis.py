@@ -108,6 +108,7 @@ def test_killed_camera_is_lost_fast_and_picked_up_again(report: dict[str, Any]) 
     assert r["lost_after_s"] is not None and r["lost_after_s"] < 2.0
     assert "lost" in r["lost_message"] and "reconnect" in r["lost_message"]
     assert r["still_lost"]
+    assert r["close_after_lost_s"] < 0.5
     assert r["reconnect_while_dead"] == "CameraUnavailable" and r["reconnect_while_dead_s"] < 2.0
     assert r["reconnect_s"] < 5.0
     assert r["after"] == list(range(20))  # new session, sequence restarts
