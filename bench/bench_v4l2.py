@@ -33,9 +33,9 @@ class _Still:
         return self.img
 
 
-def _measure(fourcc: str) -> dict[str, float]:
+def _measure(fourcc: str, copy: bool = False) -> dict[str, float]:
     dev = FakeV4L2Device("/dev/video0", formats=[FakeFormat(fourcc, fourcc, [(W, H)])], frame_rates=(FPS,), source=_Still(), record=False)
-    with FakeV4L2(dev), V4L2Camera("bench", "/dev/video0", width=W, height=H, pixel_format=fourcc, fps=FPS) as cam:
+    with FakeV4L2(dev), V4L2Camera("bench", "/dev/video0", width=W, height=H, pixel_format=fourcc, fps=FPS, copy=copy) as cam:
         cam.start()
         frame = None
         for _ in range(WARMUP):
@@ -72,12 +72,14 @@ def _measure(fourcc: str) -> dict[str, float]:
             _, peak = tracemalloc.get_traced_memory()
             copy_peak[i] = peak - before
             del kept
+        assert frame is not None
+        frame_bytes = frame.data.nbytes
+        frame = None  # a copy made under tracing would otherwise count as growth
         end_bytes, _ = tracemalloc.get_traced_memory()
         tracemalloc.stop()
-        assert frame is not None
         stats = cam.stats()
     return {
-        "frame_bytes": float(frame.data.nbytes),
+        "frame_bytes": float(frame_bytes),
         "read_median_us": statistics.median(read_ns) / 1e3,
         "read_p99_us": float(np.percentile(read_ns, 99)) / 1e3,
         "copy_median_us": statistics.median(copy_ns) / 1e3,
@@ -90,15 +92,17 @@ def _measure(fourcc: str) -> dict[str, float]:
 
 def main() -> int:
     print(f"V4L2 driver (fake device), {W}x{H} @ {FPS:g} fps, {N_TIME} timed frames, {N_ALLOC} traced frames")
-    print(f"{'format':<6} {'frame':>8} {'read med':>9} {'read p99':>9} {'np.copy':>8} {'ratio':>6} "
+    print(f"{'format':<7} {'frame':>8} {'read med':>9} {'read p99':>9} {'np.copy':>8} {'ratio':>6} "
           f"{'read alloc':>11} {'copy alloc':>11} {'net/frame':>10}")
-    for fourcc in ("YUYV", "GREY"):
-        r = _measure(fourcc)
+    for fourcc, copy in (("YUYV", False), ("GREY", False), ("YUYV", True)):
+        r = _measure(fourcc, copy)
+        label = fourcc + ("+cp" if copy else "")
         ratio = r["read_median_us"] / r["copy_median_us"]
-        print(f"{fourcc:<6} {r['frame_bytes'] / 2**20:>6.2f}MB {r['read_median_us']:>7.1f}us {r['read_p99_us']:>7.1f}us "
+        print(f"{label:<7} {r['frame_bytes'] / 2**20:>6.2f}MB {r['read_median_us']:>7.1f}us {r['read_p99_us']:>7.1f}us "
               f"{r['copy_median_us']:>6.0f}us {ratio:>6.3f} {r['read_alloc_bytes']:>9.0f} B {r['copy_alloc_bytes']:>9.0f} B "
               f"{r['net_growth_bytes_per_frame']:>8.1f} B")
     print("ratio = driver read (buffer ready → Frame) / plain numpy copy of the same frame; "
+          "+cp = copy=True (frames own their pixels, as drivers.factory opens them); "
           "frame budget at 50 fps: 20000 us")
     return 0
 

@@ -20,9 +20,11 @@ log = logging.getLogger("courtside.drivers.factory")
 DRIVERS = ("v4l2", "aravis", "mock")
 
 
-def make_camera(cam: CameraConfig, apply_controls: bool = True) -> Camera:
+def make_camera(cam: CameraConfig, apply_controls: bool = True, zero_copy: bool = False) -> Camera:
     """The Camera for `cam`, not yet opened. Without apply_controls an Aravis camera keeps its
-    exposure and gain (that driver sets them while opening); fps 0 keeps the camera's rate."""
+    exposure and gain (that driver sets them while opening); fps 0 keeps the camera's rate.
+    zero_copy=True lets V4L2 frames view the driver's buffers (valid until the next read) instead of
+    owning a copy: only for consumers that are done with a frame before reading the next."""
     if cam.driver == "v4l2":
         from drivers.v4l2 import V4L2Camera
 
@@ -35,6 +37,7 @@ def make_camera(cam: CameraConfig, apply_controls: bool = True) -> Camera:
             fps=cam.fps,
             field_split=cam.field_split,
             gain_db_per_unit=cam.gain_db_per_unit,
+            copy=not zero_copy,
         )
     if cam.driver == "aravis":
         from drivers.aravis import AravisCamera
@@ -81,9 +84,9 @@ def _make_mock(cam: CameraConfig) -> Camera:
     return MockCamera(**kwargs)
 
 
-def open_camera(cam: CameraConfig, apply_controls: bool = True) -> Camera:
+def open_camera(cam: CameraConfig, apply_controls: bool = True, zero_copy: bool = False) -> Camera:
     """Make and open the camera for `cam`; with apply_controls, set its exposure and gain."""
-    camera = make_camera(cam, apply_controls)
+    camera = make_camera(cam, apply_controls, zero_copy)
     camera.open()
     if apply_controls and cam.driver != "aravis":  # the Aravis driver applies them while opening
         try:

@@ -7,7 +7,8 @@ munmap, REQBUFS 0) → `close()`.
 Buffers: `Frame.data` is a *view of a driver mmap buffer*, not a copy, so steady-state capture
 allocates no pixel memory. A buffer is handed back to the kernel `retain` reads later (default 1:
 a frame's data stays valid until the next `read()`); copy it (`frame.data.copy()`) to keep it
-longer. MJPEG (used only when a camera offers nothing else) is decoded into a new array.
+longer, or open with `copy=True` (what drivers.factory does unless asked for zero_copy: the
+recorder queues frames). MJPEG (used only when a camera offers nothing else) is decoded into a new array.
 
 Timestamps: the buffer timestamp (CLOCK_MONOTONIC) is moved to mid-exposure: + exposure/2 when the
 driver flags it start-of-exposure (SOE), − exposure/2 when it stamps end-of-frame (EOF; readout
@@ -29,6 +30,7 @@ import logging
 import mmap
 import os
 import select
+import threading
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -117,8 +119,13 @@ class V4L2Camera(Camera):
         gain_db_per_unit: float = 0.1,
         control_latency_frames: int = 2,
         readout_us: float = 0.0,
+        copy: bool = False,
     ) -> None:
-        """width/height 0 keep the device's current size; fps 0 keeps its frame rate."""
+        """width/height 0 keep the device's current size; fps 0 keeps its frame rate.
+
+        copy=False: Frame.data views the driver buffer (valid for `retain` reads; zero-copy).
+        copy=True: each Frame owns a copy and the buffer goes back to the kernel at once (for
+        consumers that queue frames, like the recorder)."""
         super().__init__(name)
         if not 1 <= retain <= buffers - 2:
             raise ValueError("retain must leave at least two buffers queued")
@@ -130,6 +137,7 @@ class V4L2Camera(Camera):
         self.gain_db_per_unit = gain_db_per_unit
         self.control_latency_frames = control_latency_frames
         self.readout_ns = int(readout_us * 1000)
+        self.copy = copy
         self.last_control_report: ControlReport | None = None
         self._fd: int | None = None
         self._cap = k.v4l2_capability()
@@ -148,6 +156,7 @@ class V4L2Camera(Camera):
         self._dq = k.v4l2_buffer()
         self._q = k.v4l2_buffer()
         self._ctl = k.v4l2_control()
+        self._ctl_lock = threading.Lock()  # the console may set controls while capture reads
         # (frame seq from which a value is in effect, exposure_us, gain_db): latency modelling
         self._in_effect: list[tuple[int, float, float]] = []
         self._last_dev_seq = -1
@@ -181,15 +190,17 @@ class V4L2Camera(Camera):
         return _Ctrl(cid, q.name.decode(errors="replace"), q.minimum, q.maximum, max(1, q.step))
 
     def _g_ctrl(self, cid: int) -> int:
-        self._ctl.id = cid
-        self._ctl.value = 0
-        self._ioctl(k.VIDIOC_G_CTRL, self._ctl)
-        return int(self._ctl.value)
+        with self._ctl_lock:
+            self._ctl.id = cid
+            self._ctl.value = 0
+            self._ioctl(k.VIDIOC_G_CTRL, self._ctl)
+            return int(self._ctl.value)
 
     def _s_ctrl(self, cid: int, value: int) -> None:
-        self._ctl.id = cid
-        self._ctl.value = value
-        self._ioctl(k.VIDIOC_S_CTRL, self._ctl)
+        with self._ctl_lock:
+            self._ctl.id = cid
+            self._ctl.value = value
+            self._ioctl(k.VIDIOC_S_CTRL, self._ctl)
 
     # ------------------------------------------------------------------ lifecycle
     def open(self) -> None:
@@ -574,6 +585,7 @@ class V4L2Camera(Camera):
         self._in_effect = [e for e in self._in_effect if e[0] < start][-1:] + [(start, exp, gain)]
 
     def _set_frame_rate(self, fps: float) -> None:
+        # Restarts the stream: call it from the thread that reads (exposure/gain are safe from any).
         was_streaming = self._streaming
         if was_streaming:  # drivers refuse S_PARM while streaming (EBUSY): stop, set, restart
             self.stop()
@@ -598,6 +610,10 @@ class V4L2Camera(Camera):
                 self._account_error()
                 continue
             break
+        if self.copy:
+            frame = self._deliver(b)  # copies the pixels (both fields when split)
+            self._qbuf(b.index)
+            return frame
         self._hold(b.index)
         return self._deliver(b)
 
@@ -681,7 +697,8 @@ class V4L2Camera(Camera):
             if self._field == k.V4L2_FIELD_ALTERNATE or b.field in (k.V4L2_FIELD_TOP, k.V4L2_FIELD_BOTTOM):
                 field_name = "top" if b.field == k.V4L2_FIELD_TOP else "bottom"
             h = pix.height // 2 if self._field == k.V4L2_FIELD_ALTERNATE else pix.height
-            frame = Frame(self._views[b.index], dev_seq, t_first, exposure_us, gain_db, fourcc, pix.width, h, field_name, meta)
+            view = self._views[b.index]
+            frame = Frame(view.copy() if self.copy else view, dev_seq, t_first, exposure_us, gain_db, fourcc, pix.width, h, field_name, meta)
             self._account(dev_seq, t_first)
             return frame
         # Two fields exposed half a frame apart: each becomes its own half-height frame.
@@ -692,6 +709,8 @@ class V4L2Camera(Camera):
             t_first -= field_ns  # an end-of-frame stamp closes the second field
         top, bottom = self._field_views[b.index]
         first, second = (bottom, top) if bottom_first else (top, bottom)
+        if self.copy:
+            first, second = first.copy(), second.copy()
         names = ("bottom", "top") if bottom_first else ("top", "bottom")
         fmt = "GREY" if fourcc == "NV12" else fourcc
         h = pix.height // 2

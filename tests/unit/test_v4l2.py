@@ -264,3 +264,40 @@ def test_retained_buffer_stays_valid_until_the_next_read(dev):
 def test_listing_and_stable_names(dev):
     assert list_devices() == ["/dev/video0"]
     assert stable_names() == {"/dev/video0": BY_ID}
+
+
+def test_poll_reports_frames_and_unplug(dev):
+    import select
+
+    with V4L2Camera("c0", "/dev/video0", width=320, height=240) as cam:
+        cam.start()
+        p = select.poll()
+        p.register(cam._fd, select.POLLIN)
+        assert p.poll(100) == [(cam._fd, select.POLLIN)]
+        dev.unplug()
+        assert p.poll(100) == [(cam._fd, select.POLLERR | select.POLLHUP)]
+
+
+from hypothesis import given, settings, strategies as st  # noqa: E402
+
+
+@settings(max_examples=40, deadline=None)
+@given(st.floats(min_value=100.0, max_value=500_000.0, allow_nan=False))
+def test_exposure_rounds_to_the_nearest_100us_step_and_reports_it(exposure_us):
+    with FakeV4L2(small_device()), V4L2Camera("c0", "/dev/video0", width=320, height=240) as cam:
+        applied = cam.controls.set("exposure_us", exposure_us)
+        assert applied % 100 == 0 and abs(applied - exposure_us) <= 50.0 + 1e-9
+        assert 100 <= applied <= 500_000
+        assert cam.last_control_report.rounding == pytest.approx(applied - exposure_us)
+
+
+def test_copy_mode_frames_own_their_pixels_and_buffers_go_back_at_once():
+    d = small_device(source=TimeSource(), interlaced=True, formats=[FakeFormat("UYVY", "UYVY", [(320, 240)])])
+    with FakeV4L2(d), V4L2Camera("c0", "/dev/video0", field_split=True, copy=True) as cam:
+        fields = [cam.read() for _ in range(4)]
+        assert len([b for b in d.buffers if b.state == "queued"]) == 4  # none lent out
+    assert all(f.data.flags.owndata and f.data.flags.c_contiguous for f in fields)
+    # copies keep their content after the buffers were reused and unmapped
+    for i, f in enumerate(fields):
+        t_true = d.truth[i // 2]["t_mid_ns"] + (i % 2) * 20_000_000
+        assert int(f.gray[0, 0]) == TimeSource.value(t_true)
