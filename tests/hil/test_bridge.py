@@ -19,11 +19,13 @@ class Collector:
     def __init__(self) -> None:
         self.triggers: list[TriggerEvent] = []
         self.cancels: list[TriggerEvent] = []
+        self.arrived_ns: list[int] = []
         self.lock = threading.Lock()
 
     def on_trigger(self, ev: TriggerEvent) -> None:
         with self.lock:
             self.triggers.append(ev)
+            self.arrived_ns.append(time.monotonic_ns())
 
     def on_cancel(self, ev: TriggerEvent) -> None:
         with self.lock:
@@ -69,7 +71,8 @@ def test_press_becomes_one_trigger_with_the_press_time_not_the_arrival_time(rig)
     time.sleep(0.3)  # resends after the ACK would show up here as extra triggers
     assert [ev.t_box_ms for ev in got.triggers] == [r.sim_ms for r in recs]
     assert [ev.seq for ev in got.triggers] == [1, 2, 3]
-    for ev, rec in zip(got.triggers, recs):
+    for ev, rec, arrived in zip(got.triggers, recs, got.arrived_ns):
+        assert arrived - rec.scheduled_ns > 150e6  # the bytes really came late
         assert ev.source == "button" and not ev.long_press
         # ±15 ms on a shared 2-core machine; the arrival was ≥ 200 ms late.
         assert abs(ev.t_host_ns - rec.scheduled_ns) < 15e6, (ev.t_host_ns - rec.scheduled_ns) / 1e6
@@ -125,8 +128,9 @@ def test_missing_heartbeats_mean_lost_then_found_again(rig) -> None:
     box, bridge, _ = rig(heartbeat_timeout_s=1.0)
     bridge.wait_connected(2.0)
     box.pause()
+    age = bridge.status().heartbeat_age_s
     took = wait_for(lambda: bridge.status().state == STATE_LOST, 3.0)
-    assert 0.9 < took < 2.5 and "heartbeat" in bridge.status().last_error
+    assert 1.0 - age - 0.05 < took < 2.5 and "heartbeat" in bridge.status().last_error
     box.resume()
     wait_for(lambda: bridge.status().connected, 2.0)
 
