@@ -6,6 +6,7 @@ here once so every driver reports them the same way.
 
 from __future__ import annotations
 
+import dataclasses
 import threading
 import time
 from abc import ABC, abstractmethod
@@ -84,7 +85,8 @@ class Frame:
     width: int = 0
     height: int = 0
     field: str | None = None  # "top"/"bottom" for a split interlaced field, else None
-    meta: dict[str, Any] = field(default_factory=dict)
+    # dataclasses.field: the `field` attribute above shadows the bare name inside this class body
+    meta: dict[str, Any] = dataclasses.field(default_factory=dict)
 
     def __post_init__(self) -> None:
         if not self.width or not self.height:
