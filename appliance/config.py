@@ -47,6 +47,7 @@ class SimConfig:
     seed: int = _f(1, "seed of the synthetic world", minimum=0)
     viewpoint: str = _f("a", "which simulated camera position", choices=("a", "b"))
     period_s: float = _f(4.0, "seconds between simulated shots", minimum=1.0, maximum=60.0)
+    world_t0_ns: int = _f(0, "CLOCK_MONOTONIC ns of the world's time 0, shared by every mock camera (0: when the first one starts)", minimum=0)
 
 
 @dataclass
