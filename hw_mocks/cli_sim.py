@@ -65,7 +65,8 @@ def _run_render(args: argparse.Namespace) -> int:
     from hw_mocks.render import render_clip
 
     duration_s = parse_duration_s(args.duration)
-    world = make_world(args.preset, args.seed, **_overrides(args))
+    extra = {"t_contact_s": duration_s / 2} if args.preset == "begira" else {}  # the bounce mid-clip
+    world = make_world(args.preset, args.seed, **_overrides(args), **extra)
     clip = render_clip(world, args.out, duration_s, crf=args.crf, marks_noise_px=args.marks_noise_px)
     cfg = world.config
     print(f"clip:   {clip.clip}")

@@ -66,7 +66,7 @@ def render_clip(
     exposure_us: float | None = None,
     gain_db: float | None = None,
     marks_noise_px: float = 0.0,
-    preset: str = "veryfast",
+    preset: str = "ultrafast",
 ) -> RenderedClip:
     """Write clip.ts, truth.json and marks.json for [t0_ns, t0_ns + duration_s) into out_dir."""
     import av  # heavy; only when rendering a clip

@@ -180,8 +180,9 @@ class SceneConfig:
 
 # ------------------------------------------------------------------------------ helpers
 _NOISE_BANK: dict[tuple[int, int], np.ndarray] = {}
-_NOISE_FIELDS = 4
-_NOISE_PAD = 64
+_NOISE_FIELDS = 6
+_NOISE_PAD = 4  # offsets 0..4 px: 25 views per field; the noise std is misaligned by at most 2 px
+_FIX = 16.0  # fixed point: frames are composed in int16 sixteenths of a DN (two cheap passes per frame)
 
 
 def _noise_bank(h: int, w: int) -> np.ndarray:
@@ -212,6 +213,10 @@ def _value_noise(rng: np.random.Generator, u: np.ndarray, v: np.ndarray, size: i
     return cv2.remap(lat, mu, mv, cv2.INTER_LINEAR, borderMode=cv2.BORDER_WRAP)
 
 
+def _v3(xy: np.ndarray, z: float) -> np.ndarray:
+    return np.array([xy[0], xy[1], z])
+
+
 def _limb_points(spec: PlayerSpec, t_s: float) -> tuple[list[tuple[np.ndarray, np.ndarray, float, float]], np.ndarray]:
     """Capsules (p0, p1, radius_mm, albedo) of a walking player at t_s, and its hip point."""
     a = np.array(spec.start_xy_mm, dtype=np.float64)
@@ -234,18 +239,18 @@ def _limb_points(spec: PlayerSpec, t_s: float) -> tuple[list[tuple[np.ndarray, n
     limbs: list[tuple[np.ndarray, np.ndarray, float, float]] = []
     leg = 0.53 * H
     for sgn in (1.0, -1.0):
-        hp = hip + np.r_[side * sgn * 0.06 * H, 0.0]
+        hp = hip + _v3(side * sgn * 0.06 * H, 0.0)
         ang = sgn * swing
-        knee = hp + np.r_[heading * np.sin(ang) * leg * 0.5, -np.cos(ang) * leg * 0.5]
+        knee = hp + _v3(heading * np.sin(ang) * leg * 0.5, -np.cos(ang) * leg * 0.5)
         shin_ang = ang - 0.3 * max(0.0, -sgn * swing)  # the back leg bends
-        foot = knee + np.r_[heading * np.sin(shin_ang) * leg * 0.5, -np.cos(shin_ang) * leg * 0.5]
+        foot = knee + _v3(heading * np.sin(shin_ang) * leg * 0.5, -np.cos(shin_ang) * leg * 0.5)
         foot[2] = max(foot[2], 40.0)
         limbs.append((hp, knee, 0.045 * H, spec.trousers_albedo))
         limbs.append((knee, foot, 0.035 * H, spec.trousers_albedo))
-        sh = shoulder + np.r_[side * sgn * 0.12 * H, 0.0]
+        sh = shoulder + _v3(side * sgn * 0.12 * H, 0.0)
         arm_ang = -sgn * swing * 0.8
-        elbow = sh + np.r_[heading * np.sin(arm_ang) * 0.17 * H, -np.cos(arm_ang) * 0.17 * H]
-        hand = elbow + np.r_[heading * np.sin(arm_ang + 0.3) * 0.16 * H, -np.cos(arm_ang + 0.3) * 0.16 * H]
+        elbow = sh + _v3(heading * np.sin(arm_ang) * 0.17 * H, -np.cos(arm_ang) * 0.17 * H)
+        hand = elbow + _v3(heading * np.sin(arm_ang + 0.3) * 0.16 * H, -np.cos(arm_ang + 0.3) * 0.16 * H)
         limbs.append((sh, elbow, 0.03 * H, spec.shirt_albedo))
         limbs.append((elbow, hand, 0.025 * H, spec.skin_albedo))
     limbs.append((hip, shoulder, 0.11 * H, spec.shirt_albedo))
@@ -294,7 +299,7 @@ class CourtWorld:
         self._static_cache: dict[tuple[float, float], tuple[np.ndarray, np.ndarray]] = {}
         self._build_background()
         self._rad = self._rad0.copy()  # working radiance; dirty boxes are restored after each frame
-        self._out = np.empty((self.camera.height, self.camera.width), np.float32)
+        self._out = np.empty((self.camera.height, self.camera.width), np.int16)
         log_event(log, "court_world_ready", preset=config.preset, seed=config.seed,
                   width=self.camera.width, height=self.camera.height)
 
@@ -387,16 +392,35 @@ class CourtWorld:
 
     # ---------------------------------------------------------------------- static layers per exposure/gain
     def _static_layers(self, exposure_us: float, gain_db: float) -> tuple[np.ndarray, np.ndarray]:
+        """Noiseless static frame (float32 DN) and, aligned with the noise bank, its noise fields
+        (int16 sixteenths of a DN, clamped so that mean + noise never goes below 0: the sensor
+        clips there anyway). Cached per (exposure, gain)."""
         key = (float(exposure_us), float(gain_db))
         hit = self._static_cache.get(key)
         if hit is None:
+            cfg = self.config
+            h, w = self.camera.height, self.camera.width
             s = self._rad0 * np.float32(exposure_us / 1000.0)
             g = np.float32(10.0 ** (gain_db / 20.0))
             mean = s * g
-            std = self._noise_std(s) * g
+            if cfg.noise > 0:
+                P = _NOISE_PAD
+                half = P // 2
+                std = (self._noise_std(s) * g * np.float32(_FIX)).astype(np.float32)
+                std = cv2.copyMakeBorder(std, half, P - half, half, P - half, cv2.BORDER_REPLICATE)
+                floor = cv2.erode(mean * np.float32(_FIX), np.ones((P + 1, P + 1), np.uint8))
+                floor = cv2.copyMakeBorder(floor, half, P - half, half, P - half, cv2.BORDER_REPLICATE)
+                bank = _noise_bank(h, w)
+                fields = np.empty(bank.shape, np.int16)
+                for k in range(_NOISE_FIELDS):
+                    nz = np.maximum(np.rint(std * bank[k]), -floor)
+                    fields[k] = np.clip(nz, -32000, 32000).astype(np.int16)
+            else:
+                fields = np.zeros((1, h + _NOISE_PAD, w + _NOISE_PAD), np.int16)
             if len(self._static_cache) >= 3:
                 self._static_cache.pop(next(iter(self._static_cache)))
-            hit = self._static_cache[key] = (mean, std.astype(np.float32))
+            mean16 = np.clip(np.rint(mean * np.float32(_FIX)), 0, 32000).astype(np.int16)
+            hit = self._static_cache[key] = (mean16, fields)
         return hit
 
     def _noise_std(self, signal_dn: np.ndarray) -> np.ndarray:
@@ -422,33 +446,30 @@ class CourtWorld:
         gain_db = cfg.gain_db if gain_db is None else float(gain_db)
         rng = rng if rng is not None else np.random.default_rng([cfg.seed, int(t_ns) & 0x7FFFFFFF])
         h, w = self.camera.height, self.camera.width
-        mean, std = self._static_layers(exposure_us, gain_db)
+        mean16, fields = self._static_layers(exposure_us, gain_db)
         out = self._out
+        k = oy = ox = 0
         if cfg.noise > 0:
-            bank = _noise_bank(h, w)
             k = int(rng.integers(_NOISE_FIELDS))
-            oy, ox = (int(v) for v in rng.integers(0, _NOISE_PAD, size=2))
-            noise = bank[k, oy:oy + h, ox:ox + w]
-            cv2.multiply(std, noise, dst=out)
-            cv2.add(out, mean, dst=out)
+            oy, ox = (int(v) for v in rng.integers(0, _NOISE_PAD + 1, size=2))
+            cv2.add(mean16, fields[k, oy:oy + h, ox:ox + w], dst=out)
         else:
-            noise = None
-            np.copyto(out, mean)
+            np.copyto(out, mean16)
         t_s = t_ns / 1e9
         dirty = self._draw_dynamic(t_s, exposure_us)
         if dirty:
             s_scale = np.float32(exposure_us / 1000.0)
             g = np.float32(10.0 ** (gain_db / 20.0))
+            bank = _noise_bank(h, w) if cfg.noise > 0 else None
             for (y0, y1, x0, x1) in dirty:
                 sig = self._rad[y0:y1, x0:x1] * s_scale
                 val = sig * g
-                if noise is not None:
-                    val += self._noise_std(sig) * g * noise[y0:y1, x0:x1]
-                out[y0:y1, x0:x1] = val
+                if bank is not None:
+                    val += self._noise_std(sig) * g * bank[k, oy + y0:oy + y1, ox + x0:ox + x1]
+                out[y0:y1, x0:x1] = np.clip(np.rint(val * np.float32(_FIX)), 0, 32000).astype(np.int16)
             for (y0, y1, x0, x1) in dirty:
                 self._rad[y0:y1, x0:x1] = self._rad0[y0:y1, x0:x1]
-        cv2.max(out, 0.0, dst=out)
-        return cv2.convertScaleAbs(out)  # rounds and saturates at 255
+        return cv2.convertScaleAbs(out, alpha=1.0 / _FIX)  # rounds and saturates at 255; out ≥ 0
 
     def _draw_dynamic(self, t_s: float, exposure_us: float) -> list[Rect]:
         cfg = self.config
@@ -822,9 +843,9 @@ class CourtWorld:
     def background(self, exposure_us: float | None = None, gain_db: float | None = None) -> np.ndarray:
         """The noiseless static background as uint8 (what a frame with nothing moving looks like)."""
         cfg = self.config
-        mean, _ = self._static_layers(cfg.exposure_us if exposure_us is None else exposure_us,
-                                      cfg.gain_db if gain_db is None else gain_db)
-        return cv2.convertScaleAbs(np.maximum(mean, 0))
+        mean16, _ = self._static_layers(cfg.exposure_us if exposure_us is None else exposure_us,
+                                        cfg.gain_db if gain_db is None else gain_db)
+        return cv2.convertScaleAbs(mean16, alpha=1.0 / _FIX)
 
     def truth_header(self) -> dict[str, Any]:
         cfg = self.config

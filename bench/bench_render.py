@@ -1,0 +1,67 @@
+"""Renderer speed: ms per 720p frame (begira and rally, with blur, noise, players) beside the cost of a
+plain numpy copy of a frame, a 3 s 720p50 clip end to end (issue bar: < 10 s), and MockCamera's
+simulated frame rate.
+"""
+
+from __future__ import annotations
+
+import tempfile
+import time
+
+import numpy as np
+
+
+def _ms_per_frame(world, times_ns: list[int]) -> float:
+    rng = np.random.default_rng(0)
+    world.render(times_ns[0], rng=rng)  # warm the static layers and noise bank
+    t = time.perf_counter()
+    for tn in times_ns:
+        world.render(tn, rng=rng)
+    return (time.perf_counter() - t) / len(times_ns) * 1e3
+
+
+def main() -> int:
+    from hw_mocks.camera import MockCamera
+    from hw_mocks.presets import make_world
+    from hw_mocks.render import render_clip
+
+    frame = np.zeros((720, 1280), np.uint8)
+    n = 200
+    t = time.perf_counter()
+    for _ in range(n):
+        frame.copy()
+    copy_ms = (time.perf_counter() - t) / n * 1e3
+
+    t = time.perf_counter()
+    world = make_world("begira", 1)
+    init_s = time.perf_counter() - t
+    tb = world.bounces()[0].t_ns
+    times = [tb - 1_000_000_000 + i * 20_000_000 for i in range(100)]  # the ball in view most of the time
+    begira_ms = _ms_per_frame(world, times)
+    rally = make_world("rally", 1)
+    rally_ms = _ms_per_frame(rally, [i * 20_000_000 for i in range(100, 200)])
+
+    with tempfile.TemporaryDirectory() as d:
+        t = time.perf_counter()
+        clip = render_clip(make_world("begira", 2), d, 3.0)
+        clip_s = time.perf_counter() - t
+
+    cam = MockCamera(make_world("rally", 3), realtime=False)
+    cam.open()
+    cam.start()
+    t = time.perf_counter()
+    for _ in range(100):
+        cam.read()
+    mock_fps = 100 / (time.perf_counter() - t)
+
+    print(f"numpy copy of a 720p frame (baseline): {copy_ms:.3f} ms")
+    print(f"world set-up (begira 720p):            {init_s:.2f} s")
+    print(f"render begira 720p, ball in view:      {begira_ms:.2f} ms/frame  ({begira_ms / copy_ms:.0f}x a copy; target <= 8 ms)")
+    print(f"render rally 720p, 2 players:          {rally_ms:.2f} ms/frame  ({rally_ms / copy_ms:.0f}x a copy)")
+    print(f"3 s 720p50 clip, render + x264 + truth: {clip_s:.2f} s for {clip.n_frames} frames (issue bar < 10 s)")
+    print(f"MockCamera simulated read, 720p:       {mock_fps:.0f} fps (realtime needs 50)")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
