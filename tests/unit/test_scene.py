@@ -227,3 +227,45 @@ def test_rolling_shutter_shifts_the_ball():
     dt = (v_row - (H - 1) / 2) * 30e-6
     expect = 20_000.0 * dt * 300.0 / 3000.0
     assert cx(roll) - cx(glob) == pytest.approx(expect, rel=0.15, abs=0.05)
+
+
+def test_render_clip_writes_ts_truth_and_marks(tmp_path):
+    import json
+
+    import av
+
+    from hw_mocks.render import render_clip, ts_pts
+
+    w = make_world("begira", 6, width=W, height=H, t_contact_s=0.3)
+    clip = render_clip(w, tmp_path, 0.6, gop_s=0.2)
+    truth = json.loads(clip.truth.read_text())
+    assert truth["preset"] == "begira" and truth["seed"] == 6 and truth["fps"] == 50.0
+    assert set(truth["camera"]) == {"K", "dist", "rvec", "tvec", "width", "height"}
+    assert truth["ball"]["diameter_mm"] == 63.0 and truth["line"]["width_mm"] == 50.0
+    frames = truth["frames"]
+    assert len(frames) == 30 and [f["index"] for f in frames] == list(range(30))
+    assert set(frames[0]) == {"index", "t_ns", "center_mm", "center_px", "radius_px", "visible", "occluded",
+                              "exposure_us", "gain_db"}
+    assert truth["bounces"][0]["t_ns"] == 300_000_000
+    assert truth["bounces"][0]["distance_to_line_mm"] == truth["bounces"][0]["y_mm"]
+    marks = json.loads(clip.marks.read_text())
+    assert marks["image_size"] == [W, H] and marks["marks"]
+    with av.open(str(clip.clip)) as c:
+        decoded = [(f.pts, f.key_frame, f.to_ndarray(format="gray")) for f in c.decode(video=0)]
+    assert [p for p, _, _ in decoded] == [ts_pts(f["t_ns"]) for f in frames]
+    assert [i for i, (_, k, _) in enumerate(decoded) if k] == [0, 10, 20]
+    # the decoded picture is the rendered one, up to compression (which eats part of the sensor noise)
+    ref = w.render(frames[5]["t_ns"], rng=np.random.default_rng([6, 5, 0xF0])).astype(float)
+    dec = decoded[5][2].astype(float)
+    assert abs(dec.mean() - ref.mean()) < 1.0 and np.corrcoef(dec.ravel(), ref.ravel())[0, 1] > 0.9
+
+
+def test_sim_render_cli(tmp_path, capsys):
+    from appliance.cli import main
+
+    rc = main(["sim", "render", "--preset", "begira", "--seed", "2", "--out", str(tmp_path), "--duration", "0.2s"])
+    out = capsys.readouterr().out
+    assert rc == 0
+    assert (tmp_path / "clip.ts").stat().st_size > 0 and (tmp_path / "truth.json").exists()
+    assert "distance to line" in out and "bounce 1: t=0.100000 s" in out
+    assert main(["sim", "render", "--preset", "nope", "--out", str(tmp_path)]) == 2
