@@ -90,3 +90,27 @@ def test_position_is_vectorised_and_nan_outside():
 def test_rejects_upward_contact_velocity():
     with pytest.raises(Exception):
         Flight.through_bounce((0, 0), 1.0, (1000, 0, 100), BallParams())
+
+
+from hypothesis import given, settings, strategies as st  # noqa: E402
+
+
+@settings(max_examples=30, deadline=None, derandomize=True)
+@given(
+    x=st.floats(0, 9000), y=st.floats(-200, 200), tc=st.floats(0.2, 5.0),
+    vx=st.floats(-30_000, 30_000), vy=st.floats(-5_000, 5_000), vz=st.floats(-8_000, -300),
+    e=st.floats(0.3, 0.95), mu=st.floats(0.0, 0.8),
+)
+def test_through_bounce_property(x, y, tc, vx, vy, vz, e, mu):
+    prm = BallParams(restitution=e, friction=mu)
+    f = Flight.through_bounce((x, y), tc, (vx, vy, vz), prm, tc - 0.3, tc + 0.5)
+    b = f.bounces[0]
+    assert (b.t_s, b.x_mm, b.y_mm) == (tc, x, y)
+    t = np.linspace(f.t_start_s, f.t_end_s, 801)
+    z = f.position(t)[:, 2]
+    assert np.nanmin(z) >= prm.radius_mm - 1e-6
+    # every later bounce is a real contact at z = radius, in time order
+    ts = [bb.t_s for bb in f.bounces]
+    assert ts == sorted(ts)
+    for bb in f.bounces:
+        assert abs(f.position(bb.t_s)[2] - prm.radius_mm) < 1e-6
