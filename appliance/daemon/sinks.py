@@ -1,5 +1,10 @@
-"""The bridge from capture to the recorders: one Recorder per camera, created when its first frame
-shows the real frame size, a new segment when a camera was reopened."""
+"""The daemon's recorders: one Recorder per camera, started before its camera streams.
+
+Starting them up front matters: a Recorder (and PyAV, which it imports) made on the capture
+thread at the first frame stalls that thread for a few hundred ms on a loaded machine, and a
+sensor with a few buffers drops frames meanwhile. The frame size comes from the configuration;
+a camera that delivers another size gets a new segment of that size (the recorder handles it).
+"""
 
 from __future__ import annotations
 
@@ -10,51 +15,27 @@ from typing import Any
 
 from appliance.config import CameraConfig, RecordingConfig
 from appliance.log import log_event
-from drivers.base import Frame
+from appliance.recording.recorder import Recorder
 
 log = logging.getLogger("courtside.daemon.sinks")
 
 
 class RecorderBank:
-    def __init__(self, rec_cfg: RecordingConfig, cameras: list[CameraConfig]) -> None:
+    def __init__(self, rec_cfg: RecordingConfig) -> None:
         self.rec_cfg = rec_cfg
-        self._cams = {c.name: c for c in cameras}
-        self._recorders: dict[str, Any] = {}
+        self._recorders: dict[str, Recorder] = {}
         self._lock = threading.Lock()
-        self.submitted: dict[str, int] = {}
-        self.rejected: dict[str, int] = {}
 
-    def _recorder(self, camera: str, frame: Frame) -> Any:
-        rec = self._recorders.get(camera)
-        if rec is not None:
-            return rec
+    def add_camera(self, cfg: CameraConfig) -> Recorder:
+        """Start (or return) the recorder of `cfg`; raises RecordingDirError / CameraBusy."""
         with self._lock:
-            rec = self._recorders.get(camera)
+            rec = self._recorders.get(cfg.name)
             if rec is None:
-                from appliance.recording.recorder import Recorder
-
-                cfg = self._cams[camera]
-                rec = Recorder(camera, self.rec_cfg, frame.width, frame.height, cfg.fps)
+                rec = Recorder(cfg.name, self.rec_cfg, cfg.width, cfg.height, cfg.fps)
                 rec.start()
-                self._recorders[camera] = rec
-                log_event(log, "recorder_started", camera=camera, width=frame.width, height=frame.height)
-        return rec
-
-    def submit(self, camera: str, frame: Frame) -> None:
-        rec = self._recorder(camera, frame)
-        ok = rec.submit(frame)
-        self.submitted[camera] = self.submitted.get(camera, 0) + 1
-        if ok is False:
-            self.rejected[camera] = self.rejected.get(camera, 0) + 1
-
-    def camera_restarted(self, camera: str, reason: str) -> None:
-        rec = self._recorders.get(camera)
-        if rec is not None:
-            rec.new_segment()
-            log_event(log, "new_segment_after_reopen", camera=camera, reason=reason)
-
-    def add_camera(self, cfg: CameraConfig) -> None:
-        self._cams[cfg.name] = cfg
+                self._recorders[cfg.name] = rec
+                log_event(log, "recorder_ready", camera=cfg.name, width=cfg.width, height=cfg.height)
+            return rec
 
     def close_camera(self, camera: str) -> None:
         with self._lock:
@@ -66,17 +47,17 @@ class RecorderBank:
         rec = self._recorders.get(camera)
         if rec is None:
             return None
-        s = rec.stats()
-        return dataclasses.asdict(s) if dataclasses.is_dataclass(s) else dict(s)
+        return dataclasses.asdict(rec.stats())
 
     def healthy(self, camera: str) -> bool:
         rec = self._recorders.get(camera)
         if rec is None:
             return True
-        thread = getattr(rec, "_thread", None)
+        thread = rec._thread
         return thread is None or thread.is_alive()
 
     def close(self) -> None:
+        """Encode what is queued and close every segment and index."""
         with self._lock:
             recs, self._recorders = list(self._recorders.values()), {}
         for rec in recs:

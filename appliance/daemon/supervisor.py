@@ -76,7 +76,7 @@ class Supervisor:
         self._bridge_factory = bridge_factory
         self._console_factory = console_factory
         self.events = EventLog(cfg.outputs.dir)
-        self.recorders = RecorderBank(cfg.recording, cfg.cameras)
+        self.recorders = RecorderBank(cfg.recording)
         self.captures: dict[str, CaptureService] = {}
         self.worker = AnalysisWorker(cfg, self._on_analysis)
         self.socket = StatusServer(cfg.daemon.socket)
@@ -133,10 +133,10 @@ class Supervisor:
                               problems=[f"recording.dir: {d}: not writable"])
 
     def _start_capture(self, cam: CameraConfig) -> None:
-        svc = CaptureService(cam, self.recorders, no_frames_s=self.cfg.daemon.watchdog_no_frames_s,
+        recorder = self.recorders.add_camera(cam)  # before the camera streams: see sinks.py
+        svc = CaptureService(cam, recorder, no_frames_s=self.cfg.daemon.watchdog_no_frames_s,
                              backoff_max_s=self.cfg.daemon.reopen_backoff_max_s, opener=self.opener)
         self.captures[cam.name] = svc
-        self.recorders.add_camera(cam)
         svc.start()
 
     def _start_bridge(self) -> None:
@@ -172,8 +172,8 @@ class Supervisor:
     def run(self) -> int:
         """Main loop in the main thread until SIGTERM/SIGINT; returns the exit code."""
         self._install_signals()
-        self.start()
         try:
+            self.start()  # a part that cannot start (recordings dir, a busy camera) still gets shut down
             while not self._stop.is_set():
                 self._tick()
                 self._wake.wait(0.25)
@@ -238,8 +238,7 @@ class Supervisor:
         problems: list[str] = []
         streaming = 0
         for name, svc in self.captures.items():
-            alive = svc._thread is not None and svc._thread.is_alive()
-            if not alive:
+            if not svc.alive:
                 problems.append(f"{name} capture thread dead")
             elif svc.healthy:
                 streaming += 1

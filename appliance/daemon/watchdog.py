@@ -1,9 +1,10 @@
-"""One camera's capture loop with its watchdog: read frames, hand them to the recorder, and when the
+"""One camera's supervision: open it, run the recorder's capture thread on it
+(appliance.recording.service.CameraRecording, the same loop `courtside record` uses), and when the
 camera stops delivering (no frame for N s, or it is lost) close it, reset its USB port if it is a
 USB camera, and reopen it with exponential back-off. Recording goes on in a new segment.
 
-Capture never waits on anything downstream: the sink's `submit` must not block (the recorder has
-its own bounded queue and reports its depth).
+Capture never waits on anything downstream: Recorder.submit only enqueues (the recorder has its
+own bounded queue and reports its depth). This thread only watches; it never reads frames.
 """
 
 from __future__ import annotations
@@ -12,23 +13,17 @@ import logging
 import threading
 import time
 from dataclasses import dataclass, field
-from typing import Any, Callable, Protocol
+from typing import Any, Callable
 
 from appliance.config import CameraConfig
 from appliance.log import log_event
-from drivers.base import Camera, CameraError, CameraLost, CameraUnavailable, ControlOutOfRange, Frame, FrameTimeout
+from appliance.recording.recorder import Recorder
+from appliance.recording.service import CameraRecording
+from drivers.base import Camera, CameraError, CameraUnavailable, ControlOutOfRange
 
 log = logging.getLogger("courtside.daemon.capture")
 
 Opener = Callable[[CameraConfig], Camera]
-
-
-class FrameSink(Protocol):
-    """Where frames go (the recorder). Both calls return at once."""
-
-    def submit(self, camera: str, frame: Frame) -> None: ...
-
-    def camera_restarted(self, camera: str, reason: str) -> None: ...
 
 
 @dataclass
@@ -49,9 +44,14 @@ class CaptureStatus:
 
 
 def default_opener(cam_cfg: CameraConfig) -> Camera:
-    from drivers.factory import open_camera  # the product's drivers; imported only when running
+    """A camera for `cam_cfg`, not yet opened (CaptureService opens it and applies the controls)."""
+    if cam_cfg.driver == "mock":  # simulation, on request: one MockCamera kept across reopens
+        from appliance.daemon.sim import default_sim
 
-    return open_camera(cam_cfg)
+        return default_sim().opener(cam_cfg)
+    from drivers.factory import make_camera  # the product's drivers; imported only when running
+
+    return make_camera(cam_cfg)
 
 
 def default_usb_reset(cam_cfg: CameraConfig) -> bool:
@@ -71,23 +71,26 @@ def default_usb_reset(cam_cfg: CameraConfig) -> bool:
 
 
 class CaptureService:
-    """Owns one Camera; thread-safe status and controls."""
+    """Owns one Camera and its CameraRecording; thread-safe status and controls."""
 
-    def __init__(self, cfg: CameraConfig, sink: FrameSink, *, no_frames_s: float = 5.0,
+    POLL_S = 0.05  # how quickly a lost camera is noticed
+
+    def __init__(self, cfg: CameraConfig, recorder: Recorder, *, no_frames_s: float = 5.0,
                  backoff_max_s: float = 30.0, opener: Opener = default_opener,
                  usb_reset: Callable[[CameraConfig], bool] = default_usb_reset) -> None:
         self.cfg = cfg
-        self.sink = sink
+        self.recorder = recorder
         self.no_frames_s = no_frames_s
         self.backoff_max_s = backoff_max_s
         self._opener = opener
         self._usb_reset = usb_reset
         self._cam: Camera | None = None
+        self._rec: CameraRecording | None = None
         self._lock = threading.RLock()  # guards _cam and its controls (drivers are not all thread-safe)
         self._stop = threading.Event()
         self._thread: threading.Thread | None = None
         self._state = "starting"
-        self._last_frame_mono: float | None = None
+        self._opened_mono = 0.0
         self._reopens = 0
         self._last_error = ""
         self._controls: dict[str, float] = {
@@ -100,15 +103,25 @@ class CaptureService:
 
     # ------------------------------------------------------------------ lifecycle
     def start(self) -> None:
-        self._thread = threading.Thread(target=self._run, name=f"capture-{self.cfg.name}", daemon=True)
+        self._thread = threading.Thread(target=self._run, name=f"watch-{self.cfg.name}", daemon=True)
         self._thread.start()
 
     def stop(self, timeout_s: float = 5.0) -> None:
+        """Stop capturing and close the camera; the recorder stays (its owner closes it)."""
         self._stop.set()
         if self._thread is not None:
             self._thread.join(timeout_s)
+        self._pause()
         self._close_camera()
         self._state = "stopped"
+
+    @property
+    def alive(self) -> bool:
+        """The watch thread runs, and so does the capture thread while the camera is open."""
+        if self._thread is None or not self._thread.is_alive():
+            return False
+        rec = self._rec
+        return self._state != "streaming" or rec is None or rec.alive or self._cam is None
 
     @property
     def healthy(self) -> bool:
@@ -116,8 +129,12 @@ class CaptureService:
         return self._state == "streaming" and age is not None and age < self.no_frames_s
 
     def _age(self) -> float | None:
-        last = self._last_frame_mono
-        return None if last is None else time.monotonic() - last
+        rec = self._rec
+        last = rec.seconds_since_last_frame() if rec is not None else None
+        if self._state != "streaming":
+            return last
+        since_open = time.monotonic() - self._opened_mono
+        return since_open if last is None else min(last, since_open)
 
     # ------------------------------------------------------------------ the loop
     def _run(self) -> None:
@@ -136,16 +153,15 @@ class CaptureService:
                 continue
             if not first:
                 self._reopens += 1
-                self.sink.camera_restarted(self.cfg.name, self._last_error or "reopened")
                 log_event(log, "camera_reopened", camera=self.cfg.name, reopens=self._reopens)
             first = False
-            self._last_frame_mono = time.monotonic()  # the watchdog counts from the open
-            reason = self._stream()
+            reason = self._watch()
             if self._stop.is_set():
                 break
             self._state = "reconnecting"
             self._last_error = reason
             log_event(log, "camera_lost", logging.WARNING, camera=self.cfg.name, reason=reason)
+            self._pause()
             self._close_camera()
             if self.cfg.driver == "v4l2" and self.cfg.usb_reset and "no frames" in reason:
                 if self._usb_reset(self.cfg):
@@ -155,7 +171,6 @@ class CaptureService:
                 backoff = 0.5
             self._stop.wait(backoff)
             backoff = min(backoff * 2, self.backoff_max_s)
-
 
     def _open(self) -> None:
         cam = self._opener(self.cfg)
@@ -171,6 +186,12 @@ class CaptureService:
             raise
         with self._lock:
             self._cam = cam
+            self._opened_mono = time.monotonic()  # the watchdog counts from the open
+            if self._rec is None:
+                self._rec = CameraRecording(cam, self.recorder, read_timeout_s=min(1.0, self.no_frames_s))
+                self._rec.start()
+            else:
+                self._rec.swap_camera(cam)  # a new segment for the reopened camera
         self._state = "streaming"
         log_event(log, "camera_streaming", camera=self.cfg.name, **self._applied)
 
@@ -184,35 +205,29 @@ class CaptureService:
             except (KeyError, NotImplementedError):
                 pass
 
-    def _stream(self) -> str:
-        """Read until the camera fails or the watchdog fires; returns why it stopped."""
+    def _watch(self) -> str:
+        """Watch the capture thread until the camera fails or the watchdog fires; returns why."""
         self.healthy_once = False
+        rec = self._rec
+        assert rec is not None
         started = time.monotonic()
-        while not self._stop.is_set():
-            cam = self._cam
-            if cam is None:
-                return "closed"
-            try:
-                frame = cam.read(timeout_s=min(1.0, self.no_frames_s))
-            except FrameTimeout:
-                age = self._age() or 0.0
-                if age >= self.no_frames_s:
-                    return f"no frames for {age:.1f} s"
-                continue
-            except CameraLost as exc:
-                return f"lost: {exc}"
-            except CameraError as exc:
-                return f"error: {exc}"
-            except Exception as exc:  # a driver bug must not end capture: log it and reopen
-                log.error("capture_read_failed", exc_info=True, extra={"camera": self.cfg.name})
-                return f"driver error: {exc!r}"
-            now = time.monotonic()
-            self._last_frame_mono = now
-            self.ever_streamed.set()
-            if now - started > 2.0:
-                self.healthy_once = True
-            self.sink.submit(self.cfg.name, frame)
+        while not self._stop.wait(self.POLL_S):
+            st = rec.stats()
+            if st.camera_lost or not rec.alive:
+                return f"lost: {st.last_error}"
+            age = self._age() or 0.0
+            if st.frames_read and st.last_frame_monotonic_ns:
+                self.ever_streamed.set()
+                if time.monotonic() - started > 2.0 and age < 1.0:
+                    self.healthy_once = True
+            if age >= self.no_frames_s:
+                return f"no frames for {age:.1f} s"
         return "stopped"
+
+    def _pause(self) -> None:
+        rec = self._rec
+        if rec is not None:
+            rec.pause()
 
     def _close_camera(self) -> None:
         with self._lock:

@@ -65,6 +65,10 @@ class CameraRecording:
         self._stop_thread(timeout_s)
         self.recorder.close()
 
+    def pause(self, timeout_s: float = 5.0) -> None:
+        """Stop reading but keep the recorder open (before closing a stalled camera); `swap_camera` resumes."""
+        self._stop_thread(timeout_s)
+
     def _stop_thread(self, timeout_s: float) -> None:
         self._stop.set()
         if self._thread is not None:

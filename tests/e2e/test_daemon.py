@@ -120,13 +120,15 @@ def test_ready_status_and_watchdog_only_while_healthy(tmp_path: Path) -> None:
         assert 4 <= len(pings) <= 8, pings
         assert max(b - a for a, b in zip(pings, pings[1:])) < 0.9
         # A dead capture thread is a part that no longer works: no more pings, STATUS says why.
+        t_dead = time.monotonic()
         d.sup.captures["a"]._stop.set()
         _until(lambda: not d.sup.captures["a"]._thread.is_alive(), 5)
         t1 = time.monotonic() + 0.3
         time.sleep(2.0)
         later = [m for t, m in got if t >= t1]
         assert "WATCHDOG=1" not in later
-        assert any(m.startswith("STATUS=UNHEALTHY") and "a capture thread dead" in m for m in later)
+        assert any(m.startswith("STATUS=UNHEALTHY") and "a capture thread dead" in m
+                   for t, m in got if t >= t_dead)
     stop.set()
     listener.join(2)
     assert got[-1][1] == "STOPPING=1"

@@ -1,0 +1,128 @@
+"""Simulated hardware for cameras with `driver = "mock"` (`make demo`, the e2e tests).
+
+The daemon imports this only for a mock camera. One MockCamera per camera name is kept for the
+life of the process, so a reopen after an unplug continues the same synthetic world on the same
+clock, like a real camera that comes back. Every mock camera shares one world clock origin
+(`sim.world_t0_ns`, or the moment the first one was made), so two viewpoints of the same seed see
+the same rally at the same instant.
+
+`write_sim_calibration` is what an installer does at the court: intrinsics from a board in the
+lab (good to a few tenths of a percent), then court marks clicked with 0.5 px noise on the
+camera's image. The true pose of the simulated camera is never used.
+"""
+
+from __future__ import annotations
+
+import logging
+import threading
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from appliance.config import CameraConfig
+from appliance.log import log_event
+from drivers.base import monotonic_ns
+
+log = logging.getLogger("courtside.daemon.sim")
+
+CLICK_NOISE_PX = 0.5
+BOARD_FOCAL_ERROR = 0.003  # relative error of f from a lab board calibration
+BOARD_K1_ERROR = 0.003
+# Frames the mock sensor holds for a slow reader. 4 (V4L2's usual minimum) leaves 80 ms at 50 fps:
+# a loaded shared machine stalls a thread longer than that now and then.
+MOCK_BUFFERS = 16
+
+
+def sim_world(cam: CameraConfig) -> Any:
+    """The CourtWorld a mock camera shows (same arguments everywhere, so calibration and camera agree)."""
+    from hw_mocks.presets import make_world
+
+    return make_world(cam.sim.preset, cam.sim.seed, camera=cam.sim.viewpoint, period_s=cam.sim.period_s,
+                      width=cam.width, height=cam.height)
+
+
+@dataclass(frozen=True)
+class TruthBounce:
+    """A bounce of the synthetic world on the sensor clock of the cameras."""
+
+    t_ns: int  # CLOCK_MONOTONIC, comparable with frame and trigger times
+    x_mm: float
+    y_mm: float
+    distance_to_line_mm: float
+
+
+class SimCameras:
+    """The mock cameras of one process, by name; `opener` plugs into CaptureService."""
+
+    def __init__(self, world_t0_ns: int = 0, buffers: int = MOCK_BUFFERS) -> None:
+        self._t0 = int(world_t0_ns) or None
+        self.buffers = buffers
+        self._cams: dict[str, Any] = {}
+        self._lock = threading.Lock()
+
+    def opener(self, cam: CameraConfig) -> Any:
+        """The (not yet opened) MockCamera for `cam`: the same instance on every reopen."""
+        from hw_mocks.camera import MockCamera
+
+        with self._lock:
+            mock = self._cams.get(cam.name)
+            if mock is None:
+                if self._t0 is None:
+                    self._t0 = int(cam.sim.world_t0_ns) or monotonic_ns()
+                mock = MockCamera(sim_world(cam), name=cam.name, fps=cam.fps, exposure_us=cam.exposure_us,
+                                  gain_db=cam.gain_db, realtime=True, world_t0_ns=self._t0, buffers=self.buffers)
+                self._cams[cam.name] = mock
+                log_event(log, "mock_camera_made", camera=cam.name, preset=cam.sim.preset, seed=cam.sim.seed,
+                          viewpoint=cam.sim.viewpoint, world_t0_ns=self._t0)
+            return mock
+
+    @property
+    def world_t0_ns(self) -> int | None:
+        return self._t0
+
+    def camera(self, name: str) -> Any:
+        return self._cams[name]
+
+    def bounces(self, name: str, t0_ns: int, t1_ns: int) -> list[TruthBounce]:
+        """The world's bounces between two sensor times, on the sensor clock."""
+        return truth_bounces(self._cams[name].world, int(self._t0 or 0), t0_ns, t1_ns)
+
+
+def truth_bounces(world: Any, world_t0_ns: int, t0_ns: int, t1_ns: int) -> list[TruthBounce]:
+    return [TruthBounce(world_t0_ns + b.t_ns, b.x_mm, b.y_mm, b.distance_to_line_mm)
+            for b in world.bounces(t0_ns - world_t0_ns, t1_ns - world_t0_ns)]
+
+
+def write_sim_calibration(cam: CameraConfig, path: str | Path, seed: int = 0, world: Any = None) -> Any:
+    """Calibrate a mock camera as an installer would and save calib.json; returns the Calibration."""
+    from appliance.analysis.calibration import calibrate_from_marks, marks_from_json
+
+    world = world or sim_world(cam)
+    rng = np.random.default_rng([cam.sim.seed, seed, 0xCA1])
+    doc = world.marks(CLICK_NOISE_PX, rng, include_intrinsics=True)
+    K = np.array(doc["intrinsics"]["K"], float)
+    aspect = K[1, 1] / K[0, 0]
+    K[0, 0] *= 1 + rng.normal(0, BOARD_FOCAL_ERROR)
+    K[1, 1] = K[0, 0] * aspect
+    dist = np.array(doc["intrinsics"]["dist"], float)
+    dist[0] += rng.normal(0, BOARD_K1_ERROR)
+    doc["intrinsics"] = {"K": K.tolist(), "dist": dist.tolist()}
+    cal = calibrate_from_marks(marks_from_json(doc), refine=("f", "k1"), expected_image_size=(cam.width, cam.height))
+    Path(path).parent.mkdir(parents=True, exist_ok=True)
+    cal.save(path)
+    log_event(log, "sim_calibration_written", camera=cam.name, path=str(path), marks=len(doc["marks"]),
+              rms_px=round(cal.rms_px, 3))
+    return cal
+
+
+_default: SimCameras | None = None
+
+
+def default_sim() -> SimCameras:
+    """The process-wide registry the daemon's default opener uses for mock cameras."""
+    global _default
+    if _default is None:
+        _default = SimCameras()
+    return _default
