@@ -481,16 +481,14 @@ class CourtWorld:
             if np.all(np.isfinite(p)):
                 ball_dist = float(np.linalg.norm(p - self.camera.center_mm))
         # players behind the ball are drawn first, those in front after it
-        front: list[tuple[float, PlayerSpec]] = []
+        front: list[tuple[float, Any]] = []
         for spec in cfg.players:
             limbs, hip = _limb_points(spec, t_s)
             d = float(np.linalg.norm(hip - self.camera.center_mm))
             if d < ball_dist:
-                front.append((d, spec))
+                front.append((d, limbs))
             else:
-                r = self._draw_player(limbs)
-                if r:
-                    dirty.append(r)
+                dirty += self._draw_player(limbs)
         if flight is not None:
             if cfg.shadows:
                 r = self._draw_shadow(flight, t_s, exposure_us)
@@ -499,11 +497,8 @@ class CourtWorld:
             r = self._draw_flight(flight, t_s, exposure_us)
             if r:
                 dirty.append(r)
-        for _, spec in sorted(front, key=lambda x: -x[0]):
-            limbs, _ = _limb_points(spec, t_s)
-            r = self._draw_player(limbs)
-            if r:
-                dirty.append(r)
+        for _, limbs in sorted(front, key=lambda x: -x[0]):
+            dirty += self._draw_player(limbs)
         return dirty
 
     # ---------------------------------------------------------------------- ball
@@ -721,15 +716,33 @@ class CourtWorld:
         prem = shade.astype(np.float32) * np.float32(self._illum_ground / 255)
         return (y0, y1, x0, x1), alpha, prem
 
-    def _draw_player(self, limbs) -> Rect | None:
-        lay = self._player_layer(limbs)
+    def _draw_player_shadow(self, limbs) -> Rect | None:
+        """The player's limbs carried along the light onto the court, as a soft dark shape."""
+        L = self._light
+        flat = [(p0 - L * (p0[2] / L[2]), p1 - L * (p1[2] / L[2]), rad, 0.0) for p0, p1, rad, _ in limbs]
+        for a, b, _, _ in flat:
+            a[2] = b[2] = 0.0
+        lay = self._player_layer(flat)
         if lay is None:
             return None
+        (y0, y1, x0, x1), alpha, _ = lay
+        alpha = cv2.GaussianBlur(alpha, (0, 0), 1.5)
+        reg = self._rad[y0:y1, x0:x1]
+        reg *= 1.0 - 0.9 * alpha * self._direct_frac[y0:y1, x0:x1]
+        return (y0, y1, x0, x1)
+
+    def _draw_player(self, limbs) -> list[Rect]:
+        """Draw a player (and its shadow); returns the boxes it changed."""
+        shadow = self._draw_player_shadow(limbs) if self.config.shadows else None
+        out = [shadow] if shadow else []
+        lay = self._player_layer(limbs)
+        if lay is None:
+            return out
         (y0, y1, x0, x1), alpha, prem = lay
         reg = self._rad[y0:y1, x0:x1]
         reg *= 1.0 - alpha
         reg += prem
-        return (y0, y1, x0, x1)
+        return out + [(y0, y1, x0, x1)]
 
     # ---------------------------------------------------------------------- truth
     def frame_truth(self, t_ns: int, exposure_us: float | None = None, gain_db: float | None = None) -> FrameTruth:
