@@ -6,7 +6,6 @@ camera the configuration marks `driver = "mock"` (simulation).
 
 from __future__ import annotations
 
-import inspect
 import logging
 from typing import Any
 
@@ -20,11 +19,15 @@ log = logging.getLogger("courtside.drivers.factory")
 DRIVERS = ("v4l2", "aravis", "mock")
 
 
-def make_camera(cam: CameraConfig, apply_controls: bool = True, zero_copy: bool = False) -> Camera:
+def make_camera(
+    cam: CameraConfig, apply_controls: bool = True, zero_copy: bool = False, frames_held: int = 0
+) -> Camera:
     """The Camera for `cam`, not yet opened. Without apply_controls an Aravis camera keeps its
     exposure and gain (that driver sets them while opening); fps 0 keeps the camera's rate.
     zero_copy=True lets V4L2 frames view the driver's buffers (valid until the next read) instead of
-    owning a copy: only for consumers that are done with a frame before reading the next."""
+    owning a copy: only for consumers that are done with a frame before reading the next.
+    frames_held: how many frames the consumer may hold at once (the recorder's queue); Aravis frames
+    are views of pooled buffers, so its pool must be larger than that or the camera starves."""
     if cam.driver == "v4l2":
         from drivers.v4l2 import V4L2Camera
 
@@ -53,6 +56,7 @@ def make_camera(cam: CameraConfig, apply_controls: bool = True, zero_copy: bool 
             pixel_format=cam.pixel_format,
             packet_size=cam.packet_size,
             trigger_mode=cam.trigger_mode,
+            n_buffers=max(16, frames_held + 4),
         )
     if cam.driver == "mock":
         return _make_mock(cam)
@@ -66,27 +70,14 @@ def _make_mock(cam: CameraConfig) -> Camera:
     resolution = {(1280, 720): "720p", (1920, 1080): "1080p"}.get((cam.width, cam.height))
     size: dict[str, Any] = {"resolution": resolution} if resolution else {"width": cam.width, "height": cam.height}
     world = make_world(cam.sim.preset, cam.sim.seed, camera=cam.sim.viewpoint, period_s=cam.sim.period_s, **size)
-    offered = {
-        "name": cam.name,
-        "world": world,
-        "fps": cam.fps,
-        "exposure_us": cam.exposure_us,
-        "gain_db": cam.gain_db,
-        "width": cam.width,
-        "height": cam.height,
-    }
-    # MockCamera is another part's; pass what its constructor takes.
-    params = inspect.signature(MockCamera).parameters
-    if any(p.kind is inspect.Parameter.VAR_KEYWORD for p in params.values()):
-        kwargs = offered
-    else:
-        kwargs = {k: v for k, v in offered.items() if k in params}
-    return MockCamera(**kwargs)
+    return MockCamera(world, name=cam.name, fps=cam.fps, exposure_us=cam.exposure_us, gain_db=cam.gain_db)
 
 
-def open_camera(cam: CameraConfig, apply_controls: bool = True, zero_copy: bool = False) -> Camera:
+def open_camera(
+    cam: CameraConfig, apply_controls: bool = True, zero_copy: bool = False, frames_held: int = 0
+) -> Camera:
     """Make and open the camera for `cam`; with apply_controls, set its exposure and gain."""
-    camera = make_camera(cam, apply_controls, zero_copy)
+    camera = make_camera(cam, apply_controls, zero_copy, frames_held)
     camera.open()
     if apply_controls and cam.driver != "aravis":  # the Aravis driver applies them while opening
         try:
