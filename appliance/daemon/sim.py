@@ -45,12 +45,27 @@ def sim_world(cam: CameraConfig) -> Any:
 
 @dataclass(frozen=True)
 class TruthBounce:
-    """A bounce of the synthetic world on the sensor clock of the cameras."""
+    """A shot's first court contact (the one aimed near the line), on the cameras' sensor clock."""
 
     t_ns: int  # CLOCK_MONOTONIC, comparable with frame and trigger times
     x_mm: float
     y_mm: float
     distance_to_line_mm: float
+    seen_by: tuple[str, ...] = ()  # mock cameras whose image holds the ball around the contact
+
+
+SEEN_S = 0.1  # the ball's centre must be in the image this long before and after the contact
+
+
+def ball_seen(world: Any, flight: Any, t_contact_s: float, seen_s: float = SEEN_S, fps: float = 50.0) -> bool:
+    """Whether `world`'s camera sees the ball's centre at every frame within seen_s of the contact."""
+    k = np.arange(1, int(np.ceil(seen_s * fps)) + 1) / fps
+    pts = flight.position(np.concatenate([t_contact_s - k, [t_contact_s], t_contact_s + k]))
+    cam = world.camera
+    if not np.all(np.isfinite(pts)) or np.any(cam.to_camera(pts)[:, 2] <= 0):
+        return False
+    uv = cam.project(pts)
+    return bool(np.all((uv[:, 0] >= 0) & (uv[:, 0] <= cam.width - 1) & (uv[:, 1] >= 0) & (uv[:, 1] <= cam.height - 1)))
 
 
 class SimCameras:
@@ -73,6 +88,9 @@ class SimCameras:
                     self._t0 = int(cam.sim.world_t0_ns) or monotonic_ns()
                 mock = MockCamera(sim_world(cam), name=cam.name, fps=cam.fps, exposure_us=cam.exposure_us,
                                   gain_db=cam.gain_db, realtime=True, world_t0_ns=self._t0, buffers=self.buffers)
+                # The first render builds the world's static layers and noise bank (a few hundred
+                # ms): do it now, not while the sensor clock runs and its buffers overflow.
+                mock.world.render(0, cam.exposure_us, cam.gain_db, np.random.default_rng(0))
                 self._cams[cam.name] = mock
                 log_event(log, "mock_camera_made", camera=cam.name, preset=cam.sim.preset, seed=cam.sim.seed,
                           viewpoint=cam.sim.viewpoint, world_t0_ns=self._t0)
@@ -85,14 +103,26 @@ class SimCameras:
     def camera(self, name: str) -> Any:
         return self._cams[name]
 
-    def bounces(self, name: str, t0_ns: int, t1_ns: int) -> list[TruthBounce]:
-        """The world's bounces between two sensor times, on the sensor clock."""
-        return truth_bounces(self._cams[name].world, int(self._t0 or 0), t0_ns, t1_ns)
-
-
-def truth_bounces(world: Any, world_t0_ns: int, t0_ns: int, t1_ns: int) -> list[TruthBounce]:
-    return [TruthBounce(world_t0_ns + b.t_ns, b.x_mm, b.y_mm, b.distance_to_line_mm)
-            for b in world.bounces(t0_ns - world_t0_ns, t1_ns - world_t0_ns)]
+    def bounces(self, t0_ns: int, t1_ns: int) -> list[TruthBounce]:
+        """Each shot's first contact between two sensor times, with the cameras that see it."""
+        t0 = int(self._t0 or 0)
+        out: list[TruthBounce] = []
+        worlds = {n: c.world for n, c in self._cams.items()}
+        if not worlds:
+            return out
+        ref = next(iter(worlds.values()))
+        seen: set[int] = set()
+        for f in ref.flights_between((t0_ns - t0) / 1e9, (t1_ns - t0) / 1e9):
+            if not f.bounces:
+                continue
+            b = f.bounces[0]
+            t_ns = t0 + int(round(b.t_s * 1e9))
+            if not t0_ns <= t_ns <= t1_ns or t_ns in seen:
+                continue
+            seen.add(t_ns)
+            by = tuple(n for n, w in worlds.items() if ball_seen(w, f, b.t_s, fps=w.config.fps))
+            out.append(TruthBounce(t_ns, float(b.x_mm), float(b.y_mm), float(b.y_mm), by))
+        return sorted(out, key=lambda b: b.t_ns)
 
 
 def write_sim_calibration(cam: CameraConfig, path: str | Path, seed: int = 0, world: Any = None) -> Any:

@@ -113,8 +113,9 @@ class Supervisor:
         self.socket.start()
         self._register_commands()
         self.worker.start()
-        for cam in self.cfg.cameras:
-            self._start_capture(cam)
+        services = [self._make_capture(cam) for cam in self.cfg.cameras]
+        for svc in services:  # every camera is made before the first one streams
+            svc.start()
         self._start_bridge()
         self._start_console()
         self.notifier.status(f"starting: {len(self.captures)} cameras")
@@ -132,12 +133,16 @@ class Supervisor:
             raise ConfigError(f"recording.dir {d} is not writable", hint="chown it to the courtside user",
                               problems=[f"recording.dir: {d}: not writable"])
 
-    def _start_capture(self, cam: CameraConfig) -> None:
+    def _make_capture(self, cam: CameraConfig) -> CaptureService:
         recorder = self.recorders.add_camera(cam)  # before the camera streams: see sinks.py
         svc = CaptureService(cam, recorder, no_frames_s=self.cfg.daemon.watchdog_no_frames_s,
                              backoff_max_s=self.cfg.daemon.reopen_backoff_max_s, opener=self.opener)
+        svc.prepare()
         self.captures[cam.name] = svc
-        svc.start()
+        return svc
+
+    def _start_capture(self, cam: CameraConfig) -> None:
+        self._make_capture(cam).start()
 
     def _start_bridge(self) -> None:
         port = self.cfg.trigger.port

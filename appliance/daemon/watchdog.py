@@ -85,6 +85,7 @@ class CaptureService:
         self._opener = opener
         self._usb_reset = usb_reset
         self._cam: Camera | None = None
+        self._prepared: Camera | None = None
         self._rec: CameraRecording | None = None
         self._lock = threading.RLock()  # guards _cam and its controls (drivers are not all thread-safe)
         self._stop = threading.Event()
@@ -102,6 +103,15 @@ class CaptureService:
         self.ever_streamed = threading.Event()
 
     # ------------------------------------------------------------------ lifecycle
+    def prepare(self) -> None:
+        """Make the camera object now, before any camera of this process streams: making one can be
+        slow (a mock camera builds its world for ~1 s, holding the GIL) and would starve the
+        capture threads already running. A failure here is left for the reopen loop."""
+        try:
+            self._prepared = self._opener(self.cfg)
+        except CameraError as exc:
+            self._last_error = str(exc)
+
     def start(self) -> None:
         self._thread = threading.Thread(target=self._run, name=f"watch-{self.cfg.name}", daemon=True)
         self._thread.start()
@@ -173,7 +183,8 @@ class CaptureService:
             backoff = min(backoff * 2, self.backoff_max_s)
 
     def _open(self) -> None:
-        cam = self._opener(self.cfg)
+        cam, self._prepared = self._prepared, None
+        cam = cam or self._opener(self.cfg)
         try:
             cam.open()
             self._apply_controls(cam)
