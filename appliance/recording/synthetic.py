@@ -59,10 +59,10 @@ class SyntheticSource:
 
 
 def make_config(rec_dir: str, **overrides: object) -> object:
-    """A RecordingConfig for tests: small segments, fast preset, no free-space floor."""
+    """A RecordingConfig for tests: small segments, the default encoder, no free-space floor."""
     from appliance.config import RecordingConfig
 
-    values = dict(dir=str(rec_dir), segment_s=2.0, gop_s=0.5, preset="veryfast", crf=23, bitrate_kbps=0,
+    values = dict(dir=str(rec_dir), segment_s=2.0, gop_s=0.5, preset="ultrafast", tune="zerolatency", crf=23, bitrate_kbps=0,
                   max_bytes=10 * 1024**3, max_age_h=24.0, min_free_mb=0, queue_frames=64)
     values.update(overrides)
     return RecordingConfig(**values)

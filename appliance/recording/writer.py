@@ -10,6 +10,10 @@ Why it is built this way:
 - PTS come from the sensor timestamps (90 kHz, relative to the segment's first frame), so a
   dropped frame leaves a gap instead of shifting every later frame.
 - Frames are encoded as yuv420p with flat chroma: gray 4:0:0 H.264 does not play everywhere.
+  One VideoFrame is reused: its chroma is set once and only the luma is copied in per frame
+  (x264 copies the picture into its own buffers inside encode(), so the next frame may overwrite it).
+- Default tune zerolatency (no lookahead): a frame is muxed and indexed by the call that encodes
+  it, so readers see it at once and kill -9 loses only what waits in the recorder's queue.
 """
 
 from __future__ import annotations
@@ -37,10 +41,12 @@ TIME_BASE = fractions.Fraction(1, 90_000)
 
 @dataclass(frozen=True)
 class EncoderSettings:
-    preset: str = "veryfast"
-    crf: int = 18
+    preset: str = "ultrafast"
+    crf: int = 20
     bitrate_kbps: int = 0  # 0: constant quality (crf)
     gop_s: float = 0.5
+    tune: str = "zerolatency"  # "" for none
+    threads: int = 0  # x264 threads; 0: x264's choice from the CPU count
 
     @classmethod
     def from_config(cls, rec_cfg: object) -> "EncoderSettings":
@@ -49,6 +55,8 @@ class EncoderSettings:
             crf=int(getattr(rec_cfg, "crf", cls.crf)),
             bitrate_kbps=int(getattr(rec_cfg, "bitrate_kbps", cls.bitrate_kbps)),
             gop_s=float(getattr(rec_cfg, "gop_s", cls.gop_s)),
+            tune=str(getattr(rec_cfg, "tune", cls.tune)),
+            threads=int(getattr(rec_cfg, "threads", cls.threads)),
         )
 
     def keyint(self, fps: float) -> int:
@@ -56,7 +64,17 @@ class EncoderSettings:
 
     def x264_params(self, fps: float) -> str:
         k = self.keyint(fps)
-        return f"keyint={k}:min-keyint={k}:scenecut=0:bframes=0:repeat-headers=1"
+        params = f"keyint={k}:min-keyint={k}:scenecut=0:bframes=0:repeat-headers=1"
+        return params + (f":threads={self.threads}" if self.threads > 0 else "")
+
+    def x264_options(self, fps: float) -> dict[str, str]:
+        """The libx264 AVOptions (the ffmpeg CLI takes the same as -preset/-tune/-crf/-x264-params)."""
+        opts = {"preset": self.preset, "profile": "high", "x264-params": self.x264_params(fps)}
+        if self.tune:
+            opts["tune"] = self.tune
+        if self.bitrate_kbps <= 0:
+            opts["crf"] = str(self.crf)
+        return opts
 
 
 @dataclass(frozen=True, slots=True)
@@ -90,12 +108,19 @@ class _CountingFile:
         return len(data)
 
 
-def gray_to_yuv420p(gray: np.ndarray) -> av.VideoFrame:
-    h, w = gray.shape
-    buf = np.empty((h * 3 // 2, w), np.uint8)
-    buf[:h] = gray
-    buf[h:] = 128
-    return av.VideoFrame.from_ndarray(buf, format="yuv420p")
+class GrayFrame:
+    """One reusable yuv420p VideoFrame with flat chroma; `load(gray)` copies only the luma in."""
+
+    def __init__(self, width: int, height: int) -> None:
+        self.frame = av.VideoFrame(width, height, "yuv420p")
+        for plane in self.frame.planes[1:]:
+            np.frombuffer(plane, np.uint8)[:] = 128
+        y = self.frame.planes[0]
+        self._y = np.frombuffer(y, np.uint8).reshape(height, y.line_size)[:, :width]
+
+    def load(self, gray: np.ndarray) -> av.VideoFrame:
+        self._y[:] = gray
+        return self.frame
 
 
 class SegmentWriter:
@@ -132,13 +157,11 @@ class SegmentWriter:
         cc = stream.codec_context
         cc.time_base = TIME_BASE
         cc.gop_size = enc.keyint(fps)
-        opts = {"preset": enc.preset, "profile": "high", "x264-params": enc.x264_params(fps)}
         if enc.bitrate_kbps > 0:
             cc.bit_rate = enc.bitrate_kbps * 1000
-        else:
-            opts["crf"] = str(enc.crf)
-        cc.options = opts
+        cc.options = enc.x264_options(fps)
         self._stream = stream
+        self._frame = GrayFrame(width, height)
 
     @property
     def bytes_written(self) -> int:
@@ -155,7 +178,7 @@ class SegmentWriter:
         if pts <= self._last_pts:  # two timestamps within 11 µs: keep PTS strictly increasing
             pts = self._last_pts + 1
         self._last_pts = pts
-        frame = gray_to_yuv420p(gray)
+        frame = self._frame.load(gray)
         frame.pts = pts
         frame.time_base = TIME_BASE
         self._pending[pts] = meta

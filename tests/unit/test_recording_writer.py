@@ -96,7 +96,10 @@ def test_every_keyframe_is_a_standalone_cut_point(recorded, tmp_path):
     profile = subprocess.run(
         ["ffprobe", "-v", "error", "-show_entries", "stream=profile,pix_fmt,width,height", "-of", "csv=p=0",
          str(seg.ts)], capture_output=True, text=True, check=True).stdout.strip()
-    assert profile == "High,320,180,yuv420p" or profile.split(",")[0] == "High"
+    # We ask x264 for High at most; ultrafast uses only Constrained Baseline tools (a subset).
+    fields = profile.splitlines()[0].split(",")  # ffprobe prints the stream section twice
+    assert fields[0] in ("High", "Main", "Constrained Baseline"), profile
+    assert fields[1:] == ["320", "180", "yuv420p"], profile
 
 
 def test_segment_being_written_decodes_up_to_its_last_index_record(tmp_path):
@@ -113,8 +116,9 @@ def test_segment_being_written_decodes_up_to_its_last_index_record(tmp_path):
         idx = read_index(seg.idx)  # the index first, then the TS: the TS is never behind it
         snap = tmp_path / "snapshot.ts"
         snap.write_bytes(seg.ts.read_bytes())
-        assert rec.stats().segment_path == str(seg.ts)  # still open: x264 holds its lookahead
-        assert 0 < len(idx) < 120
+        assert rec.stats().segment_path == str(seg.ts)  # still open
+        # tune zerolatency: no lookahead, every frame is in the file and the index while recording.
+        assert len(idx) == 120 and rec.stats().encoder_lag_frames == 0
         out = subprocess.run(["ffprobe", "-v", "error", "-count_frames", "-select_streams", "v:0", "-show_entries",
                               "stream=nb_read_frames", "-of", "csv=p=0", str(snap)],
                              capture_output=True, text=True, check=True).stdout.strip()
