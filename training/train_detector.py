@@ -19,10 +19,10 @@ import torch
 import torch.nn.functional as F
 
 from training.dataset import clip_samples, render_clip
-from training.model import CROP, BallNet
+from training.model import CROP, STRIDE, BallNet
 
 
-def build_dataset(n_clips: int, seed0: int = 0, cache: str | None = None) -> dict[str, np.ndarray]:
+def build_dataset(n_clips: int, seed0: int = 0, cache: str | None = None, n_frames: int = 12) -> dict[str, np.ndarray]:
     if cache and os.path.isfile(cache):
         with np.load(cache) as z:
             return {k: z[k] for k in z.files}
@@ -30,8 +30,8 @@ def build_dataset(n_clips: int, seed0: int = 0, cache: str | None = None) -> dic
     parts: dict[str, list[np.ndarray]] = {"x": [], "heat": [], "off": [], "mask": []}
     t0 = time.perf_counter()
     for k in range(n_clips):
-        clip = render_clip(seed0 + k)
-        x, heat, off, mask = clip_samples(clip, rng)
+        clip = render_clip(seed0 + k, n_frames=n_frames)
+        x, heat, off, mask = clip_samples(clip, rng, jitter_pos=3)
         for name, a in zip(("x", "heat", "off", "mask"), (x, heat, off, mask)):
             parts[name].append(a)
         if (k + 1) % 50 == 0:
@@ -50,7 +50,24 @@ def focal_loss(logit: torch.Tensor, heat: torch.Tensor, mask: torch.Tensor) -> t
     return (pos.sum() + neg.sum()) / mask.sum().clamp(min=1.0)
 
 
+TRAIN_CROP = 32  # the net is fully convolutional: train on 32×32 windows of the 48×48 crops
+
+
+def window(x: torch.Tensor, heat: torch.Tensor, off: torch.Tensor, mask: torch.Tensor, g: torch.Generator):
+    """A random TRAIN_CROP window, cell-aligned so the targets stay exact (2.25× less compute per step)."""
+    k = (CROP - TRAIN_CROP) // STRIDE
+    cx, cy = (int(v) for v in torch.randint(0, k + 1, (2,), generator=g))
+    c = TRAIN_CROP // STRIDE
+    return (
+        x[:, :, cy * STRIDE : cy * STRIDE + TRAIN_CROP, cx * STRIDE : cx * STRIDE + TRAIN_CROP],
+        heat[:, cy : cy + c, cx : cx + c],
+        off[:, :, cy : cy + c, cx : cx + c],
+        mask[:, cy : cy + c, cx : cx + c],
+    )
+
+
 def augment(x: torch.Tensor, heat: torch.Tensor, off: torch.Tensor, mask: torch.Tensor, g: torch.Generator):
+    x, heat, off, mask = window(x, heat, off, mask, g)
     n = x.shape[0]
     flip = torch.rand(n, generator=g) < 0.5  # mirror left-right: the cell offset becomes 1 − offset
     off_f = off.flip(-1).clone()
@@ -124,17 +141,18 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--clips", type=int, default=400, help="rendered training scenes")
     ap.add_argument("--minutes", type=float, default=12.0, help="training time budget (CPU)")
     ap.add_argument("--threads", type=int, default=2)
+    ap.add_argument("--frames", type=int, default=24, help="consecutive frames rendered per scene")
     ap.add_argument("--cache", default=None, help="npz file to keep the rendered samples in")
     ap.add_argument("--seed", type=int, default=0)
     args = ap.parse_args(argv)
     torch.set_num_threads(args.threads)
     t0 = time.perf_counter()
-    data = build_dataset(args.clips, 0, args.cache)
+    data = build_dataset(args.clips, 0, args.cache, args.frames)
     n_pos = int(data["mask"].sum())
     print(f"{len(data['x'])} crops, {n_pos} with a ball, {time.perf_counter() - t0:.0f} s", file=sys.stderr)
     model = train(data, args.minutes, args.seed)
     export(model, args.out)
-    info = {"crops": int(len(data["x"])), "balls": n_pos, "clips": args.clips, "minutes": args.minutes,
+    info = {"crops": int(len(data["x"])), "balls": n_pos, "clips": args.clips, "frames": args.frames, "minutes": args.minutes,
             "seconds_total": round(time.perf_counter() - t0)}
     print(json.dumps(info))
     return 0

@@ -87,23 +87,36 @@ def refine_center(
         return None
     blob = (labels == lab).astype(np.uint8)
     blob = cv2.dilate(blob, np.ones((5, 5), np.uint8))
-    # Weight by coverage, not by contrast: cur = bg·(1−c) + ball·c, so c = (cur−bg)/(ball−bg). On a
-    # textured court the contrast varies across the ball and would pull a plain intensity centroid.
+    ys, xs = np.mgrid[0:size, 0:size].astype(np.float64)
+    # Centre from the silhouette, not the brightness: a lit ball is brighter on top, and on a
+    # textured court the contrast varies across it. Each pixel's signal over the strongest signal
+    # next to it (3×3 max) is ≈ its coverage: ≈1 inside whatever the shading, a ramp at the rim.
+    pos = np.where(blob > 0, np.maximum(sig, 0.0), 0.0).astype(np.float32)
+    level = float(np.percentile(pos[blob > 0], 90))
+    # The floor keeps noise around the ball from counting as covered.
+    local = np.maximum(cv2.dilate(pos, np.ones((3, 3), np.uint8)), max(0.35 * level, 3.0 * noise))
+    cover = np.minimum(pos / local, 1.0)
+    total = float(cover.sum())
+    if total <= 0:
+        return None
+    cx = float((cover * xs).sum() / total)
+    cy = float((cover * ys).sum() / total)
+    # Radius from the second moments of the coverage weighted by contrast over the ball's level
+    # (the chord profile across the motion has variance r²/4, blurred or not).
     core_px = (sign * cur)[blob > 0]
     ball_level = sign * float(np.percentile(core_px, 90))
     span = sign * (ball_level - bg)
-    cover = np.where(span > 3.0 * noise, sig / np.maximum(span, 1e-6), sig / max(peak, 1e-6))
-    w = np.where(blob > 0, np.clip(cover, 0.0, 1.5), 0.0)
-    total = float(w.sum())
-    if total <= 0:
+    wr = np.where(span > 3.0 * noise, sig / np.maximum(span, 1e-6), sig / max(peak, 1e-6))
+    w = np.where(blob > 0, np.clip(wr, 0.0, 1.5), 0.0)
+    tw = float(w.sum())
+    if tw <= 0:
         return None
-    ys, xs = np.mgrid[0:size, 0:size].astype(np.float64)
-    cx = float((w * xs).sum() / total)
-    cy = float((w * ys).sum() / total)
-    dx, dy = xs - cx, ys - cy
-    cxx = float((w * dx * dx).sum() / total)
-    cyy = float((w * dy * dy).sum() / total)
-    cxy = float((w * dx * dy).sum() / total)
+    mx = float((w * xs).sum() / tw)
+    my = float((w * ys).sum() / tw)
+    dx, dy = xs - mx, ys - my
+    cxx = float((w * dx * dx).sum() / tw)
+    cyy = float((w * dy * dy).sum() / tw)
+    cxy = float((w * dx * dy).sum() / tw)
     lam_min = 0.5 * (cxx + cyy) - math.sqrt(0.25 * (cxx - cyy) ** 2 + cxy * cxy)
     radius = 2.0 * math.sqrt(max(lam_min, 0.0))
     return Refined(u=x0 + cx, v=y0 + cy, radius_px=radius, contrast=peak, snr=peak / noise)

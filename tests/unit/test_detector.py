@@ -1,0 +1,95 @@
+"""Ball detector: sub-pixel refinement on exact renders, motion proposals, the shipped model on held-out scenes."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from appliance.analysis.detector import BallDetector, DetectorParams, ModelError, propose, shipped_model_path
+from appliance.analysis.refine import background_indices, refine_center
+from appliance.errors import UsageError
+
+
+def disc_clip(cx: float, cy: float, r: float, vx: float, n: int = 9, ball: float = 200.0, noise: float = 2.0,
+              blur_px: float = 0.0, seed: int = 0, size: tuple[int, int] = (80, 128)) -> tuple[list[np.ndarray], list[tuple[float, float]]]:
+    """A disc crossing a textured background, 8× supersampled, optionally smeared along x over the exposure."""
+    rng = np.random.default_rng(seed)
+    h, w = size
+    base = 90 + 10 * np.sin(np.arange(w) / 7.0)[None, :] + 8 * np.cos(np.arange(h) / 5.0)[:, None]
+    ss = 6
+    sub = (np.arange(w * ss) + 0.5) / ss - 0.5
+    dy2 = ((np.arange(h * ss) + 0.5) / ss - 0.5 - cy)[:, None] ** 2
+    frames, truth = [], []
+    for k in range(n):
+        x = cx + vx * (k - n // 2)
+        steps = max(1, int(blur_px) + 1)
+        acc = np.zeros((h * ss, w * ss))
+        for s in range(steps):
+            f = s / (steps - 1) - 0.5 if steps > 1 else 0.0
+            acc += (sub[None, :] - (x + f * blur_px)) ** 2 + dy2 <= r * r
+        cov = (acc / steps).reshape(h, ss, w, ss).mean(axis=(1, 3))
+        img = base * (1 - cov) + ball * cov + rng.normal(0, noise, (h, w))
+        frames.append(np.clip(img, 0, 255).astype(np.uint8))
+        truth.append((x, cy))
+    return frames, truth
+
+
+@pytest.mark.parametrize("blur_px", [0.0, 6.0])
+def test_refine_subpixel_centre_and_radius(blur_px: float) -> None:
+    rng = np.random.default_rng(3)
+    errs, rerr = [], []
+    for t in range(10):
+        r = rng.uniform(2.5, 10.0)
+        frames, truth = disc_clip(rng.uniform(56, 72), rng.uniform(34, 46), r, vx=3 * r + blur_px, blur_px=blur_px, seed=t)
+        u0, v0 = truth[4][0] + rng.normal(0, 1.5), truth[4][1] + rng.normal(0, 1.5)
+        res = refine_center(frames, 4, u0, v0)
+        assert res is not None
+        errs.append(np.hypot(res.u - truth[4][0], res.v - truth[4][1]))
+        rerr.append(res.radius_px - r)
+    assert np.sqrt(np.mean(np.square(errs))) < 0.1  # the blurred centroid is the mid-exposure centre
+    assert np.max(np.abs(rerr)) < 0.35  # radius across the motion survives the blur
+
+
+def test_refine_dark_ball_and_empty_patch() -> None:
+    frames, truth = disc_clip(64, 40, 5.0, vx=15, ball=20.0, seed=1)
+    res = refine_center(frames, 4, truth[4][0] + 1, truth[4][1] - 1)
+    assert res is not None and np.hypot(res.u - truth[4][0], res.v - truth[4][1]) < 0.15
+    assert refine_center(frames, 4, 20.0, 20.0) is None  # nothing there but court
+
+
+def test_background_indices_mirror_at_the_ends() -> None:
+    assert background_indices(5, 20) == [1, 3, 7, 9]
+    assert background_indices(0, 20) == [4, 2]
+    assert background_indices(19, 20) == [15, 17]
+    assert background_indices(0, 1) == []
+
+
+def test_proposals_find_the_moving_disc_not_the_static_one() -> None:
+    frames, truth = disc_clip(64, 40, 4.0, vx=12, seed=2)
+    for f in frames:  # a bright static ball-sized patch
+        f[10:18, 110:118] = 230
+    props = propose(frames, (0, 0, 128, 80), DetectorParams())
+    for i in range(1, len(frames) - 1):
+        d = [np.hypot(u - truth[i][0], v - truth[i][1]) for u, v in props[i]]
+        assert d and min(d) < 8.0
+        assert all(np.hypot(u - 114, v - 14) > 12 for u, v in props[i])
+
+
+def test_missing_model_and_bad_frames_are_typed_errors(tmp_path) -> None:
+    with pytest.raises(ModelError) as exc:
+        BallDetector(str(tmp_path / "nope.onnx"))
+    assert exc.value.hint
+    det = BallDetector()
+    with pytest.raises(UsageError):
+        det.detect([])
+    with pytest.raises(UsageError):
+        det.detect([np.zeros((10, 10), np.uint8), np.zeros((12, 10), np.uint8)])
+    with pytest.raises(UsageError):
+        det.detect([np.zeros((10, 10), np.uint8)] * 3, roi=(50, 50, 5, 5))
+
+
+def test_shipped_model_is_in_the_package_and_small() -> None:
+    import os
+
+    path = shipped_model_path()
+    assert os.path.isfile(path) and os.path.getsize(path) < 5 * 1024 * 1024

@@ -1,0 +1,134 @@
+"""Detection quality on held-out renders (seeds never used in training): WASB-style F1 and centre error.
+
+Per frame the top-scoring detection is the detector's answer (as in TrackNet/WASB): a true positive
+when it lies within `tol_px` of the truth, a false positive otherwise (and then the ball, if there
+was one, is also missed). Centre RMSE is over true positives; "unblurred" means the ball travels
+less than one pixel during the exposure.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Iterable
+
+import numpy as np
+
+from appliance.analysis.detector import BallDetector
+from training.dataset import Clip, render_clip
+
+EVAL_SEED0 = 1_000_000  # training uses seeds 0..clips-1
+
+
+@dataclass
+class Tally:
+    tp: int = 0
+    fp: int = 0
+    fn: int = 0
+    sq_err: list[float] = field(default_factory=list)
+    r_err: list[float] = field(default_factory=list)
+
+    def add(self, other: "Tally") -> None:
+        self.tp += other.tp
+        self.fp += other.fp
+        self.fn += other.fn
+        self.sq_err += other.sq_err
+        self.r_err += other.r_err
+
+    @property
+    def precision(self) -> float:
+        return self.tp / max(1, self.tp + self.fp)
+
+    @property
+    def recall(self) -> float:
+        return self.tp / max(1, self.tp + self.fn)
+
+    @property
+    def f1(self) -> float:
+        p, r = self.precision, self.recall
+        return 0.0 if p + r == 0 else 2 * p * r / (p + r)
+
+    @property
+    def rmse_px(self) -> float:
+        return float(np.sqrt(np.mean(self.sq_err))) if self.sq_err else float("nan")
+
+    @property
+    def radius_mae_px(self) -> float:
+        return float(np.mean(np.abs(self.r_err))) if self.r_err else float("nan")
+
+
+@dataclass
+class Report:
+    overall: Tally
+    unblurred: Tally
+    by_blur: dict[str, Tally]
+    by_distance: dict[str, Tally]
+    frames: int
+
+
+BLUR_BINS = ((0.0, 1.0, "<1 px"), (1.0, 4.0, "1-4 px"), (4.0, 1e9, ">=4 px"))
+DIST_BINS = ((0.0, 5000.0, "<5 m"), (5000.0, 8000.0, "5-8 m"), (8000.0, 1e9, ">=8 m"))
+
+
+def _bin(value: float, bins: tuple[tuple[float, float, str], ...]) -> str:
+    for lo, hi, name in bins:
+        if lo <= value < hi:
+            return name
+    return bins[-1][2]
+
+
+def evaluate_clip(detector: BallDetector, clip: Clip, tol_px: float = 4.0) -> list[tuple[Tally, float, float]]:
+    """Per scored frame: its tally, the ball's blur (px) and distance (mm). End frames are skipped
+    (the detector needs a neighbour on each side)."""
+    dets = detector.detect(clip.frames)
+    out: list[tuple[Tally, float, float]] = []
+    for i in range(1, len(clip.frames) - 1):
+        t = Tally()
+        truth = clip.centers[i]
+        top = max(dets[i], key=lambda d: d.score) if dets[i] else None
+        if truth is None:
+            if top is not None:
+                t.fp += 1
+        elif top is None:
+            t.fn += 1
+        else:
+            e = float(np.hypot(top.u - truth[0], top.v - truth[1]))
+            if e <= tol_px:
+                t.tp += 1
+                t.sq_err.append(e * e)
+                t.r_err.append(top.radius_px - float(clip.radii[i] or 0.0))
+            else:
+                t.fp += 1
+                t.fn += 1
+        out.append((t, clip.blur_px[i], clip.distance_mm[i]))
+    return out
+
+
+def evaluate(detector: BallDetector, seeds: Iterable[int], n_frames: int = 12, h264_share: float = 0.5) -> Report:
+    rep = Report(Tally(), Tally(), {b[2]: Tally() for b in BLUR_BINS}, {b[2]: Tally() for b in DIST_BINS}, 0)
+    for s in seeds:
+        clip = render_clip(int(s), n_frames=n_frames, h264_share=h264_share)
+        for t, blur, dist in evaluate_clip(detector, clip):
+            rep.frames += 1
+            rep.overall.add(t)
+            if t.tp + t.fn == 0:
+                continue  # no ball: counts overall only
+            if blur < 1.0:
+                rep.unblurred.add(t)
+            rep.by_blur[_bin(blur, BLUR_BINS)].add(t)
+            rep.by_distance[_bin(dist, DIST_BINS)].add(t)
+    return rep
+
+
+def format_report(rep: Report) -> str:
+    lines = [f"frames {rep.frames}", "group           n    P      R      F1     RMSE px  radius MAE px"]
+
+    def row(name: str, t: Tally) -> str:
+        return f"{name:<14} {t.tp + t.fn:>4}  {t.precision:.3f}  {t.recall:.3f}  {t.f1:.3f}  {t.rmse_px:7.3f}  {t.radius_mae_px:7.3f}"
+
+    lines.append(row("all", rep.overall))
+    lines.append(row("unblurred", rep.unblurred))
+    for k, t in rep.by_blur.items():
+        lines.append(row(f"blur {k}", t))
+    for k, t in rep.by_distance.items():
+        lines.append(row(f"dist {k}", t))
+    return "\n".join(lines)
