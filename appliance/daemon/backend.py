@@ -4,27 +4,54 @@ from __future__ import annotations
 
 from typing import Any
 
+BOX_KEYS = ("state", "port", "firmware", "triggers", "cancels", "reconnects", "heartbeat_age_s", "last_error")
+
+
+def camera_state(c: dict[str, Any]) -> str:
+    text = f"{c['state']}, {c['frames_delivered']} frames, {c['reopens']} reopens"
+    if c.get("last_error") and c["state"] != "streaming":
+        text += f", last error: {c['last_error']}"
+    return text
+
+
+def recorder_line(r: dict[str, Any]) -> str:
+    dropped = (r.get("dropped_by_queue") or 0) + (r.get("dropped_disk_full") or 0)
+    return (f"segment {r.get('segment_path')}, queue {r.get('queue_depth')}/{r.get('queue_capacity')}, "
+            f"written {r.get('frames_written')}, dropped {dropped}, "
+            f"disk free {(r.get('disk_free_bytes') or 0) / 1e9:.1f} GB" + (" DISK FULL" if r.get("disk_full") else ""))
+
+
+def analysis_line(a: dict[str, Any]) -> str:
+    return (f"pid {a['pid']} {'alive' if a['alive'] else 'DOWN'}, busy {a['busy'] or '-'}, "
+            f"queue {a['queue']}/{a['queue_capacity']}, done {a['done']}, restarts {a['restarts']}")
+
+
+def box_fields(box: dict[str, Any]) -> dict[str, Any]:
+    """What both status views show of the button box."""
+    out = {k: box[k] for k in BOX_KEYS if k in box and box[k] is not None}
+    if isinstance(out.get("heartbeat_age_s"), float):
+        out["heartbeat_age_s"] = round(out["heartbeat_age_s"], 1)
+    return out or {"state": "not configured"}
+
 
 class SupervisorBackend:
     def __init__(self, supervisor: Any) -> None:
         self.sup = supervisor
 
     def status(self) -> dict[str, Any]:
+        """The daemon's status in the console's shape: the same facts `courtside status` prints."""
         st = self.sup.status()
         cams = {}
         recording: dict[str, Any] = {}
         for c in st["cameras"]:
             cams[c["name"]] = {"fps": c["fps"], "drops": c["frames_dropped"], "exposure_us": c["exposure_us"],
-                               "gain_db": c["gain_db"], "state": c["state"]}
+                               "gain_db": c["gain_db"], "state": camera_state(c)}
             r = c.get("recorder") or {}
             if r:
-                recording[c["name"]] = (f"segment {r.get('segment_path')}, queue {r.get('queue_depth')}/"
-                                        f"{r.get('queue_capacity')}, disk free {(r.get('disk_free_bytes') or 0) / 1e9:.1f} GB")
-        a = st["analysis"]
-        recording["analysis"] = f"queue {a['queue']}/{a['queue_capacity']}, busy {a['busy'] or '-'}"
-        box = st.get("button_box") or {}
+                recording[c["name"]] = recorder_line(r)
+        recording["analysis"] = analysis_line(st["analysis"])
         return {"armed": st["armed"], "cameras": cams, "recording": recording,
-                "button_box": {k: v for k, v in box.items() if not isinstance(v, (dict, list))},
+                "button_box": box_fields(st.get("button_box") or {}),
                 "last_verdict": self._console_verdict(st.get("last_verdict"))}
 
     def arm(self) -> None:
@@ -51,9 +78,10 @@ class SupervisorBackend:
 
     @staticmethod
     def _console_verdict(v: dict[str, Any] | None) -> dict[str, Any] | None:
-        if not v or v.get("distance_to_line_mm") is None:
-            return None if not v else {"n": v["id"], "call": str(v.get("verdict")), "distance_mm": float("nan"),
-                                       "interval_mm": [float("nan"), float("nan")], "camera": v.get("camera")}
+        if not v:
+            return None
+        if v.get("distance_to_line_mm") is None:  # NO_BOUNCE and the like: no distance to show
+            return {"n": v["id"], "call": str(v.get("verdict") or v.get("state")), "camera": v.get("camera")}
         call = "TOO_CLOSE" if v.get("verdict") == "TOO_CLOSE_TO_CALL" else str(v.get("verdict"))
         return {"n": v["id"], "call": call, "distance_mm": float(v["distance_to_line_mm"]),
                 "interval_mm": list(v.get("ci95_mm") or [0.0, 0.0]), "camera": v.get("camera")}

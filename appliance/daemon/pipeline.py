@@ -7,7 +7,7 @@ from __future__ import annotations
 import logging
 import time
 from pathlib import Path
-from typing import Any, Iterator
+from typing import Any, Callable, Iterator
 
 import numpy as np
 
@@ -63,7 +63,7 @@ def trajectory_samples(b: Any, ball_radius_mm: float, before_s: float = 0.6, aft
     return (int(b.t_ns) + (dt * 1e9).astype(np.int64)), pos
 
 
-def _measure_camera(cfg: Config, cam: CameraConfig, job: AnalysisJob) -> dict[str, Any]:
+def _measure_camera(cfg: Config, cam: CameraConfig, job: AnalysisJob, detector: Callable[[], Any]) -> dict[str, Any]:
     from appliance.analysis.measure import CourtGeometry, measure_frames
     from appliance.recording.reader import extract, wait_until_recorded
 
@@ -79,13 +79,17 @@ def _measure_camera(cfg: Config, cam: CameraConfig, job: AnalysisJob) -> dict[st
     frames = [d.gray for d in decoded]
     t_ns = [int(d.record.t_ns) for d in decoded]
     out: dict[str, Any] = {"camera": cam.name, "frames": len(frames), "complete": bool(recorded),
-                           "t_first_ns": t_ns[0], "t_last_ns": t_ns[-1]}
+                           "t_first_ns": t_ns[0] if t_ns else None, "t_last_ns": t_ns[-1] if t_ns else None}
+    if not frames:
+        out.update(verdict="NOT_MEASURED", reason=f"camera {cam.name} recorded nothing of this moment",
+                   timings_ms=timings)
+        return out
     if not cam.calibration:
         out.update(verdict="NOT_CALIBRATED", reason=f"camera {cam.name} has no calibration", timings_ms=timings)
         return out
     cal = _calibration(cam)
     court = CourtGeometry.from_config(cfg.court)
-    m = measure_frames(frames, t_ns, cal, court, cfg.analysis.method, detector=_get_detector(cfg),
+    m = measure_frames(frames, t_ns, cal, court, cfg.analysis.method, detector=detector(),
                        threads=cfg.analysis.threads, timings=timings)
     timings["total"] = (time.perf_counter() - t0) * 1e3
     out.update(m.to_json())
@@ -105,12 +109,16 @@ def _pick(per_camera: list[dict[str, Any]]) -> dict[str, Any] | None:
 
 
 def run_job(job: AnalysisJob, cfg: Config) -> Iterator[dict[str, Any]]:
+    from appliance.analysis.detector import ModelError
+
     t0 = time.perf_counter()
     cams = [c for c in cfg.cameras if c.name in job.cameras]
     per_camera: list[dict[str, Any]] = []
     for cam in cams:
         try:
-            per_camera.append(_measure_camera(cfg, cam, job))
+            per_camera.append(_measure_camera(cfg, cam, job, lambda: _get_detector(cfg)))
+        except ModelError:
+            raise  # no model, no measurement on any camera: the job fails saying so
         except CourtsideError as exc:
             log_event(log, "camera_not_measured", logging.WARNING, id=job.id, camera=cam.name, error=str(exc))
             per_camera.append({"camera": cam.name, "verdict": "NOT_MEASURED", "reason": exc.message})

@@ -105,24 +105,26 @@ class SimCameras:
 
     def bounces(self, t0_ns: int, t1_ns: int) -> list[TruthBounce]:
         """Each shot's first contact between two sensor times, with the cameras that see it."""
-        t0 = int(self._t0 or 0)
-        out: list[TruthBounce] = []
-        worlds = {n: c.world for n, c in self._cams.items()}
-        if not worlds:
-            return out
-        ref = next(iter(worlds.values()))
-        seen: set[int] = set()
-        for f in ref.flights_between((t0_ns - t0) / 1e9, (t1_ns - t0) / 1e9):
-            if not f.bounces:
-                continue
-            b = f.bounces[0]
-            t_ns = t0 + int(round(b.t_s * 1e9))
-            if not t0_ns <= t_ns <= t1_ns or t_ns in seen:
-                continue
-            seen.add(t_ns)
-            by = tuple(n for n, w in worlds.items() if ball_seen(w, f, b.t_s, fps=w.config.fps))
-            out.append(TruthBounce(t_ns, float(b.x_mm), float(b.y_mm), float(b.y_mm), by))
-        return sorted(out, key=lambda b: b.t_ns)
+        return truth_bounces({n: c.world for n, c in self._cams.items()}, int(self._t0 or 0), t0_ns, t1_ns)
+
+
+def truth_bounces(worlds: dict[str, Any], world_t0_ns: int, t0_ns: int, t1_ns: int) -> list[TruthBounce]:
+    """The first contact of each shot between two sensor times (the worlds show one rally from
+    several viewpoints), and which of them see it."""
+    out: list[TruthBounce] = []
+    if not worlds:
+        return out
+    ref = next(iter(worlds.values()))
+    for f in ref.flights_between((t0_ns - world_t0_ns) / 1e9, (t1_ns - world_t0_ns) / 1e9):
+        if not f.bounces:
+            continue
+        b = f.bounces[0]
+        t_ns = world_t0_ns + int(round(b.t_s * 1e9))
+        if not t0_ns <= t_ns <= t1_ns or any(x.t_ns == t_ns for x in out):
+            continue
+        by = tuple(n for n, w in worlds.items() if ball_seen(w, f, b.t_s, fps=w.config.fps))
+        out.append(TruthBounce(t_ns, float(b.x_mm), float(b.y_mm), float(b.y_mm), by))
+    return sorted(out, key=lambda b: b.t_ns)
 
 
 def write_sim_calibration(cam: CameraConfig, path: str | Path, seed: int = 0, world: Any = None) -> Any:
@@ -156,3 +158,57 @@ def default_sim() -> SimCameras:
     if _default is None:
         _default = SimCameras()
     return _default
+
+
+class SimButtonBridge:
+    """trigger.port = "sim": the virtual button box (hw_mocks) on a pty inside the daemon, with the
+    real ButtonBridge on its tty; `press()` presses its button (the daemon's `press` for tests)."""
+
+    def __init__(self, bridge_factory: Any, directory: str | None = None) -> None:
+        import tempfile
+
+        from hw_mocks.button_box import VirtualButtonBox
+
+        self.box = VirtualButtonBox(directory or tempfile.mkdtemp(prefix="courtside-sim-box-"))
+        self.bridge = bridge_factory(self.box.path)
+        log_event(log, "sim_button_box", path=self.box.path)
+
+    def start(self) -> None:
+        self.box.start()
+        self.bridge.start()
+
+    def stop(self) -> None:
+        self.bridge.stop()
+        self.box.stop()
+
+    def press(self, hold_ms: int = 60) -> None:
+        self.box.press(hold_ms=hold_ms)
+
+    def set_led(self, pattern: str) -> None:
+        self.bridge.set_led(pattern)
+
+    def status(self) -> Any:
+        return self.bridge.status()
+
+
+class SimConsole:
+    """console.port = "sim": the console on a pty whose tty (logged, and in status) a terminal
+    program opens: `picocom /dev/pts/N`."""
+
+    def __init__(self, console_factory: Any) -> None:
+        from hw_mocks.console_pty import ConsolePty
+
+        self.pty = ConsolePty()
+        self.console = console_factory(self.pty.master_fd)
+        self.tty_path = self.pty.tty_path
+        log_event(log, "sim_console", tty=self.tty_path)
+
+    def start(self) -> None:
+        self.console.start()
+
+    def stop(self) -> None:
+        self.console.stop()
+        self.pty.close()
+
+    def write(self, data: bytes) -> None:
+        self.console.write(data)

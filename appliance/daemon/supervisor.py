@@ -95,6 +95,7 @@ class Supervisor:
         self._started_mono = time.monotonic()
         self.recent = _RecentLog()
         self.rejected_triggers = 0
+        self._dropped: dict[str, int] = {}
         self.listeners: list[Callable[[str, dict[str, Any]], None]] = []  # (kind, payload) for tests/console
 
     # ------------------------------------------------------------------ lifecycle
@@ -226,6 +227,7 @@ class Supervisor:
             self.reload()
         self.worker.check()
         self._dispatch()
+        self._note_drops()
         healthy, summary = self.health()
         if not self._ready_sent:
             streaming = all(s.ever_streamed.is_set() for s in self.captures.values())
@@ -237,6 +239,16 @@ class Supervisor:
             self.notifier.status(summary)
         if healthy and self.notifier.watchdog_due():
             self.notifier.watchdog()
+
+    def _note_drops(self) -> None:
+        """A camera that lost frames says so in the log (and the console's `log`), once per tick."""
+        for name, svc in self.captures.items():
+            st = svc.status()
+            before = self._dropped.get(name, 0)
+            if st.frames_dropped > before:
+                log_event(log, "camera_dropped_frames", logging.WARNING, camera=name,
+                          dropped=st.frames_dropped - before, total=st.frames_dropped)
+            self._dropped[name] = st.frames_dropped
 
     def health(self) -> tuple[bool, str]:
         """(every part alive and progressing, one-line STATUS text)."""
@@ -447,7 +459,8 @@ class Supervisor:
             "uptime_s": round(time.monotonic() - self._started_mono, 1), "config": self.cfg.source,
             "cameras": cams,
             "button_box": bridge if self.cfg.trigger.port else {"state": "not configured"},
-            "console": {"port": self.cfg.console.port or None, "running": self.console is not None},
+            "console": {"port": self.cfg.console.port or None, "running": self.console is not None,
+                        **({"tty": self.console.tty_path} if hasattr(self.console, "tty_path") else {})},
             "analysis": {"pid": self.worker.pid, "alive": self.worker.alive,
                          "busy": self.worker.current.id if self.worker.current else None,
                          "queue": len(queue_ids), "queue_ids": queue_ids, "queue_capacity": self.cfg.analysis.max_queue,
@@ -550,11 +563,22 @@ def _verdict_line(trigger_id: int, result: dict[str, Any]) -> str:
 def _default_bridge_factory(trigger_cfg: Any, on_trigger: Callable[[Any], None], on_cancel: Callable[[Any], None]) -> Any:
     from firmware_bridge.bridge import ButtonBridge
 
-    return ButtonBridge(trigger_cfg.port, on_trigger=on_trigger, on_cancel=on_cancel, baud=trigger_cfg.baud,
-                        heartbeat_timeout_s=trigger_cfg.heartbeat_timeout_s)
+    def make(port: str) -> Any:
+        return ButtonBridge(port, on_trigger=on_trigger, on_cancel=on_cancel, baud=trigger_cfg.baud,
+                            heartbeat_timeout_s=trigger_cfg.heartbeat_timeout_s)
+
+    if trigger_cfg.port == "sim":  # simulation on request: the virtual box on a pty
+        from appliance.daemon.sim import SimButtonBridge
+
+        return SimButtonBridge(make)
+    return make(trigger_cfg.port)
 
 
 def _default_console_factory(console_cfg: Any, backend: Any) -> Any:
     from appliance.console import Console
 
+    if console_cfg.port == "sim":  # a pty; its tty is logged for picocom
+        from appliance.daemon.sim import SimConsole
+
+        return SimConsole(lambda fd: Console(fd, backend, baud=console_cfg.baud))
     return Console(console_cfg.port, backend, baud=console_cfg.baud)

@@ -218,3 +218,62 @@ def test_stop_closes_every_segment_decodable(tmp_path: Path) -> None:
         assert out.returncode == 0 and out.stderr.strip() == "", out.stderr
         assert int(out.stdout.split()[0]) > 10
     assert not (tmp_path / "d.sock").exists()
+
+
+# ---------------------------------------------------------------------------- on the synthetic court
+from appliance.analysis.verdict import TOO_CLOSE, true_call  # noqa: E402
+from tests.e2e.rig import Rig, model_available  # noqa: E402
+
+needs_model = pytest.mark.skipif(not model_available(), reason="the ball detector model is not built yet (make model)")
+RALLIES = 10
+TOLERANCE_MM = 10.0
+
+
+@needs_model
+def test_ten_rallies_pressed_on_the_button_are_all_called_right(tmp_path: Path) -> None:
+    with Rig(tmp_path) as rig:
+        truths = []
+        earliest = None
+        for _ in range(RALLIES):
+            b = rig.next_bounce(earliest)
+            rig.press_after(b)
+            truths.append(b)
+            earliest = b.t_ns + int(1e9)
+        verdicts = rig.wait_kind("verdict", RALLIES, 90)
+        rig.wait_kind("replay", RALLIES, 60)
+        st = rig.sup.status()
+    triggers = rig.payloads("trigger")
+    assert [t["source"] for t in triggers] == ["button"] * RALLIES
+    court = rig.cfg.court
+    problems = []
+    for truth, v in zip(truths, sorted(verdicts, key=lambda v: v["id"])):
+        d = v.get("distance_to_line_mm")
+        want = true_call(truth.distance_to_line_mm, court.line_width_mm, court.contact_radius_mm, court.line_touch)
+        if d is None:
+            problems.append(f"#{v['id']}: {v['verdict']} ({v.get('reason')}); truth {truth.distance_to_line_mm:+.1f} mm")
+            continue
+        lo, hi = v["ci95_mm"]
+        ok_call = v["verdict"] == want or (v["verdict"] == TOO_CLOSE and lo <= truth.distance_to_line_mm <= hi)
+        if not ok_call or abs(d - truth.distance_to_line_mm) > TOLERANCE_MM:
+            problems.append(f"#{v['id']}: {v['verdict']} {d:+.1f} mm [{lo:+.1f}, {hi:+.1f}] by {v['camera']}; "
+                            f"truth {want} {truth.distance_to_line_mm:+.1f} mm at x={truth.x_mm:.0f} seen by {truth.seen_by}")
+    assert not problems, "\n".join(problems)
+    # No frame dropped by capture, none by the recorders.
+    for c in st["cameras"]:
+        assert c["frames_dropped"] == 0, c
+        assert c["recorder"]["dropped_by_queue"] == 0 and c["recorder"]["dropped_disk_full"] == 0, c["recorder"]
+    # events.jsonl: one durable verdict per press with everything a reviewer needs, and its replay.
+    events = read_events(tmp_path / "out")
+    by_kind: dict[str, list[dict[str, Any]]] = {}
+    for e in events:
+        by_kind.setdefault(e["kind"], []).append(e)
+    assert [e["id"] for e in by_kind["verdict"]] == [v["id"] for v in sorted(verdicts, key=lambda v: v["id"])]
+    for e, truth in zip(by_kind["verdict"], truths):
+        assert e["source"] == "button"
+        assert abs(e["t_trigger_ns"] - (truth.t_ns + int(0.25e9))) < 20_000_000  # the press time, not arrival
+        for key in ("camera", "verdict", "distance_to_line_mm", "ci95_mm", "timings_ms", "report", "replay", "cameras"):
+            assert e.get(key) is not None, (key, e)
+        assert Path(e["report"]).stat().st_size > 0
+        assert {c["camera"] for c in e["cameras"]} == {"a", "b"}
+    assert sorted(e["id"] for e in by_kind["replay"]) == [e["id"] for e in by_kind["verdict"]]
+    assert all(Path(e["path"]).stat().st_size > 0 for e in by_kind["replay"])

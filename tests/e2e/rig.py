@@ -1,0 +1,138 @@
+"""The appliance on simulated hardware for end-to-end tests: the real Supervisor (recorders,
+analysis process, status socket, button bridge, console) with MockCameras on one synthetic rally,
+the virtual button box on a pty and the console cable on a pty. The truth of every bounce comes
+from the world, mapped onto the sensor clock through the cameras' shared world origin.
+"""
+
+from __future__ import annotations
+
+import json
+import threading
+import time
+from pathlib import Path
+from typing import Any, Callable
+
+from appliance.analysis.detector import shipped_model_path
+from appliance.config import Config, load_config
+from appliance.daemon.notify import Notifier
+from appliance.daemon.sim import SimCameras, TruthBounce, write_sim_calibration
+from appliance.daemon.supervisor import Supervisor
+from drivers.base import monotonic_ns
+
+SEED = 2  # a rally whose first shots are all seen by camera a, b or both (see sim.ball_seen)
+PRESS_AFTER_S = 0.25
+
+
+def until(cond: Callable[[], Any], timeout_s: float, what: str = "condition") -> Any:
+    deadline = time.monotonic() + timeout_s
+    while True:
+        value = cond()
+        if value:
+            return value
+        if time.monotonic() > deadline:
+            raise AssertionError(f"{what} not reached within {timeout_s:g} s")
+        time.sleep(0.05)
+
+
+def toml_text(data: dict[str, Any]) -> str:
+    lines: list[str] = []
+    for cam in data.get("cameras", []):
+        lines.append("[[cameras]]")
+        for k, v in cam.items():
+            if isinstance(v, dict):
+                lines.append(f"{k} = {{ " + ", ".join(f"{kk} = {json.dumps(vv)}" for kk, vv in v.items()) + " }")
+            else:
+                lines.append(f"{k} = {json.dumps(v)}")
+    for section, body in data.items():
+        if section == "cameras":
+            continue
+        lines.append(f"[{section}]")
+        lines += [f"{k} = {json.dumps(v)}" for k, v in body.items()]
+    return "\n".join(lines) + "\n"
+
+
+def sim_config(tmp: Path, epoch_ns: int, *, cameras: tuple[str, ...] = ("a", "b"), button: str = "",
+               console: str = "", period_s: float = 2.5, before_s: float = 1.0, after_s: float = 0.3,
+               replay: bool = True) -> dict[str, Any]:
+    return {
+        "cameras": [{"name": n, "driver": "mock", "width": 640, "height": 360, "fps": 50.0,
+                     "calibration": str(tmp / f"calib_{n}.json"),
+                     "sim": {"preset": "rally", "seed": SEED, "viewpoint": n, "period_s": period_s,
+                             "world_t0_ns": epoch_ns}} for n in cameras],
+        "recording": {"dir": str(tmp / "rec"), "segment_s": 30.0, "preset": "ultrafast"},
+        "trigger": {"port": button, "before_s": before_s, "after_s": after_s},
+        "console": {"port": console},
+        "analysis": {"max_queue": 16},
+        "outputs": {"dir": str(tmp / "out"), "replay": replay, "replay_width": 320, "replay_height": 180,
+                    "replay_fps": 25.0},
+        "daemon": {"socket": str(tmp / "d.sock"), "watchdog_no_frames_s": 1.0, "reopen_backoff_max_s": 1.0},
+    }
+
+
+def model_available() -> bool:
+    return Path(shipped_model_path()).is_file()
+
+
+class Rig:
+    """`with Rig(tmp) as rig:` the daemon runs in a thread; press the virtual button with `press_after`."""
+
+    def __init__(self, tmp: Path, **kw: Any) -> None:
+        from hw_mocks.button_box import VirtualButtonBox
+        from hw_mocks.console_pty import ConsolePty
+
+        self.tmp = tmp
+        (tmp / "dev").mkdir(exist_ok=True)
+        self.box = VirtualButtonBox(tmp / "dev", seed=1)
+        self.cable = ConsolePty()
+        self.epoch_ns = monotonic_ns()
+        self.data = sim_config(tmp, self.epoch_ns, button=self.box.path, console=self.cable.tty_path, **kw)
+        self.cfg_path = tmp / "courtside.toml"
+        self.cfg_path.write_text(toml_text(self.data))
+        self.cfg: Config = load_config(self.cfg_path)
+        for cam in self.cfg.cameras:  # the installer's calibration: court marks, 0.5 px clicks
+            write_sim_calibration(cam, cam.calibration)
+        self.sim = SimCameras(self.epoch_ns)
+        self.sup = Supervisor(self.cfg, opener=self.sim.opener, notifier=Notifier(address=""))
+        self.seen: list[tuple[float, str, dict[str, Any]]] = []
+        self.sup.listeners.append(lambda kind, p: self.seen.append((time.monotonic(), kind, p)))
+        self.thread = threading.Thread(target=self.sup.run, name="supervisor", daemon=True)
+        self.sock = str(tmp / "d.sock")
+
+    def __enter__(self) -> "Rig":
+        self.box.start()
+        self.thread.start()
+        until(lambda: len(self.sup.captures) == len(self.cfg.cameras)
+              and all(s.ever_streamed.is_set() for s in self.sup.captures.values()), 20, "cameras streaming")
+        until(lambda: self.sup.bridge is not None and self.sup.bridge.status().connected, 10, "button box connected")
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.sup.request_stop()
+        self.thread.join(40)
+        self.box.stop()
+        self.cable.close()
+        assert not self.thread.is_alive(), "the supervisor did not stop"
+
+    # ------------------------------------------------------------------ the rally
+    def next_bounce(self, earliest_ns: int | None = None) -> TruthBounce:
+        """The next bounce some camera sees, late enough that its whole window is recorded."""
+        start = earliest_ns or monotonic_ns() + int((self.cfg.trigger.before_s - PRESS_AFTER_S + 0.1) * 1e9)
+        for b in self.sim.bounces(start, start + int(60e9)):
+            if b.seen_by:
+                return b
+        raise AssertionError("no visible bounce in the next minute")
+
+    def press_after(self, b: TruthBounce, delay_s: float = PRESS_AFTER_S) -> int:
+        """Press the button `delay_s` after the bounce; returns the press time (sensor clock)."""
+        t = b.t_ns + int(delay_s * 1e9)
+        while monotonic_ns() < t:
+            time.sleep(0.002)
+        self.box.press()
+        return t
+
+    def payloads(self, kind: str) -> list[dict[str, Any]]:
+        return [p for _, k, p in self.seen if k == kind]
+
+    def wait_kind(self, kind: str, n: int, timeout_s: float) -> list[dict[str, Any]]:
+        until(lambda: len(self.payloads(kind)) >= n, timeout_s, f"{n} {kind} messages")
+        return self.payloads(kind)

@@ -1,0 +1,168 @@
+"""Faults on the synthetic court: a press during an analysis, a camera unplugged mid-rally, the
+button box unplugged and replugged, and SIGHUP/SIGTERM to a real `courtside run` process."""
+
+from __future__ import annotations
+
+import os
+import re
+import shutil
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+from typing import Any
+
+import pytest
+
+from appliance.analysis.verdict import TOO_CLOSE, true_call
+from appliance.daemon.status_socket import DaemonNotRunning, request
+from appliance.daemon.sim import write_sim_calibration
+from appliance.config import load_config
+from appliance.outputs.events import read_events
+from drivers.base import monotonic_ns
+from tests.e2e.rig import Rig, model_available, sim_config, toml_text, until
+
+ROOT = Path(__file__).resolve().parents[2]
+needs_model = pytest.mark.skipif(not model_available(), reason="the ball detector model is not built yet (make model)")
+
+
+def _finished(rig: Rig) -> list[dict[str, Any]]:
+    return rig.payloads("verdict") + rig.payloads("error")
+
+
+def _assert_right(rig: Rig, v: dict[str, Any], truth: Any) -> None:
+    court = rig.cfg.court
+    want = true_call(truth.distance_to_line_mm, court.line_width_mm, court.contact_radius_mm, court.line_touch)
+    d = v.get("distance_to_line_mm")
+    assert d is not None, v
+    lo, hi = v["ci95_mm"]
+    assert v["verdict"] == want or (v["verdict"] == TOO_CLOSE and lo <= truth.distance_to_line_mm <= hi), (v, truth)
+    assert abs(d - truth.distance_to_line_mm) <= 10.0, (v, truth)
+
+
+def test_a_press_during_an_analysis_is_queued_and_served_after_it(tmp_path: Path) -> None:
+    with Rig(tmp_path, replay=False) as rig:
+        b = rig.next_bounce()
+        rig.press_after(b)
+        first = until(lambda: rig.payloads("trigger"), 5, "first trigger")[0]
+        until(lambda: rig.sup.worker.busy, 5, "analysis busy")
+        rig.box.press()  # while #1 is being analysed
+        second = until(lambda: rig.payloads("trigger")[1:], 5, "second trigger")[0]
+        assert rig.sup.worker.busy and rig.sup.worker.current.id == first["id"]
+        assert second["position"] == 2  # behind the running analysis, not lost
+        until(lambda: len(_finished(rig)) >= 2, 60, "both triggers served")
+    done = [m["id"] for _, k, m in rig.seen if k in ("verdict", "error")]
+    assert done == [first["id"], second["id"]]
+    events = [e for e in read_events(tmp_path / "out") if e["kind"] == "verdict"]
+    assert [e["id"] for e in events] == done
+    assert events[1]["t_trigger_ns"] > events[0]["t_trigger_ns"]
+    assert all(e["source"] == "button" for e in events)
+
+
+@needs_model
+def test_a_camera_unplugged_mid_rally_is_reopened_and_the_next_trigger_is_right(tmp_path: Path) -> None:
+    with Rig(tmp_path, replay=False) as rig:
+        cam = rig.sim.camera("a")
+        time.sleep(0.5)
+        cam.unplug()  # mid-rally: the shot in flight is lost to camera a
+        until(lambda: rig.sup.captures["a"].status().state == "reconnecting", 5, "a reconnecting")
+        assert "reconnecting: a" in request(rig.sock, "status")["summary"]
+        time.sleep(0.8)
+        cam.replug()
+        until(lambda: rig.sup.captures["a"].status().reopens == 1 and rig.sup.captures["a"].healthy, 10, "a reopened")
+        b = rig.next_bounce()
+        rig.press_after(b)
+        (v,) = until(lambda: _finished(rig), 60, "verdict")
+        st = request(rig.sock, "status")
+    cam_a = next(c for c in st["cameras"] if c["name"] == "a")
+    assert cam_a["recorder"]["segments_started"] == 2  # recording went on in a new segment
+    ev = next(e for e in read_events(tmp_path / "out") if e.get("id") == v["id"])
+    assert {c["camera"]: c["frames"] > 0 for c in ev["cameras"]} == {"a": True, "b": True}
+    _assert_right(rig, v, b)
+
+
+def test_the_button_box_unplugged_and_replugged_still_triggers(tmp_path: Path) -> None:
+    with Rig(tmp_path, replay=False) as rig:
+        rig.box.unplug()
+        until(lambda: not rig.sup.bridge.status().connected, 5, "box lost")
+        assert request(rig.sock, "status")["button_box"]["connected"] is False
+        time.sleep(0.5)
+        rig.box.replug()
+        until(lambda: rig.sup.bridge.status().connected, 10, "box back")
+        assert rig.sup.bridge.status().reconnects == 1
+        b = rig.next_bounce()
+        t_press = rig.press_after(b)
+        (trig,) = until(lambda: rig.payloads("trigger"), 5, "trigger from the replugged box")
+        assert trig["source"] == "button"
+        until(lambda: _finished(rig), 60, "trigger served")
+    ev = next(e for e in read_events(tmp_path / "out") if e["kind"] == "verdict")
+    assert abs(ev["t_trigger_ns"] - t_press) < 20_000_000  # press time on the host clock after the reboot
+
+
+def _probe_frames(path: Path) -> int:
+    out = subprocess.run(["ffprobe", "-v", "error", "-count_frames", "-select_streams", "v:0", "-show_entries",
+                          "stream=nb_read_frames", "-of", "csv=p=0", str(path)],
+                         capture_output=True, text=True, timeout=60)
+    assert out.returncode == 0 and out.stderr.strip() == "", (path, out.stderr)
+    return int(out.stdout.split()[0])
+
+
+@pytest.mark.skipif(shutil.which("ffprobe") is None, reason="ffprobe not installed")
+def test_sighup_and_sigterm_on_a_real_courtside_run(tmp_path: Path) -> None:
+    from hw_mocks.console_pty import ConsolePty
+
+    cable = ConsolePty()
+    data = sim_config(tmp_path, monotonic_ns(), cameras=("a",), console=cable.tty_path, replay=False)
+    cfg_path = tmp_path / "courtside.toml"
+    cfg_path.write_text(toml_text(data))
+    for cam in load_config(cfg_path).cameras:
+        write_sim_calibration(cam, cam.calibration)
+    sock = data["daemon"]["socket"]
+    log = open(tmp_path / "daemon.log", "w")
+    proc = subprocess.Popen([sys.executable, "-m", "appliance.cli", "--config", str(cfg_path), "run"],
+                            cwd=ROOT, stdout=log, stderr=subprocess.STDOUT, env=dict(os.environ))
+    operator = cable.operator(timeout_s=10)
+    try:
+        def streaming() -> bool:
+            try:
+                return request(sock, "status")["cameras"][0]["state"] == "streaming"
+            except DaemonNotRunning:
+                return proc.poll() is not None
+        until(streaming, 30, "daemon streaming")
+        assert proc.poll() is None
+        time.sleep(1.0)
+        # `courtside status` and the console's `status` show the same facts.
+        cli = subprocess.run([sys.executable, "-m", "appliance.cli", "status", "--socket", sock],
+                             cwd=ROOT, capture_output=True, text=True, timeout=30)
+        assert cli.returncode == 0, cli.stderr
+        operator.send("status\r")
+        operator.expect(r"last verdict:[^\r\n]*")
+        console = operator.before + operator.match.group(0)
+        for pattern in (r"camera a \[streaming, \d+ frames, 0 reopens\]: [\d.]+ fps, 0 dropped, "
+                        r"shutter 1/500 s \(2000 us\), gain 0\.0 dB",
+                        r"written \d+, dropped 0", r"queue 0/16, done 0, restarts 0", r"last verdict: none yet"):
+            assert re.search(pattern, cli.stdout), (pattern, cli.stdout)
+            assert re.search(pattern, console), (pattern, console)
+        # SIGHUP: a new shutter applies live, the recording goes on in the same segment.
+        data["cameras"][0]["exposure_us"] = 1000.0
+        cfg_path.write_text(toml_text(data))
+        proc.send_signal(signal.SIGHUP)
+        until(lambda: request(sock, "status")["cameras"][0]["exposure_us"] == 1000.0, 10, "exposure reloaded")
+        st = request(sock, "status")["cameras"][0]
+        assert st["reopens"] == 0 and st["recorder"]["segments_started"] == 1
+        time.sleep(0.5)
+        proc.send_signal(signal.SIGTERM)  # during recording
+        assert proc.wait(30) == 0
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait(10)
+        log.close()
+        cable.close()
+    segs = sorted((tmp_path / "rec" / "a").glob("*.ts"))
+    assert segs
+    assert all(_probe_frames(s) > 10 for s in segs)
+    assert not Path(sock).exists()
+    text = (tmp_path / "daemon.log").read_text()
+    assert "config_reloaded" in text and "daemon_stopped" in text and "Traceback" not in text
