@@ -1,9 +1,19 @@
 """Read frames back out of the recording, also from the segment still being written.
 
 `extract()` finds the segments whose index overlaps the window, holds them (shared flock, so the
-ring cannot delete them), and for each one opens the TS at the byte offset of the keyframe at or
-before the window, reading only up to the end of the last frame it needs (which, in the live
-segment, is always inside the part already written: records are appended after their bytes).
+ring cannot delete them), and for each one reads the TS from the byte offset of the keyframe at or
+before the window up to the end of the last frame it needs (which, in the live segment, is always
+inside the part already written: records are appended after their bytes).
+
+Where the time goes, and what keeps it short (bench/bench_recorder.py measures it):
+- indexes: summaries (three small reads) pick the segments, newest first, stopping at the first
+  one older than the window; whole indexes come from a cache that reads only what was appended;
+- no probing: the bytes are split into H.264 access units by `tsdemux` (the index already says
+  where every frame is) and fed to a bare h264 CodecContext, instead of `av.open`, whose
+  stream-info probe decodes the keyframe a second time;
+- decoding: from the keyframe only up to the last frame wanted, slice threads;
+- gray: a view of the decoded frame's Y plane (the frame stays alive with it), no conversion
+  and no copy.
 """
 
 from __future__ import annotations
@@ -21,13 +31,19 @@ import numpy as np
 
 from appliance.log import log_event
 from appliance.recording.errors import IndexCorrupt, NoRecording
-from appliance.recording.index import IndexRecord, SegmentIndex, current_boot_id, read_index, read_last_record
+from appliance.recording.index import IndexRecord, SegmentIndex, current_boot_id, read_last_record
+from appliance.recording.indexcache import DEFAULT_CACHE, IndexCache
 from appliance.recording.segments import SegmentFiles, camera_dir, hold, list_segments
+from appliance.recording.tsdemux import access_units
 
 log = logging.getLogger("appliance.recording.reader")
 
 TS_PACKET = 188
-_OPEN_OPTIONS = {"probesize": "32768", "analyzeduration": "0"}
+_OPEN_OPTIONS = {"probesize": "32768", "analyzeduration": "0"}  # for av.open (clips remux with it)
+# Slice threads: a zerolatency stream has a slice per x264 thread, so one frame decodes on both
+# cores with no added delay; frame threads hold frames back and, on a busy 2-core box (the
+# encoders run beside the reader), measured no faster over a 3 s window.
+DECODE_THREADS = "SLICE"
 
 
 @dataclass(slots=True)
@@ -70,40 +86,72 @@ class BoundedReader:
         return data
 
 
-def plan_window(recordings_dir: str | os.PathLike[str], camera: str, t_from_ns: int, t_to_ns: int) -> list[WindowPart]:
-    """Which segments and records cover [t_from_ns, t_to_ns] (this boot's recordings only)."""
+def plan_window(
+    recordings_dir: str | os.PathLike[str],
+    camera: str,
+    t_from_ns: int,
+    t_to_ns: int,
+    *,
+    by_wall: bool = False,
+    cache: IndexCache = DEFAULT_CACHE,
+) -> list[WindowPart]:
+    """Which segments and records cover the window, oldest first.
+
+    By default the window is on the sensor clock (CLOCK_MONOTONIC), which only this boot's
+    segments share. With `by_wall` it is CLOCK_REALTIME (the records' wall_ns), over every boot's
+    segments: how `courtside clip` reaches recordings made before a restart of the box."""
     parts = []
     boot = current_boot_id()
-    for seg in list_segments(camera_dir(recordings_dir, camera)):
+    key = "wall_ns" if by_wall else "t_ns"
+    for seg in reversed(list_segments(camera_dir(recordings_dir, camera))):
         try:
-            idx = read_index(seg.idx)
+            summary = cache.summary(seg.idx)
+        except FileNotFoundError:
+            continue
         except (OSError, IndexCorrupt) as exc:
             log_event(log, "segment_skipped", logging.WARNING, path=str(seg.ts), reason=str(exc))
             continue
-        if idx.header.boot_id != boot or not len(idx):
+        if summary is None or (not by_wall and summary.header.boot_id != boot):
             continue
-        t = idx.records["t_ns"]
-        if t[-1] < t_from_ns or t[0] > t_to_ns:
+        first, last = int(summary.first[key]), int(summary.last[key])
+        if last < t_from_ns:
+            if not by_wall:
+                break  # one boot's sensor clock only grows with the segment number: the rest is older
+            continue  # the wall clock may have been stepped between boots: look at every segment
+        if first > t_to_ns:
             continue
-        wanted = int(np.searchsorted(t, t_from_ns, "left"))
-        stop = int(np.searchsorted(t, t_to_ns, "right"))
-        if wanted >= stop:
+        try:
+            idx = cache.get(seg.idx)
+        except (OSError, IndexCorrupt) as exc:
+            log_event(log, "segment_skipped", logging.WARNING, path=str(seg.ts), reason=str(exc))
             continue
-        keys = idx.keyframes
-        before = keys[keys <= wanted]
-        first = int(before[-1]) if len(before) else 0
-        parts.append(WindowPart(seg, idx, first, wanted, stop))
+        part = _part(seg, idx, idx.records[key], t_from_ns, t_to_ns)
+        if part is not None:
+            parts.append(part)
+    parts.reverse()
     return parts
 
 
+def _part(seg: SegmentFiles, idx: SegmentIndex, t: np.ndarray, t_from_ns: int, t_to_ns: int) -> WindowPart | None:
+    inside = np.flatnonzero((t >= t_from_ns) & (t <= t_to_ns))  # a mask: wall_ns may step back
+    if not len(inside):
+        return None
+    wanted, stop = int(inside[0]), int(inside[-1]) + 1
+    keys = idx.keyframes
+    before = keys[keys <= wanted]
+    first = int(before[-1]) if len(before) else 0
+    return WindowPart(seg, idx, first, wanted, stop)
+
+
 def extract(
-    recordings_dir: str | os.PathLike[str], camera_name: str, t_from_ns: int, t_to_ns: int
+    recordings_dir: str | os.PathLike[str], camera_name: str, t_from_ns: int, t_to_ns: int, *, by_wall: bool = False
 ) -> list[DecodedFrame]:
-    """Decoded gray frames with sensor time in [t_from_ns, t_to_ns], oldest first.
+    """Decoded gray frames with sensor time in [t_from_ns, t_to_ns], oldest first (with `by_wall`
+    the window is wall-clock ns, over every boot's segments; see plan_window).
 
     Raises NoRecording when no recorded frame falls in the window. A corrupt or truncated
     segment is skipped with a warning (its frames are missing from the result)."""
-    parts = plan_window(recordings_dir, camera_name, t_from_ns, t_to_ns)
+    parts = plan_window(recordings_dir, camera_name, t_from_ns, t_to_ns, by_wall=by_wall)
     out: list[DecodedFrame] = []
     with ExitStack() as stack:
         held = [(p, _open_held(p.seg, stack)) for p in parts]
@@ -149,18 +197,32 @@ def clip_to_file(part: WindowPart, fd: int) -> WindowPart | None:
     return WindowPart(part.seg, part.index, part.first, part.wanted, stop)
 
 
+def read_span(fd: int, start: int, end: int) -> bytes:
+    """The TS bytes [start, end) of a held segment (one pread; the index says where frames are)."""
+    data = os.pread(fd, end - start, start)
+    if len(data) != end - start:
+        raise ValueError(f"segment shorter than its index ({start + len(data)} < {end} bytes)")
+    return data
+
+
 def _decode_part(part: WindowPart, fd: int) -> Iterator[DecodedFrame]:
     clipped = clip_to_file(part, fd)
     if clipped is None:
         return
     part = clipped
-    end = part.end_offset
     recs = part.index.records
     by_pts = {int(p): i for i, p in enumerate(recs["pts"][part.first : part.stop], start=part.first)}
-    with av.open(BoundedReader(fd, part.start_offset, end), format="mpegts", options=_OPEN_OPTIONS) as container:
-        stream = container.streams.video[0]
-        stream.thread_type = "AUTO"
-        for frame in container.decode(stream):
+    units = access_units(read_span(fd, part.start_offset, part.end_offset))
+    ctx = av.CodecContext.create("h264", "r")
+    ctx.thread_type = DECODE_THREADS
+    packets = []
+    for unit in units:
+        packet = av.Packet(unit.data)
+        packet.pts = unit.pts
+        packets.append(packet)
+    packets.append(None)  # flush: frame threads hold the last frames back
+    for packet in packets:
+        for frame in ctx.decode(packet):
             i = by_pts.get(frame.pts)
             if i is None or i < part.wanted:
                 continue
@@ -170,22 +232,24 @@ def _decode_part(part: WindowPart, fd: int) -> Iterator[DecodedFrame]:
 
 
 def _luma(frame: av.VideoFrame) -> np.ndarray:
+    """The Y plane as a (h, w) uint8 view; the array keeps the decoded frame alive (no copy)."""
     plane = frame.planes[0]
     h, w = frame.height, frame.width
-    return np.frombuffer(plane, np.uint8).reshape(h, plane.line_size)[:, :w].copy()
+    return np.frombuffer(plane, np.uint8).reshape(h, plane.line_size)[:, :w]
 
 
-def latest_record(recordings_dir: str | os.PathLike[str], camera: str) -> IndexRecord | None:
-    """The newest indexed frame of a camera (this boot), or None."""
+def latest_record(
+    recordings_dir: str | os.PathLike[str], camera: str, *, any_boot: bool = False
+) -> IndexRecord | None:
+    """The newest indexed frame of a camera (this boot's unless `any_boot`), or None."""
     boot = current_boot_id()
     for seg in reversed(list_segments(camera_dir(recordings_dir, camera))):
         try:
-            rec = read_last_record(seg.idx)
-            hdr = read_index(seg.idx).header if rec is not None else None
+            summary = DEFAULT_CACHE.summary(seg.idx)
         except (OSError, IndexCorrupt):
             continue
-        if rec is not None and hdr is not None and hdr.boot_id == boot:
-            return rec
+        if summary is not None and (any_boot or summary.header.boot_id == boot):
+            return IndexRecord.from_row(summary.last)
     return None
 
 

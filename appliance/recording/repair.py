@@ -22,6 +22,7 @@ from appliance.recording.index import (
     FLAG_KEY, PTS_HZ, IndexRecord, SegmentIndex, parse_index, write_index_file,
 )
 from appliance.recording.segments import SegmentFiles, try_exclusive
+from appliance.recording.tsdemux import find_pids, pes_pts
 
 log = logging.getLogger("appliance.recording.repair")
 
@@ -58,7 +59,7 @@ def scan_ts(data: bytes) -> tuple[list[ScannedFrame], int]:
         pk = pk[:n]
     pid = ((pk[:, 1].astype(np.int32) & 0x1F) << 8) | pk[:, 2]
     pusi = (pk[:, 1] & 0x40) != 0
-    pmt_pid, video_pid = _find_pids(pk, pid, pusi)
+    pmt_pid, video_pid = find_pids(pk, pid)
     if video_pid is None:
         return [], n * TS_PACKET
     si = np.isin(pid, (*_SI_PIDS, pmt_pid))
@@ -78,43 +79,11 @@ def scan_ts(data: bytes) -> tuple[list[ScannedFrame], int]:
             af_len = int(p[4])
             key = af_len > 0 and bool(p[5] & 0x40)
             pos = 5 + af_len
-        pts = _pes_pts(p[pos:])
+        pts = pes_pts(p[pos:])
         if pts is None:
             continue
         frames.append(ScannedFrame(j * TS_PACKET, pts, key))
     return frames, n * TS_PACKET
-
-
-def _find_pids(pk: np.ndarray, pid: np.ndarray, pusi: np.ndarray) -> tuple[int, int | None]:
-    pat = np.flatnonzero((pid == 0) & pusi)
-    if not len(pat):
-        return 0x1000, None
-    p = pk[pat[0]]
-    s = 5 + int(p[4])  # after pointer field
-    pmt_pid = ((int(p[s + 10]) & 0x1F) << 8) | int(p[s + 11])
-    pmt = np.flatnonzero((pid == pmt_pid) & pusi)
-    if not len(pmt):
-        return pmt_pid, None
-    p = pk[pmt[0]]
-    s = 5 + int(p[4])
-    section_len = ((int(p[s + 1]) & 0x0F) << 8) | int(p[s + 2])
-    info_len = ((int(p[s + 10]) & 0x0F) << 8) | int(p[s + 11])
-    k = s + 12 + info_len
-    end = min(s + 3 + section_len - 4, TS_PACKET)
-    while k + 5 <= end:
-        stype = int(p[k])
-        epid = ((int(p[k + 1]) & 0x1F) << 8) | int(p[k + 2])
-        if stype == 0x1B:  # H.264
-            return pmt_pid, epid
-        k += 5 + (((int(p[k + 3]) & 0x0F) << 8) | int(p[k + 4]))
-    return pmt_pid, None
-
-
-def _pes_pts(b: np.ndarray) -> int | None:
-    if len(b) < 14 or b[0] != 0 or b[1] != 0 or b[2] != 1 or not (b[7] & 0x80):
-        return None
-    b = [int(x) for x in b[9:14]]
-    return ((b[0] >> 1) & 7) << 30 | b[1] << 22 | (b[2] >> 1) << 15 | b[3] << 7 | (b[4] >> 1)
 
 
 def index_consistent(idx: SegmentIndex, ts_size: int) -> bool:

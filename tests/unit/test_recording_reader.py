@@ -63,14 +63,13 @@ def test_extract_decodes_only_from_the_keyframe_before_the_window(recorded, monk
     import appliance.recording.reader as reader
 
     spans = []
-    real = reader.BoundedReader
+    real = reader.read_span
 
-    class Spy(real):
-        def __init__(self, fd, start, end):
-            spans.append((start, end))
-            super().__init__(fd, start, end)
+    def spy(fd, start, end):
+        spans.append((start, end))
+        return real(fd, start, end)
 
-    monkeypatch.setattr(reader, "BoundedReader", Spy)
+    monkeypatch.setattr(reader, "read_span", spy)
     extract(d, "cam0", t(160), t(170))
     idx = read_index(list_segments(d / "cam0")[1].idx)
     recs = idx.records

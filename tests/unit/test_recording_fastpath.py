@@ -1,0 +1,146 @@
+"""The reader's fast path: our TS splitter against libavformat, the incremental index cache,
+planning that stops at the first older segment, and wall-clock windows over earlier boots."""
+
+from __future__ import annotations
+
+import os
+import time
+
+import av
+import numpy as np
+import pytest
+
+import appliance.recording.indexcache as indexcache_mod
+from appliance.recording.errors import NoRecording
+from appliance.recording.index import HEADER_SIZE, RECORD_SIZE, IndexHeader, read_index, write_index_file
+from appliance.recording.indexcache import IndexCache
+from appliance.recording.reader import extract, latest_record, plan_window
+from appliance.recording.recorder import Recorder
+from appliance.recording.segments import list_segments
+from appliance.recording.synthetic import SyntheticSource, make_config, record_frames
+from appliance.recording.tsdemux import access_units
+
+T0 = 5 * 10**12
+FPS = 50.0
+
+
+@pytest.fixture(scope="module")
+def recorded(tmp_path_factory):
+    d = tmp_path_factory.mktemp("rec")
+    src = SyntheticSource(320, 180, FPS, seed=21, t0_ns=T0)
+    rec = Recorder("cam0", make_config(d), 320, 180, FPS)
+    rec.start()
+    record_frames(rec, src, range(300))  # three segments of 100 frames
+    rec.close()
+    return d, src
+
+
+def _wait_written(rec: Recorder, n: int, timeout_s: float = 20.0) -> None:
+    deadline = time.monotonic() + timeout_s
+    while rec.stats().frames_written < n:
+        assert time.monotonic() < deadline, "recorder did not write the frames"
+        time.sleep(0.005)
+
+
+def test_access_units_are_the_packets_libavformat_demuxes(recorded):
+    d, _ = recorded
+    seg = list_segments(d / "cam0")[1]
+    data = seg.ts.read_bytes()
+    ours = access_units(data)
+    with av.open(str(seg.ts)) as c:
+        theirs = [(p.pts, bytes(p)) for p in c.demux(c.streams.video[0]) if p.size]
+    assert len(ours) == len(theirs) == 100
+    assert [(u.pts, u.data) for u in ours] == theirs
+    # From a keyframe's offset (mid-file, as the reader cuts) the same units come out.
+    idx = read_index(seg.idx)
+    k = int(idx.keyframes[2])
+    cut = access_units(data[int(idx.records["offset"][k]) :])
+    assert [u.pts for u in cut] == [int(p) for p in idx.records["pts"][k:]]
+    # A cut in the middle of the first frame's packets drops that frame, not the rest.
+    n_packets = int(idx.records["nbytes"][k]) // 188
+    assert n_packets >= 8
+    late = access_units(data[int(idx.records["offset"][k]) + 188 * (n_packets // 2) :])
+    assert [u.pts for u in late] == [int(p) for p in idx.records["pts"][k + 1 :]]
+
+
+def test_index_cache_reads_only_what_was_appended(tmp_path, monkeypatch):
+    d = tmp_path
+    src = SyntheticSource(320, 180, FPS, seed=22, t0_ns=T0)
+    rec = Recorder("cam0", make_config(d, segment_s=60.0), 320, 180, FPS)
+    rec.start()
+    cache = IndexCache()
+    reads: list[int] = []
+    real = os.pread
+
+    def spy(fd, n, off):
+        reads.append(n)
+        return real(fd, n, off)
+
+    try:
+        record_frames(rec, src, range(40))
+        _wait_written(rec, 40)
+        idx_path = list_segments(d / "cam0")[0].idx
+        monkeypatch.setattr(indexcache_mod.os, "pread", spy)
+        first = cache.get(idx_path)
+        assert len(first) == 40 and reads == [HEADER_SIZE + 40 * RECORD_SIZE]
+        record_frames(rec, src, range(40, 50))
+        _wait_written(rec, 50)
+        reads.clear()
+        grown = cache.get(idx_path)
+        assert reads == [10 * RECORD_SIZE]  # only the new records
+        assert list(grown.records["seq"]) == list(range(50))
+        reads.clear()
+        assert cache.get(idx_path) is grown and reads == []  # unchanged: no read at all
+    finally:
+        rec.close()
+    # A torn tail record is not taken; once rewritten whole (repair: a new inode) it is.
+    raw = idx_path.read_bytes()
+    torn = tmp_path / "torn.idx"
+    torn.write_bytes(raw[: HEADER_SIZE + 49 * RECORD_SIZE] + raw[-RECORD_SIZE:-20])
+    c2 = IndexCache()
+    assert len(c2.get(torn)) == 49
+    hdr = read_index(idx_path).header
+    write_index_file(torn, IndexHeader(hdr.width, hdr.height, hdr.fps, hdr.boot_id, hdr.base_t_ns),
+                     [read_index(idx_path).record(i) for i in range(50)])
+    assert len(c2.get(torn)) == 50
+
+
+def test_planning_stops_at_the_first_segment_older_than_the_window(recorded, monkeypatch):
+    d, _ = recorded
+    cache = IndexCache()
+    summaries: list[str] = []
+    wholes: list[str] = []
+    real_summary, real_get = cache.summary, cache.get
+    monkeypatch.setattr(cache, "summary", lambda p: summaries.append(p.name) or real_summary(p))
+    monkeypatch.setattr(cache, "get", lambda p: wholes.append(p.name) or real_get(p))
+    segs = list_segments(d / "cam0")
+    parts = plan_window(d, "cam0", T0 + 250 * 20_000_000, T0 + 260 * 20_000_000, cache=cache)
+    assert [p.seg.number for p in parts] == [segs[2].number]
+    assert summaries == [segs[2].idx.name, segs[1].idx.name]  # segment 1 is never looked at
+    assert wholes == [segs[2].idx.name]
+
+
+def test_wall_clock_window_reaches_segments_of_an_earlier_boot(recorded, tmp_path):
+    d, src = recorded
+    # Make the middle segment look recorded before a reboot: another boot id in its header.
+    cam = tmp_path / "cam0"
+    cam.mkdir()
+    for seg in list_segments(d / "cam0"):
+        os.link(seg.ts, cam / seg.ts.name)
+        idx = read_index(seg.idx)
+        boot = bytes(16) if seg.number == list_segments(d / "cam0")[1].number else idx.header.boot_id
+        h = idx.header
+        write_index_file(cam / seg.idx.name, IndexHeader(h.width, h.height, h.fps, boot, h.base_t_ns),
+                         [idx.record(i) for i in range(len(idx))])
+    old = read_index(list_segments(cam)[1].idx)
+    lo, hi = int(old.records["wall_ns"][40]), int(old.records["wall_ns"][49])
+    # On the sensor clock that boot's frames are not comparable, so they are left out …
+    t_lo, t_hi = int(old.records["t_ns"][40]), int(old.records["t_ns"][49])
+    with pytest.raises(NoRecording):
+        extract(tmp_path, "cam0", t_lo, t_hi)
+    # … by wall-clock time they are found and decoded.
+    got = extract(tmp_path, "cam0", lo, hi, by_wall=True)
+    assert [f.record.seq for f in got] == list(range(140, 150))
+    for f in got:
+        assert np.abs(f.gray.astype(int) - src.image(f.record.seq)).mean() < 6.0
+    assert latest_record(tmp_path, "cam0").seq == 299
