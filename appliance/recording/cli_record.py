@@ -22,10 +22,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--stats-every", default="5s", help="print a status line this often (default 5s, 0 = never)")
 
 
-def _open(cam_cfg: object):  # -> drivers.base.Camera, started
+def _open(cam_cfg: object, frames_held: int):  # -> drivers.base.Camera, started
     from drivers.factory import open_camera
 
-    cam = open_camera(cam_cfg)
+    # The recorder's queue holds up to frames_held frames; Aravis frames are views into a pooled
+    # buffer, so the pool must be larger than that or the camera starves.
+    cam = open_camera(cam_cfg, frames_held=frames_held)
     cam.start()
     return cam
 
@@ -58,7 +60,7 @@ def run(args: argparse.Namespace) -> int:
             rec = Recorder(cc.name, cfg.recording, cc.width, cc.height, cc.fps)
             rec.start()  # directory problems surface before any camera is touched
             try:
-                cam = _open(cc)
+                cam = _open(cc, cfg.recording.queue_frames)
             except BaseException:
                 rec.close()
                 raise
@@ -78,7 +80,7 @@ def run(args: argparse.Namespace) -> int:
                     last_try[cc.name] = now
                     try:
                         _close_camera(svc.camera)
-                        svc.swap_camera(_open(cc))
+                        svc.swap_camera(_open(cc, cfg.recording.queue_frames))
                         print(f"{cc.name}: camera back", flush=True)
                     except CourtsideError as exc:
                         print(f"{cc.name}: camera still unavailable: {exc}", flush=True)

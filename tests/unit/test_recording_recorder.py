@@ -252,3 +252,31 @@ def test_capture_service_reports_a_lost_camera_and_takes_a_replacement(tmp_path)
     assert st.recorder.frames_written == 70 and st.recorder.segments_started == 2
     segs = list_segments(tmp_path / "cam0")
     assert [list(read_index(s.idx).records["seq"]) for s in segs] == [list(range(40)), list(range(30))]
+
+
+def test_courtside_record_gives_the_camera_room_for_the_queue(tmp_path, monkeypatch, capsys):
+    import drivers.factory
+    from appliance.cli import main as cli_main
+
+    opened: list[dict] = []
+
+    def fake_open(cam_cfg, apply_controls=True, zero_copy=False, frames_held=0):
+        opened.append({"name": cam_cfg.name, "frames_held": frames_held})
+        return FakeCamera(SyntheticSource(seed=10, t0_ns=T0), range(0, 30), lose_after=False)
+
+    monkeypatch.setattr(drivers.factory, "open_camera", fake_open)
+    cfg = tmp_path / "courtside.toml"
+    cfg.write_text(f'[recording]\ndir = "{tmp_path / "rec"}"\nqueue_frames = 37\nmin_free_mb = 0\n\n'
+                   '[[cameras]]\nname = "cam0"\ndriver = "mock"\nwidth = 320\nheight = 180\n')
+    import signal
+
+    saved = {sig: signal.getsignal(sig) for sig in (signal.SIGINT, signal.SIGTERM)}
+    try:
+        rc = cli_main(["--config", str(cfg), "record", "--duration", "0.6s", "--stats-every", "0"])
+    finally:  # the command installs its own stop handlers: give pytest back its own
+        for sig, handler in saved.items():
+            signal.signal(sig, handler)
+    assert rc == 0, capsys.readouterr().err
+    assert opened == [{"name": "cam0", "frames_held": 37}]
+    segs = list_segments(tmp_path / "rec" / "cam0")
+    assert segs and len(read_index(segs[0].idx)) == 30
