@@ -22,7 +22,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         "--until",
         default="latest",
         help="end of the window: 'latest' (newest recorded frame, default), a wall-clock time "
-        "(HH:MM:SS[.fff] today, or ISO 8601 date and time), 'latest-2s' (relative), or 't_ns=N' (sensor clock)",
+        "(HH:MM:SS[.fff] today, or ISO 8601 date and time; also finds recordings from before the last "
+        "boot), 'latest-2s' (relative), or 't_ns=N' (sensor clock, this boot)",
     )
     parser.add_argument("--out", required=True, help="output .ts file (a .idx index is written beside it)")
     parser.add_argument("--dir", help="recordings directory (default: recording.dir from --config)")
@@ -71,20 +72,35 @@ def _recordings_dir(args: argparse.Namespace) -> str:
     return load_config(getattr(args, "config", None) or DEFAULT_CONFIG).recording.dir
 
 
+def wall_until_ns(text: str) -> int | None:
+    """A wall-clock --until as CLOCK_REALTIME ns, or None for the sensor-clock forms."""
+    t = text.strip()
+    if t.startswith(("t_ns=", "latest")):
+        return None
+    when = _parse_wall(t)
+    return None if when is None else round(when.timestamp() * 1e9)
+
+
 def run(args: argparse.Namespace) -> int:
     rec_dir = _recordings_dir(args)
-    latest = latest_record(rec_dir, args.camera)
-    if latest is None:
-        raise NoRecording(
-            f"nothing recorded for camera {args.camera} in {rec_dir} since this boot",
-            hint="start `courtside run` or `courtside record`, and check the camera name",
-        )
     length_s = parse_duration_s(args.last)
     if length_s <= 0:
         raise UsageError("--last must be longer than 0 s", hint="e.g. --last 3s")
-    t_to = parse_until(args.until, latest)
-    t_from = t_to - int(length_s * 1e9)
-    info = write_clip(rec_dir, args.camera, t_from, t_to, Path(args.out))
+    wall_to = wall_until_ns(args.until)
+    if wall_to is not None:
+        # By wall-clock time: the records' wall_ns, over every boot's segments (sensor times of an
+        # earlier boot are not comparable with this one's).
+        info = write_clip(rec_dir, args.camera, wall_to - int(length_s * 1e9), wall_to, Path(args.out), by_wall=True)
+    else:
+        latest = latest_record(rec_dir, args.camera)
+        if latest is None:
+            raise NoRecording(
+                f"nothing recorded for camera {args.camera} in {rec_dir} since this boot",
+                hint="start `courtside run` or `courtside record` and check the camera name; for a recording "
+                "from before the last boot give --until as a wall-clock time",
+            )
+        t_to = parse_until(args.until, latest)
+        info = write_clip(rec_dir, args.camera, t_to - int(length_s * 1e9), t_to, Path(args.out))
     span_s = (info.last.t_ns - info.first.t_ns) / 1e9
     print(f"{info.path}: {info.frames} frames, {span_s:.2f} s from keyframe seq {info.first.seq} "
           f"to seq {info.last.seq}, {info.bytes} bytes (index {info.index_path})")

@@ -2,7 +2,9 @@
 
 The clip starts at the keyframe at or before the window (so it decodes from its first packet)
 and may join several segments; PTS are rewritten onto one timeline from the sensor times, and a
-clip index (same format as a segment's) is written beside it.
+clip index (same format as a segment's) is written beside it. With `by_wall` the window is
+wall-clock time and may lie in an earlier boot's recording; its sensor times are only
+comparable within one boot, so a clip keeps the segments of one boot (the newest in the window).
 """
 
 from __future__ import annotations
@@ -35,10 +37,19 @@ class ClipInfo:
 
 
 def write_clip(
-    recordings_dir: str | os.PathLike[str], camera: str, t_from_ns: int, t_to_ns: int, out_path: str | os.PathLike[str]
+    recordings_dir: str | os.PathLike[str],
+    camera: str,
+    t_from_ns: int,
+    t_to_ns: int,
+    out_path: str | os.PathLike[str],
+    *,
+    by_wall: bool = False,
 ) -> ClipInfo:
     out_path = Path(out_path)
-    parts = plan_window(recordings_dir, camera, t_from_ns, t_to_ns)
+    parts = plan_window(recordings_dir, camera, t_from_ns, t_to_ns, by_wall=by_wall)
+    if parts:
+        boot = parts[-1].index.header.boot_id
+        parts = [p for p in parts if p.index.header.boot_id == boot]
     if not parts:
         raise NoRecording(
             f"no recorded frames of camera {camera} in the asked window",

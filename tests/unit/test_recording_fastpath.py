@@ -144,3 +144,32 @@ def test_wall_clock_window_reaches_segments_of_an_earlier_boot(recorded, tmp_pat
     for f in got:
         assert np.abs(f.gray.astype(int) - src.image(f.record.seq)).mean() < 6.0
     assert latest_record(tmp_path, "cam0").seq == 299
+
+
+def test_courtside_clip_by_wall_clock_cuts_an_earlier_boots_recording(recorded, tmp_path, capsys):
+    import datetime as dt
+    import subprocess
+
+    from appliance.cli import main as cli_main
+
+    d, _ = recorded
+    cam = tmp_path / "cam0"
+    cam.mkdir()
+    for seg in list_segments(d / "cam0"):  # the whole recording from "before the reboot"
+        os.link(seg.ts, cam / seg.ts.name)
+        idx = read_index(seg.idx)
+        h = idx.header
+        write_index_file(cam / seg.idx.name, IndexHeader(h.width, h.height, h.fps, bytes(16), h.base_t_ns),
+                         [idx.record(i) for i in range(len(idx))])
+    out = tmp_path / "old.ts"
+    # Nothing of this boot: the sensor-clock forms say so and point at the wall-clock form.
+    assert cli_main(["clip", "cam0", "--out", str(out), "--dir", str(tmp_path)]) != 0
+    assert "wall-clock" in capsys.readouterr().err
+    rec = read_index(list_segments(cam)[2].idx).record(30)  # seq 230
+    until = dt.datetime.fromtimestamp(rec.wall_ns / 1e9 + 2e-6).astimezone().isoformat()  # µs: round up
+    assert cli_main(["clip", "cam0", "--last", "1s", "--until", until, "--out", str(out), "--dir", str(tmp_path)]) == 0
+    seqs = list(read_index(out.with_suffix(".idx")).records["seq"])
+    # window (seq 180.x, 230]: from the keyframe at or before seq 181 (175) to 230
+    assert seqs == list(range(175, 231)), (seqs[0], seqs[-1])
+    r = subprocess.run(["ffmpeg", "-v", "error", "-i", str(out), "-f", "null", "-"], capture_output=True, text=True)
+    assert r.returncode == 0 and r.stderr == ""
