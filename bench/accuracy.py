@@ -1,24 +1,29 @@
 """Accuracy benchmark (`make bench-accuracy`): paper 001's test, both methods side by side.
 
 Each case is one `begira` world (720p50, 1/500 s, camera 3 m high at the near end of a 9 m
-stretch; one shot bouncing 0.5–9 m along the line within ±20 cm of it), players in half of
-them. The camera is calibrated from the world's court marks with 0.5 px click noise (intrinsics
-as a board calibration leaves them: focal length within ~0.3 %, then refined on the marks).
-Only the frames around the bounce are rendered; they are H.264-encoded at the recorder's
-defaults (veryfast, CRF 18, GOP 0.5 s) into MPEG-TS, decoded, and measured by the product's
-pipeline (detector → tracker → bounce fit → verdict).
+stretch; one shot at 20–30 m/s bouncing 0.5–9 m along the line within ±20 cm of it), players in
+half of them. The preset redraws a shot whose bounce the camera does not see (the ball's centre in
+the image for SEEN_S before and after the contact); nothing else is filtered, and every bounce a
+method fails to measure counts as a failure (an error above 10 mm) in the figures.
+
+Calibration as an installer does it: the court's line corners plus a chessboard laid on the court
+at a few places along the line (paper 001, Fig. 4), every point clicked with 0.5 px noise;
+intrinsics as a board calibration leaves them (focal length within ~0.3 %, k1 within 0.003), then
+refined on the marks. Frames are rendered for a window around the bounce, H.264-encoded at the
+recorder's defaults (veryfast, CRF 18, GOP 0.5 s) into MPEG-TS, decoded, and measured by the
+product's pipeline (detector → tracker → bounce fit → verdict).
 
     python -m bench.accuracy [--bounces 200] [--workers 2] [--centres detector|oracle:0.3]
 
-`--centres oracle:S` skips the detector and uses the true silhouette centres plus S px noise
-(to separate the fit from the detector). Figures go to stdout; nothing is asserted.
+`--centres oracle:S` skips detector and tracker: the true silhouette centres (and radii) of the
+frames where the ball is in view and not hidden, plus S px noise per axis, go straight to the fit
+(to separate the fit from the detector). Figures go to stdout, to --out, and to docs/benchmarks.md.
 """
 
 from __future__ import annotations
 
 import argparse
 import io
-import math
 import multiprocessing as mp
 import sys
 import time
@@ -40,7 +45,13 @@ PAPER_BANDS = [
 ]
 PAPER_MEAN_MM, PAPER_UNDER5 = 4.3, 69.4
 METHODS = ("ballistic", "begira2d")
-HALF_WINDOW_S = 0.3
+HALF_WINDOW_S = 0.5  # frames measured around the bounce (the trigger window is 3 s; the ball
+# crosses the 9 m view in well under a second, so the rest holds no ball)
+SEEN_S = 0.08  # the preset's "the camera sees the bounce": 4 frames on each side at 50 fps
+CLICK_NOISE_PX = 0.5
+BOARD_PLACEMENTS_X_MM = (1000.0, 3500.0, 6000.0, 8500.0)  # where the installer lays the board
+LINE_WIDTH_MM, CONTACT_RADIUS_MM, LINE_TOUCH = 50.0, 12.0, "in"
+MISS_MM = 1e9  # the error a bounce not measured counts as
 
 
 @dataclass
@@ -84,118 +95,172 @@ def _encode_decode(frames: list[np.ndarray], t_ns: list[int], fps: float) -> tup
     return dec, times
 
 
+def board_marks(world: Any, rng: np.random.Generator, placements_x_mm: tuple[float, ...], noise_px: float) -> list[dict[str, Any]]:
+    """Inner corners of a 9×7-square, 100 mm chessboard laid across the line at each x, as the
+    installer clicks them (only corners inside the image)."""
+    from hw_mocks.scene import Board
+
+    cam = world.camera
+    out: list[dict[str, Any]] = []
+    for x in placements_x_mm:
+        corners = Board((x - 450.0, -350.0), square_mm=100.0, cols=9, rows=7).inner_corners()
+        xyz = np.column_stack([corners, np.zeros(len(corners))])
+        in_front = cam.to_camera(xyz)[:, 2] > 0
+        uv = cam.project(xyz)
+        ok = in_front & (uv[:, 0] >= 2) & (uv[:, 0] <= cam.width - 3) & (uv[:, 1] >= 2) & (uv[:, 1] <= cam.height - 3)
+        for c, p in zip(corners[ok], uv[ok]):
+            out.append({"court_mm": [float(c[0]), float(c[1])], "image_px": (p + rng.normal(0.0, noise_px, 2)).tolist(), "kind": "board_corner"})
+    return out
+
+
+def calibrate_case(world: Any, rng: np.random.Generator, boards: bool = True) -> Any:
+    from appliance.analysis.calibration import calibrate_from_marks, marks_from_json
+
+    cam = world.camera
+    doc = world.marks(CLICK_NOISE_PX, rng, include_intrinsics=True)
+    if boards:
+        doc["marks"] += board_marks(world, rng, BOARD_PLACEMENTS_X_MM, CLICK_NOISE_PX)
+    K = np.array(doc["intrinsics"]["K"])
+    K[0, 0] *= 1 + rng.normal(0, 0.003)
+    K[1, 1] = K[0, 0] * cam.K[1, 1] / cam.K[0, 0]
+    dist = np.array(doc["intrinsics"]["dist"]) + [rng.normal(0, 0.003), 0, 0, 0, 0]
+    doc["intrinsics"] = {"K": K.tolist(), "dist": dist.tolist()}
+    return calibrate_from_marks(marks_from_json(doc))
+
+
+def _in_field_of_view(cam: Any, center_mm: Any) -> bool:
+    """Inside the lens's field of view: far off axis the distortion polynomial folds points back
+    into the image (a ball passing beside the camera), which no real lens does."""
+    pc = cam.to_camera(np.array([center_mm]))[0]
+    if pc[2] <= 0:
+        return False
+    u = cam.K[0, 0] * pc[0] / pc[2] + cam.K[0, 2]
+    v = cam.K[1, 1] * pc[1] / pc[2] + cam.K[1, 2]
+    return bool(-0.2 * cam.width <= u <= 1.2 * cam.width and -0.2 * cam.height <= v <= 1.2 * cam.height)
+
+
+def oracle_points(world: Any, t_ns: list[int], noise_px: float, rng: np.random.Generator) -> list[Any]:
+    """TrackPoints of the true silhouette centres where the ball is in view and not hidden."""
+    from appliance.analysis.tracker import TrackPoint
+
+    cam, r_mm = world.camera, world.config.ball.radius_mm
+    pts = []
+    for i, t in enumerate(t_ns):
+        ft = world.frame_truth(t)
+        if ft.center_mm is None or not ft.visible or ft.occluded or not _in_field_of_view(cam, ft.center_mm):
+            continue
+        uv = cam.silhouette_center_px(np.array([ft.center_mm]), r_mm)[0] + rng.normal(0.0, noise_px, 2)
+        if not (0 <= uv[0] <= cam.width - 1 and 0 <= uv[1] <= cam.height - 1):
+            continue
+        pts.append(TrackPoint(i, int(t), float(uv[0]), float(uv[1]), float(ft.radius_px or 0.0), 0.95))
+    return pts
+
+
 def run_case(args: tuple[int, str, bool]) -> CaseResult:
     seed, centres, encode = args
-    from appliance.analysis.calibration import calibrate_from_marks, marks_from_json
-    from appliance.analysis.detector import Detection
-    from appliance.analysis.measure import CourtGeometry, measure_detections
+    from appliance.analysis.measure import CourtGeometry, measure_detections, measure_track
+    from appliance.analysis.verdict import decide
     from hw_mocks.presets import make_world
 
     t_start = time.perf_counter()
     rng = np.random.default_rng([seed, 0xACC])
     players = int(seed % 2)
-    world = make_world("begira", seed, players=players)
+    world = make_world("begira", seed, players=players, seen_s=SEEN_S)
     cfg = world.config
     truth = world.bounces()[0]
     cam = world.camera
-    # calibration: 0.5 px clicks; intrinsics as from a board, refined on the marks
-    doc = world.marks(0.5, rng, include_intrinsics=True)
-    K = np.array(doc["intrinsics"]["K"])
-    K[0, 0] *= 1 + rng.normal(0, 0.003)
-    K[1, 1] = K[0, 0] * cam.K[1, 1] / cam.K[0, 0]
-    doc["intrinsics"] = {"K": K.tolist(), "dist": (np.array(doc["intrinsics"]["dist"]) + [rng.normal(0, 0.003), 0, 0, 0, 0]).tolist()}
-    cal = calibrate_from_marks(marks_from_json(doc), refine=("f", "k1"))
+    cal = calibrate_case(world, rng)
     # frames around the bounce, at a random phase of the frame clock
     period_ns = int(round(1e9 / cfg.fps))
     t0 = truth.t_ns - int(HALF_WINDOW_S * 1e9) + int(rng.integers(0, period_ns))
     t_ns = [t0 + i * period_ns for i in range(int(2 * HALF_WINDOW_S * cfg.fps))]
-    court = CourtGeometry(line_width_mm=cfg.line_width_mm, ball_diameter_mm=cfg.ball.diameter_mm, contact_radius_mm=12.0, line_touch="in")
+    court = CourtGeometry(line_width_mm=cfg.line_width_mm, ball_diameter_mm=cfg.ball.diameter_mm,
+                          contact_radius_mm=CONTACT_RADIUS_MM, line_touch=LINE_TOUCH)
+    detections = points = None
     if centres == "detector":
         from appliance.analysis.detector import BallDetector
+        from hw_mocks.render import render_frames
 
-        frames = [world.render(t) for t in t_ns]
+        frames, _ = render_frames(world, t_ns)
         if encode:
             frames, t_ns = _encode_decode(frames, t_ns, cfg.fps)
         detections = BallDetector().detect(frames)
     else:
-        noise = float(centres.split(":")[1])
-        detections = []
-        for i, t in enumerate(t_ns):
-            ft = world.frame_truth(t)
-            if ft.center_mm is None or not ft.visible or ft.occluded:
-                detections.append([])
-                continue
-            uv = cam.silhouette_center_px(np.array([ft.center_mm]), cfg.ball.radius_mm)[0] + rng.normal(0, noise, 2)
-            detections.append([Detection(i, float(uv[0]), float(uv[1]), float(ft.radius_px or 0.0), 0.95)])
+        points = oracle_points(world, t_ns, float(centres.split(":")[1]), rng)
     results: dict[str, dict[str, Any]] = {}
     for method in METHODS:
-        m = measure_detections(detections, t_ns, cal, court, method)
-        if m.bounce is None:
-            results[method] = {"estimate": None, "verdict": m.verdict, "reason": m.reason}
+        if detections is not None:
+            m = measure_detections(detections, t_ns, cal, court, method)
         else:
-            # the bounce the operator triggered on: the one nearest the true contact time
-            b = min(m.bounces, key=lambda q: abs(q.t_ns - truth.t_ns))
-            from appliance.analysis.verdict import decide
-
-            v = decide(b.distance_to_line_mm, b.ci95_mm, court.line_width_mm, court.contact_radius_mm, court.line_touch)
-            results[method] = {"estimate": b.distance_to_line_mm, "lo": b.ci95_mm[0], "hi": b.ci95_mm[1], "verdict": v.call, "reason": None}
+            m = measure_track(points, cal, court, method)
+        # the bounce the operator triggered on: the one nearest the true contact time
+        near = [q for q in m.bounces if abs(q.t_ns - truth.t_ns) < 0.1e9]
+        if m.bounce is None or not near:
+            results[method] = {"estimate": None, "verdict": m.verdict, "reason": m.reason or "wrong_bounce"}
+            continue
+        b = min(near, key=lambda q: abs(q.t_ns - truth.t_ns))
+        v = decide(b.distance_to_line_mm, b.ci95_mm, court.line_width_mm, court.contact_radius_mm, court.line_touch)
+        results[method] = {"estimate": b.distance_to_line_mm, "lo": b.ci95_mm[0], "hi": b.ci95_mm[1], "verdict": v.call, "reason": None}
     d = float(np.hypot(truth.x_mm - cam.center_mm[0], truth.y_mm - cam.center_mm[1]))
     return CaseResult(seed, d, truth.distance_to_line_mm, players, results, time.perf_counter() - t_start)
 
 
-def _stats(cases: list[CaseResult], method: str) -> dict[str, float]:
+def stats(cases: list[CaseResult], method: str) -> dict[str, float]:
+    """Figures for one method; a bounce not measured counts as an error above 10 mm."""
     from appliance.analysis.verdict import TOO_CLOSE, true_call
 
-    err, covered, verdict_ok, wrong_not_flagged, close = [], [], [], 0, 0
-    measured = 0
+    err, covered, right, close, wrong = [], [], 0, 0, 0
     for c in cases:
         r = c.results[method]
         if r["estimate"] is None:
             continue
-        measured += 1
-        e = abs(r["estimate"] - c.truth_mm)
-        err.append(e)
+        err.append(abs(r["estimate"] - c.truth_mm))
         covered.append(r["lo"] <= c.truth_mm <= r["hi"])
-        tc = true_call(c.truth_mm, 50.0, 12.0, "in")
         if r["verdict"] == TOO_CLOSE:
             close += 1
-        elif r["verdict"] == tc:
-            verdict_ok.append(True)
+        elif r["verdict"] == true_call(c.truth_mm, LINE_WIDTH_MM, CONTACT_RADIUS_MM, LINE_TOUCH):
+            right += 1
         else:
-            verdict_ok.append(False)
-            wrong_not_flagged += 1
+            wrong += 1
+    n = len(cases)
     if not err:
-        return {"n": 0, "measured": 0}
+        return {"n": n, "measured": 0}
     a = np.array(err)
+    with_misses = np.concatenate([a, np.full(n - len(a), MISS_MM)])
     return {
-        "n": len(cases), "measured": measured, "mean": a.mean(), "median": float(np.median(a)),
-        "p80": float(np.percentile(a, 80)), "p95": float(np.percentile(a, 95)), "max": a.max(),
-        "under5": 100 * np.mean(a < 5), "under10": 100 * np.mean(a < 10), "coverage": 100 * np.mean(covered),
-        "called": len(verdict_ok), "called_right": 100 * np.mean(verdict_ok) if verdict_ok else float("nan"),
-        "too_close": close, "wrong": wrong_not_flagged,
+        "n": n, "measured": len(a), "missed": n - len(a), "mean": float(a.mean()), "median": float(np.median(a)),
+        "p80": float(np.percentile(with_misses, 80, method="higher")), "p95": float(np.percentile(with_misses, 95, method="higher")), "max": float(with_misses.max()),
+        "under5": 100.0 * float(np.mean(with_misses < 5)), "under10": 100.0 * float(np.mean(with_misses < 10)),
+        "coverage": 100.0 * float(np.mean(covered)), "right": 100.0 * right / n, "too_close": close, "wrong": wrong,
     }
 
 
-def report(cases: list[CaseResult], out: Any = sys.stdout) -> None:
-    p = lambda *a: print(*a, file=out)  # noqa: E731
-    p(f"\n{len(cases)} bounces (begira preset, 720p50, marks 0.5 px noise); errors in mm")
-    hdr = f"{'':10s}{'method':>10s}{'n':>5s}{'mean':>7s}{'median':>7s}{'P80':>7s}{'P95':>7s}{'max':>7s}{'<5mm':>7s}{'<10mm':>7s}{'CI95 cov':>9s}{'right':>7s}{'close':>6s}{'WRONG':>6s}{'noBnc':>6s}"
-    p(hdr)
+def _fmt(v: float, w: int = 7, d: int = 2) -> str:
+    return f"{'miss':>{w}s}" if v >= MISS_MM else f"{v:{w}.{d}f}"
+
+
+def report(cases: list[CaseResult]) -> str:
+    lines: list[str] = []
+    p = lines.append
+    p(f"{len(cases)} bounces (begira preset, 720p50, 1/500 s; marks and board corners clicked with {CLICK_NOISE_PX} px noise); errors in mm")
+    p("mean/median over the bounces measured; P80/P95/max and <5/<10 mm over all, a miss counting as > 10 mm")
+    p(f"{'band':10s}{'method':>10s}{'n':>5s}{'miss':>5s}{'mean':>7s}{'median':>7s}{'P80':>7s}{'P95':>7s}{'max':>7s}"
+      f"{'<5mm':>7s}{'<10mm':>7s}{'CI95cov':>8s}{'right':>7s}{'close':>6s}{'WRONG':>6s}")
     for name, lo, hi, paper in [("all", 0.0, 1e9, [])] + PAPER_BANDS:
         sub = [c for c in cases if lo <= c.distance_from_camera_mm < hi]
-        if not sub:
-            continue
-        for method in METHODS:
-            s = _stats(sub, method)
-            if not s.get("measured"):
-                p(f"{name:10s}{method:>10s}{len(sub):5d}   (nothing measured)")
-                continue
-            p(f"{name:10s}{method:>10s}{s['measured']:5d}{s['mean']:7.2f}{s['median']:7.2f}{s['p80']:7.2f}{s['p95']:7.2f}{s['max']:7.1f}"
-              f"{s['under5']:6.1f}%{s['under10']:6.1f}%{s['coverage']:8.1f}%{s['called_right']:6.1f}%{s['too_close']:6d}{s['wrong']:6d}{len(sub) - s['measured']:6d}")
+        if sub:
+            for method in METHODS:
+                s = stats(sub, method)
+                if not s.get("measured"):
+                    p(f"{name:10s}{method:>10s}{len(sub):5d}{len(sub):5d}   (nothing measured)")
+                    continue
+                p(f"{name:10s}{method:>10s}{s['n']:5d}{s['missed']:5d}{_fmt(s['mean'])}{_fmt(s['median'])}{_fmt(s['p80'])}{_fmt(s['p95'])}"
+                  f"{_fmt(s['max'], 7, 1)}{s['under5']:6.1f}%{s['under10']:6.1f}%{s['coverage']:7.1f}%{s['right']:6.1f}%{s['too_close']:6d}{s['wrong']:6d}")
         if paper:
             pa = np.array(paper)
-            p(f"{name:10s}{'paper001':>10s}{len(pa):5d}{pa.mean():7.2f}{np.median(pa):7.2f}{np.percentile(pa, 80):7.2f}{'':7s}{pa.max():7.1f}{100 * np.mean(pa < 5):6.1f}%{100 * np.mean(pa < 10):6.1f}%")
-    p(f"{'all':10s}{'paper001':>10s}{36:5d}{PAPER_MEAN_MM:7.2f}{'':28s}{PAPER_UNDER5:6.1f}%   (published: 80 % under 7 mm)")
+            p(f"{name:10s}{'paper001':>10s}{len(pa):5d}{'':5s}{pa.mean():7.2f}{np.median(pa):7.2f}{np.percentile(pa, 80):7.2f}{'':7s}{pa.max():7.1f}"
+              f"{100 * np.mean(pa < 5):6.1f}%{100 * np.mean(pa < 10):6.1f}%")
+    p(f"{'all':10s}{'paper001':>10s}{36:5d}{'':5s}{PAPER_MEAN_MM:7.2f}{'':28s}{PAPER_UNDER5:6.1f}%   (published: 80 % under 7 mm)")
     reasons: dict[str, int] = {}
     for c in cases:
         for m in METHODS:
@@ -203,8 +268,10 @@ def report(cases: list[CaseResult], out: Any = sys.stdout) -> None:
             if r:
                 reasons[f"{m}:{r}"] = reasons.get(f"{m}:{r}", 0) + 1
     if reasons:
-        p("NO_BOUNCE reasons: " + ", ".join(f"{k} {v}" for k, v in sorted(reasons.items())))
-    p("goals: mean <= 2 mm, >= 95 % under 5 mm, 100 % under 10 mm, CI95 coverage 90-98 %, WRONG (a call that is wrong and not TOO_CLOSE) = 0")
+        p("not measured: " + ", ".join(f"{k} {v}" for k, v in sorted(reasons.items())))
+    p("goals: mean <= 2 mm, >= 95 % under 5 mm, 100 % under 10 mm, CI95 coverage 90-98 %, "
+      "WRONG (a wrong call not flagged TOO_CLOSE_TO_CALL) = 0")
+    return "\n".join(lines)
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -215,6 +282,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--seed", type=int, default=1000, help="first world seed")
     ap.add_argument("--centres", default="detector", help="detector (default) or oracle:NOISE_PX")
     ap.add_argument("--no-encode", action="store_true", help="skip the H.264 round trip")
+    ap.add_argument("--out", help="also write the figures to this file")
+    ap.add_argument("--no-doc", action="store_true", help="do not update docs/benchmarks.md")
     a = ap.parse_args(argv)
     n = 20 if a.quick else a.bounces
     jobs = [(a.seed + i, a.centres, not a.no_encode) for i in range(n)]
@@ -227,9 +296,18 @@ def main(argv: list[str] | None = None) -> int:
             cases = pool.map(run_case, jobs, chunksize=1)
     else:
         cases = [run_case(j) for j in jobs]
-    report(cases)
-    print(f"centres: {a.centres}; H.264: {'no' if a.no_encode else 'veryfast CRF 18 GOP 0.5 s'}; "
-          f"{time.perf_counter() - t0:.0f} s wall, {np.mean([c.seconds for c in cases]):.2f} s per bounce")
+    text = report(cases)
+    text += (f"\ncentres: {a.centres}; H.264: {'no' if a.no_encode or a.centres != 'detector' else 'veryfast CRF 18 GOP 0.5 s'}; "
+             f"seeds {a.seed}..{a.seed + n - 1}; {time.perf_counter() - t0:.0f} s wall, "
+             f"{np.mean([c.seconds for c in cases]):.2f} s per bounce")
+    print(text)
+    if a.out:
+        with open(a.out, "w") as f:
+            f.write(text + "\n")
+    if not a.no_doc and n >= 200:  # only full runs are kept in the docs
+        from bench.run_all import update_doc
+
+        update_doc("accuracy", text)
     return 0
 
 

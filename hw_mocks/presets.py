@@ -142,12 +142,24 @@ def _away_from(rng: np.random.Generator, avoid_xy: list[tuple[float, float]], mi
     return p
 
 
+def _bounce_seen(camera: PinholeCamera, flight: Flight, seen_s: float, fps: float) -> bool:
+    """Whether the ball's centre is in the image at every frame time within seen_s of the contact."""
+    t_c = flight.bounces[0].t_s
+    k = np.arange(1, int(np.ceil(seen_s * fps)) + 1) / fps
+    pts = flight.position(np.concatenate([t_c - k, t_c + k]))
+    if not np.all(np.isfinite(pts)) or np.any(camera.to_camera(pts)[:, 2] <= 0):
+        return False
+    uv = camera.project(pts)
+    return bool(np.all((uv[:, 0] >= 0) & (uv[:, 0] <= camera.width - 1) & (uv[:, 1] >= 0) & (uv[:, 1] <= camera.height - 1)))
+
+
 def make_world(preset: str = "begira", seed: int = 0, **overrides: Any) -> CourtWorld:
     """A CourtWorld for `preset` and `seed`.
 
     Preset options: ball ("pelota"|"tennis"|"tabletennis"), drag (bool), resolution ("720p"|"1080p"),
     camera ("a"|"b"), period_s (rally), t_contact_s (begira, default 1.5), players (count),
-    board (bool: a chessboard on the court for calibration). Any other keyword replaces the
+    board (bool: a chessboard on the court for calibration), seen_s (begira: redraw the shot until
+    the camera sees the ball for seen_s before and after the bounce). Any other keyword replaces the
     SceneConfig field of that name (fps, exposure_us, gain_db, noise, row_delay_us, …).
     """
     if preset not in PRESETS:
@@ -169,6 +181,7 @@ def make_world(preset: str = "begira", seed: int = 0, **overrides: Any) -> Court
     t_contact_s = float(o.pop("t_contact_s", 1.5))
     n_players = o.pop("players", 1 if preset == "begira" else 2)
     want_board = bool(o.pop("board", False))
+    seen_s = float(o.pop("seen_s", 0.0))
 
     # Separate streams so that e.g. camera "b" sees the very same rally as camera "a".
     rng_cam = np.random.default_rng([seed, 1, 0 if view == "a" else 1])
@@ -178,6 +191,12 @@ def make_world(preset: str = "begira", seed: int = 0, **overrides: Any) -> Court
     camera = o.pop("camera_model", None) or _camera(view, rng_cam, width, height, line_width)
     if preset == "begira":
         flights: Any = [random_shot(rng_shot, t_contact_s, ball)]
+        # seen_s > 0: redraw the shot until the camera sees its bounce (the ball's centre in the
+        # image for seen_s before and after the contact), as a test set of visible bounces needs.
+        for _ in range(500):
+            if seen_s <= 0 or _bounce_seen(camera, flights[0], seen_s, float(o.get("fps", 50.0))):
+                break
+            flights = [random_shot(rng_shot, t_contact_s, ball)]
         bounce_xy = [(flights[0].bounces[0].x_mm, flights[0].bounces[0].y_mm)]
     else:
         if period_s <= 1.0:

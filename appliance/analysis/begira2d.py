@@ -18,6 +18,13 @@ from appliance.analysis.bounce import Z95, BounceError, BounceFit, Observations
 from appliance.analysis.calibration import Calibration
 
 
+# Points fitted on each side of the split. The image of a ballistic arc is far from a polynomial
+# over a long stretch (perspective, the ball flying towards or away from the camera); paper 001
+# relies on the track being "quasi linear close to the bounce point", and in the accuracy bench 5
+# points a side give its best figures (4: noisier, 8 or 12: biased by the curve model).
+WINDOW_FRAMES = 5
+
+
 def split_by_velocity_angle(uv: np.ndarray, t_s: np.ndarray, lo: int = 0, hi: int | None = None) -> int:
     """Index of the last point before the bounce: the largest change of velocity angle."""
     v = np.diff(uv, axis=0) / np.diff(t_s)[:, None]
@@ -67,23 +74,48 @@ def _intersect(c1: np.ndarray, c2: np.ndarray, t_guess: float) -> np.ndarray:
     return np.concatenate([0.5 * (p1 + p2), [0.5 * (t1 + t2)]])
 
 
-def _contact_from_center_px(cal: Calibration, center_px: np.ndarray, radius_px: float, ball_radius_mm: float) -> np.ndarray:
-    """Eqs. 11–14: touch point below the centre by the image radius, homography, then the shift."""
-    # Image direction of "down" at the ball (alpha of eqs. 11-12), from the calibrated camera.
+def _touch_px(cal: Calibration, center_px: np.ndarray, radius_px: float, ball_radius_mm: float) -> np.ndarray:
+    """Eqs. 11–12: the touch point, below the centre by the image radius in the image's "down"
+    direction at the ball (alpha), which the calibrated camera gives."""
     X = np.append(cal.image_to_court(center_px[None, :], z_mm=ball_radius_mm)[0], ball_radius_mm)
     ends = cal.project(np.array([X, X - [0.0, 0.0, ball_radius_mm]]))
     down = ends[1] - ends[0]
     down /= max(np.linalg.norm(down), 1e-9)
     if radius_px <= 0:
         radius_px = float(np.linalg.norm(ends[1] - ends[0]))
-    touch_px = center_px + radius_px * down
-    g = cal.image_to_court(touch_px[None, :], z_mm=0.0)[0]
-    # The tangent ray under the ball meets the court in front of the contact by R·tan(ψ/2).
-    C = cal.camera_center_mm
-    away = g - C[:2]
-    d = float(np.linalg.norm(away))
-    psi = math.atan2(C[2], d)
-    return g + away / max(d, 1e-9) * ball_radius_mm * math.tan(psi / 2.0)
+    return center_px + radius_px * down
+
+
+def _contact_from_center_px(cal: Calibration, center_px: np.ndarray, radius_px: float, ball_radius_mm: float) -> np.ndarray:
+    """Eqs. 11–14: touch point below the centre by the image radius, homography to the court, then
+    the shift v(R, t) along the camera's viewing direction to the point under the centre.
+
+    The touch pixel's ray meets the court in front of the contact; the shift is what the
+    calibrated camera predicts for a ball standing at the current estimate (a sphere's outline
+    seen from this pose), iterated to a fixed point so that it holds at the contact itself."""
+    g = cal.image_to_court(_touch_px(cal, center_px, radius_px, ball_radius_mm)[None, :], z_mm=0.0)[0]
+    c = g.copy()
+    for _ in range(4):
+        X = np.array([[c[0], c[1], ball_radius_mm]])
+        centre_model = _silhouette_center(cal, X, ball_radius_mm)
+        r_model = _silhouette_radius(cal, X, ball_radius_mm)
+        g_model = cal.image_to_court(_touch_px(cal, centre_model, r_model, ball_radius_mm)[None, :], z_mm=0.0)[0]
+        c = g + (c - g_model)
+    return c
+
+
+def _silhouette_center(cal: Calibration, X: np.ndarray, r_mm: float) -> np.ndarray:
+    """Undistorted pixel of the centre of a sphere's outline (not the projected centre)."""
+    pc = (cal.R @ X.reshape(3) + np.asarray(cal.tvec, float).reshape(3))
+    s = pc[2] / (pc[2] ** 2 - r_mm**2)
+    K = cal.K
+    return np.array([K[0, 0] * pc[0] * s + K[0, 2], K[1, 1] * pc[1] * s + K[1, 2]])
+
+
+def _silhouette_radius(cal: Calibration, X: np.ndarray, r_mm: float) -> float:
+    pc = (cal.R @ X.reshape(3) + np.asarray(cal.tvec, float).reshape(3))
+    d = float(np.linalg.norm(pc))
+    return float(cal.K[0, 0] * r_mm / np.sqrt(max(d * d - r_mm * r_mm, 1e-9)))
 
 
 def _split_cost(t_s: np.ndarray, uv: np.ndarray, k: int, window: int) -> float:
@@ -103,7 +135,7 @@ def begira_fit(
     cal: Calibration,
     ball_radius_mm: float,
     split_index: int | None = None,
-    window_frames: int = 12,
+    window_frames: int = WINDOW_FRAMES,
     mc_draws: int = 40,
     seed: int = 0,
 ) -> BounceFit:
@@ -139,7 +171,9 @@ def begira_fit(
     model = np.vstack([np.array([np.polyval(c, ts[:kk]) for c in c1]).T, np.array([np.polyval(c, ts[kk:]) for c in c2]).T])
     res = us - model
     rms = float(np.sqrt(np.mean(np.sum(res**2, axis=1))))
-    sig_px = max(rms / math.sqrt(2.0), 0.1)
+    # per-axis scatter with the 12 fitted coefficients taken out of the degrees of freedom
+    dof = max(2 * len(ts) - 12, 1)
+    sig_px = max(math.sqrt(float(np.sum(res**2)) / dof), 0.1)
     rng = np.random.default_rng(seed)
     ys = [solve(us + rng.normal(0.0, sig_px, us.shape))[0][1] for _ in range(mc_draws)]
     sigma = float(np.std(ys)) if mc_draws > 1 else 0.0

@@ -46,7 +46,7 @@ class BounceError(CourtsideError):
 class BallisticParams:
     ball_radius_mm: float = 31.5
     drag_per_mm: float = 0.0  # quadratic drag k: a = g − k·|v|·v (1/mm); 0 = none
-    window_frames: int = 12  # frames used on each side of the bounce
+    window_frames: int = 18  # frame periods of track used on each side of the bounce
     min_side_frames: int = 4  # observations needed on each side
     exposure_s: float = 0.002  # a frame whose exposure spans the contact sees a bent streak
     huber_px: float = 1.0  # robust loss scale
@@ -130,36 +130,50 @@ class _Camera:
 
 
 def _linear_solve(cam: _Camera, uv_ideal: np.ndarray, dt: np.ndarray, r_mm: float, w: np.ndarray) -> np.ndarray | None:
-    """(x_c, y_c, v_in, v_out) for a fixed t_c, no drag: DLT rows reweighted to ≈ pixel units."""
+    """(x_c, y_c, v_in, v_out) for a fixed t_c, no drag: DLT rows reweighted to ≈ pixel units.
+
+    Each observation gives two rows (a·R₃ − R_k)·X = t_k − a·t₃ with X linear in the unknowns;
+    the second pass divides by the depth of the first so that the rows measure pixels."""
     Kinv = np.linalg.inv(cam.K)
     n = len(dt)
     xn = (np.column_stack([uv_ideal, np.ones(n)]) @ Kinv.T)[:, :2]
     R, t = cam.R, cam.t
-    rows, rhs = [], []
-    depth = None
-    for it in range(2):
-        rows.clear()
-        rhs.clear()
-        for i in range(n):
-            A = np.zeros((3, 8))
-            A[0, 0] = 1.0
-            A[1, 1] = 1.0
-            j = 2 if dt[i] < 0 else 5
-            A[:, j : j + 3] = np.eye(3) * dt[i]
-            b = np.array([0.0, 0.0, r_mm]) + 0.5 * GRAVITY * dt[i] ** 2
-            scale = w[i] * cam.K[0, 0] / (depth[i] if depth is not None else 1.0)
-            for a, row in ((xn[i, 0], 0), (xn[i, 1], 1)):
-                L = a * R[2] - R[row]
-                rows.append(scale * (L @ A))
-                rhs.append(-scale * (L @ b + a * t[2] - t[row]))
-        M, y = np.array(rows), np.array(rhs)
+    before = (dt < 0)[:, None]
+    b = np.zeros((n, 3))
+    b[:, 2] = r_mm
+    b += 0.5 * GRAVITY[None, :] * (dt**2)[:, None]
+    depth = np.ones(n)
+    theta = None
+    for _ in range(2):
+        scale = w * cam.K[0, 0] / depth
+        rows, rhs = [], []
+        for k in (0, 1):
+            L = xn[:, k : k + 1] * R[2][None, :] - R[k][None, :]  # (n, 3)
+            Ld = L * dt[:, None]
+            M = np.column_stack([L[:, 0], L[:, 1], np.where(before, Ld, 0.0), np.where(before, 0.0, Ld)])
+            rows.append(scale[:, None] * M)
+            rhs.append(-scale * (np.sum(L * b, axis=1) + xn[:, k] * t[2] - t[k]))
         try:
-            theta = np.linalg.lstsq(M, y, rcond=None)[0]
+            theta = np.linalg.lstsq(np.vstack(rows), np.concatenate(rhs), rcond=None)[0]
         except np.linalg.LinAlgError:
             return None
-        p = np.concatenate([[0.0], theta])
-        X = _positions(p, dt, r_mm, 0.0)
+        X = _positions(np.concatenate([[0.0], theta]), dt, r_mm, 0.0)
         depth = np.maximum((X @ R.T + t)[:, 2], 1.0)
+    return theta
+
+
+def _robust_linear_solve(cam: _Camera, uv_ideal: np.ndarray, dt: np.ndarray, r_mm: float, huber_px: float) -> np.ndarray | None:
+    """_linear_solve reweighted twice with Huber weights, so that a stray detection (a shoe, a
+    reflection) does not move the solution of a hypothesis."""
+    w = np.ones(len(dt))
+    theta = None
+    for _ in range(3):
+        theta = _linear_solve(cam, uv_ideal, dt, r_mm, w)
+        if theta is None:
+            return None
+        r = _residuals(np.concatenate([[0.0], theta]), cam, uv_ideal, dt, r_mm, 0.0).reshape(-1, 2)
+        e = np.hypot(r[:, 0], r[:, 1])
+        w = np.sqrt(np.minimum(1.0, 2.0 * huber_px / np.maximum(e, 1e-9)))
     return theta
 
 
@@ -195,6 +209,17 @@ def _local_minima(scan: list[tuple[float, float, np.ndarray]], k: int) -> list[n
     return [scan[i][2] for i in idx[:k]]
 
 
+def _frame_dt_s(t_s: np.ndarray) -> float:
+    return float(np.median(np.diff(t_s))) if len(t_s) > 1 else 0.02
+
+
+def _window(t_s: np.ndarray, tc: float, half_s: float) -> tuple[int, int]:
+    """Index range of the observations within half_s of tc (by time: a gap does not pull in far points)."""
+    lo = int(np.searchsorted(t_s, tc - half_s, side="left"))
+    hi = int(np.searchsorted(t_s, tc + half_s, side="right"))
+    return lo, hi
+
+
 def find_bounce_candidates(
     obs: Observations, cal: Calibration, params: BallisticParams = BallisticParams(), max_rms_px: float | None = None
 ) -> list[tuple[int, float]]:
@@ -208,12 +233,15 @@ def find_bounce_candidates(
     uv = cal.undistort_px(obs.uv)
     t_s = (obs.t_ns - obs.t_ns[0]).astype(float) * 1e-9
     W = params.window_frames
+    half_s = W * _frame_dt_s(t_s)
     errs = np.full(n, np.inf)
     for k in range(params.min_side_frames - 1, n - params.min_side_frames):
-        lo, hi = max(0, k - W + 1), min(n, k + W + 1)
         tc = 0.5 * (t_s[k] + t_s[k + 1])
+        lo, hi = _window(t_s, tc, half_s)
+        if k + 1 - lo < params.min_side_frames - 1 or hi - k - 1 < params.min_side_frames - 1:
+            continue
         dt = t_s[lo:hi] - tc
-        theta = _linear_solve(cam, uv[lo:hi], dt, params.ball_radius_mm, np.ones(hi - lo))
+        theta = _robust_linear_solve(cam, uv[lo:hi], dt, params.ball_radius_mm, params.huber_px)
         if theta is None:
             continue
         p = np.concatenate([[tc], theta])
@@ -234,7 +262,7 @@ def find_bounce_candidates(
     cands.sort(key=lambda c: c[1])
     kept: list[tuple[int, float]] = []
     for c in cands:
-        if all(abs(c[0] - q[0]) > W // 2 for q in kept):
+        if all(abs(t_s[c[0]] - t_s[q[0]]) > 0.5 * half_s for q in kept):
             kept.append(c)
     return sorted(kept)
 
@@ -255,8 +283,11 @@ def fit_bounce(
         if not cands:
             raise BounceError("no bounce on the court in the ball's track", hint="the ball may not touch the court in this clip", reason="no_bounce")
         split_index = cands[-1][0]
-    W = params.window_frames
-    lo, hi = max(0, split_index - W + 1), min(n, split_index + W + 1)
+    t_all = (obs.t_ns - obs.t_ns[0]).astype(float) * 1e-9
+    if not 0 <= split_index < n - 1:
+        raise BounceError(f"split index {split_index} is outside the track", reason="no_bounce")
+    tc0 = 0.5 * (t_all[split_index] + t_all[split_index + 1])
+    lo, hi = _window(t_all, tc0, params.window_frames * _frame_dt_s(t_all))
     win = obs.subset(np.arange(n)[lo:hi])
     r_mm = params.ball_radius_mm
     cam = _Camera(cal)
@@ -264,7 +295,7 @@ def fit_bounce(
     t0 = int(win.t_ns[0])
     t_s = (win.t_ns - t0).astype(float) * 1e-9
     k = split_index - lo
-    frame_dt = float(np.median(np.diff(t_s))) if len(t_s) > 1 else 0.02
+    frame_dt = _frame_dt_s(t_s)
     scan = scan_contact_times(
         cam, uv, t_s, r_mm, t_s[k] - 0.5 * frame_dt, t_s[k + 1] + 0.5 * frame_dt, params.scan_step_s
     )

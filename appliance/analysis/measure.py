@@ -117,6 +117,19 @@ def _seen_at(obs: Observations, t_ns: int, frame_dt_ns: float, max_gap_frames: f
     return (after[0] - before[-1]) <= max_gap_frames * frame_dt_ns
 
 
+def _implausible(fit: BounceFit, obs: Observations, calibration: Calibration, frame_dt: float) -> str | None:
+    """Why this fit cannot be the bounce the camera saw, or None."""
+    if not _seen_at(obs, fit.t_ns, frame_dt):
+        return "ball_not_seen_at_bounce"
+    w, h = calibration.image_size
+    cuv = calibration.project(np.array([[fit.x_mm, fit.y_mm, 0.0]]))[0]
+    if not (0 <= cuv[0] < w and 0 <= cuv[1] < h):
+        return "ball_not_seen_at_bounce"
+    if not calibration.covers(fit.x_mm, fit.y_mm):
+        return "outside_calibrated_area"
+    return None
+
+
 def measure_track(
     points: Sequence[Any],
     calibration: Calibration,
@@ -147,7 +160,7 @@ def measure_track(
             else:
                 from appliance.analysis.begira2d import begira_fit
 
-                fits.append(begira_fit(obs, calibration, prm.ball_radius_mm, split_index=k, window_frames=prm.window_frames))
+                fits.append(begira_fit(obs, calibration, prm.ball_radius_mm, split_index=k))
         except BounceError as exc:
             last_error = exc
     timings["fit"] = (time.perf_counter() - t0) * 1e3
@@ -158,15 +171,14 @@ def measure_track(
             return _no_bounce("ball_not_seen_at_bounce", timings, **extra)
         return _no_bounce(last_error.reason if last_error else "no_bounce", timings, **extra)
     fits.sort(key=lambda f: f.t_ns)
-    last = fits[-1]
-    if not _seen_at(obs, last.t_ns, frame_dt):
-        return _no_bounce("ball_not_seen_at_bounce", timings, bounces=fits, **extra)
-    w, h = calibration.image_size
-    cuv = calibration.project(np.array([[last.x_mm, last.y_mm, 0.0]]))[0]
-    if not (0 <= cuv[0] < w and 0 <= cuv[1] < h):
-        return _no_bounce("ball_not_seen_at_bounce", timings, bounces=fits, **extra)
-    if not calibration.covers(last.x_mm, last.y_mm):
-        return _no_bounce("outside_calibrated_area", timings, bounces=fits, **extra)
+    # The call is on the last bounce that can be one; a spurious split late in the track (the
+    # ball leaving the view) must not hide the real bounce before it.
+    problems = [_implausible(f, obs, calibration, frame_dt) for f in fits]
+    usable = [f for f, why in zip(fits, problems) if why is None]
+    if not usable:
+        return _no_bounce(problems[-1] or "no_bounce", timings, bounces=fits, **extra)
+    last = usable[-1]
+    fits = usable
     t1 = time.perf_counter()
     v = decide(last.distance_to_line_mm, last.ci95_mm, court.line_width_mm, court.contact_radius_mm, court.line_touch)
     timings["verdict"] = (time.perf_counter() - t1) * 1e3

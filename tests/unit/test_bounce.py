@@ -96,3 +96,40 @@ def test_begira_baseline_finds_the_split_and_a_rough_distance(cal):
     assert fit.method == "begira2d"
     assert abs(fit.distance_to_line_mm - 50.0) < 40.0  # paper 001's method: centimetre class
     assert fit.ci95_mm[0] < fit.ci95_mm[1]
+
+
+def test_begira_contact_geometry_is_exact_for_a_ball_on_the_court():
+    # eqs. 11-14 with the shift computed from the calibrated camera: a ball standing on the court,
+    # seen through the true camera, maps back to the point under its centre.
+    from appliance.analysis.begira2d import _contact_from_center_px, _silhouette_center, _silhouette_radius
+    from appliance.analysis.calibration import Calibration
+
+    cam = true_camera()
+    pinhole = Calibration(cam.K, np.zeros(5), cam.rvec, cam.tvec, cam.image_size, 0.0, 0.0)
+    for xy in ([1500.0, -120.0], [4500.0, 30.0], [8500.0, 180.0]):
+        X = np.array([[xy[0], xy[1], BALL_R]])
+        c = _contact_from_center_px(pinhole, _silhouette_center(pinhole, X, BALL_R), _silhouette_radius(pinhole, X, BALL_R), BALL_R)
+        assert np.hypot(*(c - xy)) < 0.5
+
+
+def test_begira_baseline_is_millimetre_class_on_clean_tracks(cal):
+    # Paper 001 reports 4.3 mm mean; on these tracks with 0.2 px centres the median must be of that class.
+    rng = np.random.default_rng(19)
+    errors = []
+    for _ in range(12):
+        shot = random_shot(rng)
+        errors.append(abs(begira_fit(observe(shot, rng, noise_px=0.2), cal, BALL_R).distance_to_line_mm - shot.y_mm))
+    assert np.median(errors) < 8.0
+
+
+def test_a_stray_detection_and_a_gap_do_not_hide_the_bounce(cal):
+    rng = np.random.default_rng(20)
+    shot = Shot(5000.0, 25.0, np.array([11000.0, 1500.0, -4500.0]), np.array([8800.0, 1200.0, 2700.0]))
+    obs = observe(shot, rng, noise_px=0.3, n_side=16, drop=(2, 3, 4, 5, 6, 7))  # a gap early in the track
+    obs.uv[13] += [40.0, -25.0]  # a shoe taken for the ball, three frames before the contact
+    cands = find_bounce_candidates(obs, cal, PARAMS)
+    assert len(cands) == 1
+    fit = fit_bounce(obs, cal, PARAMS, split_index=cands[0][0])
+    assert int(obs.frame[13]) in fit.outliers
+    assert abs(fit.distance_to_line_mm - 25.0) < 6.0
+    assert abs(fit.t_ns - 5_000_000_000) < 2_000_000
