@@ -4,14 +4,19 @@
   encoding the same raw frames to TS with the same x264 settings in the same run (ratio);
 - two 720p50 recorders at once, paced in real time: queue growth and drops;
 - trigger → first decoded frame of a window (p50/p95), and a 3 s 720p50 window extracted and
-  decoded, both from the segment being written;
+  decoded, both from the segment being written, beside the first reader's way (av.open with its
+  stream-info probe, frame threads, a copy of the luma) on the same windows in the same run;
 - RSS drift over a paced 720p50 recording (default 30 s; `--rss-seconds 600` for the 10 minutes).
+
+The machine is shared and loaded: absolute figures move with the load, the ratios against the
+baselines measured in the same run are what to compare between runs.
 """
 
 from __future__ import annotations
 
 import argparse
 import os
+import traceback
 import resource
 import shutil
 import subprocess
@@ -23,7 +28,10 @@ from pathlib import Path
 import numpy as np
 
 from appliance.config import RecordingConfig
-from appliance.recording.reader import extract, latest_record
+import av
+
+from appliance.recording import reader as reader_mod
+from appliance.recording.reader import BoundedReader, clip_to_file, extract, latest_record, plan_window
 from appliance.recording.recorder import Recorder
 from appliance.recording.synthetic import SyntheticFrame, SyntheticSource, make_config
 from appliance.recording.writer import EncoderSettings
@@ -73,8 +81,9 @@ def ffmpeg_cli(tmp: Path, cfg: RecordingConfig, w: int, h: int, n: int) -> tuple
             f.write(pool[i % len(pool)].tobytes())
     enc = EncoderSettings.from_config(cfg)
     rate = ["-b:v", f"{enc.bitrate_kbps}k"] if enc.bitrate_kbps else ["-crf", str(enc.crf)]
+    tune = ["-tune", enc.tune] if enc.tune else []
     cmd = ["ffmpeg", "-v", "error", "-y", "-f", "rawvideo", "-pix_fmt", "gray", "-s", f"{w}x{h}", "-r", str(FPS),
-           "-i", str(raw), "-c:v", "libx264", "-preset", enc.preset, *rate, "-profile:v", "high",
+           "-i", str(raw), "-c:v", "libx264", "-preset", enc.preset, *tune, *rate, "-profile:v", "high",
            "-pix_fmt", "yuv420p", "-g", str(enc.keyint(FPS)), "-x264-params", enc.x264_params(FPS),
            "-flush_packets", "1", "-f", "mpegts", str(tmp / f"ff{w}.ts")]
     before = resource.getrusage(resource.RUSAGE_CHILDREN)
@@ -88,7 +97,22 @@ def ffmpeg_cli(tmp: Path, cfg: RecordingConfig, w: int, h: int, n: int) -> tuple
 
 
 def _enc(cfg: RecordingConfig) -> dict:
-    return dict(preset=cfg.preset, crf=cfg.crf, bitrate_kbps=cfg.bitrate_kbps, gop_s=cfg.gop_s)
+    return dict(preset=cfg.preset, tune=cfg.tune, crf=cfg.crf, bitrate_kbps=cfg.bitrate_kbps, gop_s=cfg.gop_s)
+
+
+def throughput(tmp: Path, cfg: RecordingConfig, w: int, h: int, n: int) -> str:
+    """Ours and the ffmpeg CLI alternately, twice each: the load moves, the ratio of sums less."""
+    rows = []
+    for _ in range(2):
+        rows.append((ours(tmp / "ours", cfg, w, h, n), ffmpeg_cli(tmp, cfg, w, h, n)))
+        shutil.rmtree(tmp / "ours", ignore_errors=True)
+    fps = 2 / sum(1 / r[0][0] for r in rows)  # frames over total time
+    ffps = 2 / sum(1 / r[1][0] for r in rows)
+    cpu = np.mean([r[0][1] for r in rows])
+    fcpu = np.mean([r[1][1] for r in rows])
+    each = "; ".join(f"{a[0]:.0f} vs {b[0]:.0f}" for a, b in rows)
+    return (f"{h}p: recorder {fps:.1f} fps ({fps / FPS:.2f}x real time, CPU {cpu:.0f} %), "
+            f"ffmpeg CLI {ffps:.1f} fps (CPU {fcpu:.0f} %), ratio {fps / ffps:.2f} (target >= 0.9) [runs: {each}]")
 
 
 class Paced:
@@ -133,37 +157,80 @@ def two_cameras(rec_dir: Path, cfg: RecordingConfig, seconds: float) -> str:
     return f"two 720p50 at once, paced {seconds:.0f} s: CPU {cpu:.0f} %\n" + "\n".join(lines)
 
 
+def first_reader(rec_dir: Path, camera: str, t_from_ns: int, t_to_ns: int) -> int:
+    """Baseline: the first reader's way (av.open and its probe, frame threads, luma copied)."""
+    n = 0
+    for part in plan_window(rec_dir, camera, t_from_ns, t_to_ns):
+        fd = os.open(part.seg.ts, os.O_RDONLY)
+        try:
+            part = clip_to_file(part, fd)
+            if part is None:
+                continue
+            by_pts = {int(p): i for i, p in enumerate(part.index.records["pts"][part.first : part.stop], part.first)}
+            src = BoundedReader(fd, part.start_offset, part.end_offset)
+            with av.open(src, format="mpegts", options=reader_mod._OPEN_OPTIONS) as c:
+                stream = c.streams.video[0]
+                stream.thread_type = "AUTO"
+                for frame in c.decode(stream):
+                    i = by_pts.get(frame.pts)
+                    if i is None or i < part.wanted:
+                        continue
+                    plane = frame.planes[0]
+                    np.frombuffer(plane, np.uint8).reshape(frame.height, plane.line_size)[:, : frame.width].copy()
+                    n += 1
+                    if i >= part.stop - 1:
+                        break
+        finally:
+            os.close(fd)
+    return n
+
+
+def _timed(fn, *args) -> tuple[float, int]:
+    t = time.perf_counter()
+    got = fn(*args)
+    return time.perf_counter() - t, got if isinstance(got, int) else len(got)
+
+
 def live_reads(rec_dir: Path, cfg: RecordingConfig, trials: int) -> str:
     rec = Recorder("live", make_config(rec_dir, **_enc(cfg), segment_s=60.0), 1280, 720, FPS)
     rec.start()
     feed = Paced(rec, 1280, 720)
     feed.thread.start()
+    period_ns = round(1e9 / FPS)
     try:
         time.sleep(4.0)
         rng = np.random.default_rng(0)
-        first_ms = []
-        for _ in range(trials):
+        first_ms, base_ms = [], []
+        for k in range(trials):
             last = latest_record(rec_dir, "live")
             t_from = last.t_ns - int(rng.uniform(0.2, 3.0) * 1e9)
-            t = time.perf_counter()
-            extract(rec_dir, "live", t_from, t_from + 19_000_000)  # the first frame of a window
-            first_ms.append((time.perf_counter() - t) * 1e3)
+            window = (rec_dir, "live", t_from, t_from + period_ns - 1)  # exactly one frame period
+            runs = [(extract, first_ms), (first_reader, base_ms)]
+            for fn, out in runs if k % 2 == 0 else runs[::-1]:
+                s, n = _timed(fn, *window)
+                assert n == 1, f"{fn.__name__} got {n} frames for one frame period"
+                out.append(s * 1e3)
             time.sleep(0.05)
-        windows = []
+        windows, base_windows = [], []
         for _ in range(3):
             last = latest_record(rec_dir, "live")
-            t = time.perf_counter()
-            got = extract(rec_dir, "live", last.t_ns - 3_000_000_000 + 1, last.t_ns)
-            windows.append((time.perf_counter() - t, len(got)))
+            window = (rec_dir, "live", last.t_ns - 3_000_000_000 + 1, last.t_ns)
+            windows.append(_timed(extract, *window))
+            base_windows.append(_timed(first_reader, *window))
     finally:
         feed.stop.set()
         feed.thread.join()
         rec.close()
     p50, p95 = np.percentile(first_ms, [50, 95])
+    b50, b95 = np.percentile(base_ms, [50, 95])
     w = ", ".join(f"{s:.3f} s ({n} frames)" for s, n in windows)
-    return (f"trigger -> first decoded frame (live 720p50 segment, {trials} trials): p50 {p50:.1f} ms, "
-            f"p95 {p95:.1f} ms (target < 50 ms)\n"
-            f"3 s 720p50 window extracted+decoded from the live segment: {w} (target < 0.6 s)")
+    bw = ", ".join(f"{s:.3f} s" for s, _ in base_windows)
+    ratio = sum(s for s, _ in windows) / sum(s for s, _ in base_windows)
+    return (f"trigger -> first decoded frame (live 720p50 segment, {trials} trials, decoder threads "
+            f"{reader_mod.DECODE_THREADS}): p50 {p50:.1f} ms, p95 {p95:.1f} ms (target < 50 ms); first reader's way "
+            f"p50 {b50:.1f} ms, p95 {b95:.1f} ms; ratio p95 {p95 / b95:.2f}\n"
+            f"3 s 720p50 window extracted+decoded from the live segment: {w} (target < 0.6 s); "
+            f"first reader's way {bw}; ratio {ratio:.2f}")
 
 
 def _rss_mb() -> float:
@@ -199,25 +266,45 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--trials", type=int, default=20)
     ap.add_argument("--rss-seconds", type=float, default=30.0, help="600 for the full 10-minute run")
     ap.add_argument("--preset", help="x264 preset instead of the config default")
+    ap.add_argument("--tune", help="x264 tune instead of the config default ('' for none)")
+    ap.add_argument("--crf", type=int, help="CRF instead of the config default")
+    ap.add_argument("--only", choices=("throughput", "two_cameras", "live_reads", "rss_drift"), action="append",
+                    help="run only these sections (repeatable)")
+    ap.add_argument("--decode-threads", choices=("SLICE", "AUTO", "FRAME", "NONE"), help="reader decoder threads")
     args = ap.parse_args(argv)
     cfg = RecordingConfig()
     if args.preset:
         cfg.preset = args.preset
-    print(f"settings: preset {cfg.preset}, crf {cfg.crf}, bitrate_kbps {cfg.bitrate_kbps}, gop {cfg.gop_s} s, "
+    if args.tune is not None:
+        cfg.tune = args.tune
+    if args.crf is not None:
+        cfg.crf = args.crf
+    if args.decode_threads:
+        reader_mod.DECODE_THREADS = args.decode_threads
+    print(f"settings: preset {cfg.preset}, tune {cfg.tune or 'none'}, crf {cfg.crf}, bitrate_kbps {cfg.bitrate_kbps}, "
+          f"gop {cfg.gop_s} s, load average {os.getloadavg()[0]:.1f}, "
           f"High profile yuv420p; {os.cpu_count()} CPUs; ffmpeg CLI is Debian's (its own libx264 build)")
     tmp = Path(tempfile.mkdtemp(prefix="bench_rec_"))
     try:
-        for (w, h), n in (((1920, 1080), args.frames_1080), ((1280, 720), args.frames_720)):
-            fps, cpu = ours(tmp / "ours", cfg, w, h, n)
-            ffps, fcpu = ffmpeg_cli(tmp, cfg, w, h, n)
-            print(f"{h}p: recorder {fps:.1f} fps ({fps / FPS:.2f}x real time, CPU {cpu:.0f} %), "
-                  f"ffmpeg CLI {ffps:.1f} fps (CPU {fcpu:.0f} %), ratio {fps / ffps:.2f} (target >= 0.9)")
-        print(two_cameras(tmp / "two", cfg, args.two_seconds))
-        print(live_reads(tmp / "live", cfg, args.trials))
-        print(rss_drift(tmp / "rss", cfg, args.rss_seconds))
+        sections = [
+            (throughput, (tmp, cfg, 1920, 1080, args.frames_1080)),
+            (throughput, (tmp, cfg, 1280, 720, args.frames_720)),
+            (two_cameras, (tmp / "two", cfg, args.two_seconds)),
+            (live_reads, (tmp / "live", cfg, args.trials)),
+            (rss_drift, (tmp / "rss", cfg, args.rss_seconds)),
+        ]
+        failed = 0
+        sections = [(fn, a) for fn, a in sections if not args.only or fn.__name__ in args.only]
+        for fn, fn_args in sections:  # one failing section must not hide the others' figures
+            try:
+                print(fn(*fn_args), flush=True)
+            except Exception:
+                failed += 1
+                print(f"{fn.__name__}: FAILED\n{traceback.format_exc()}", flush=True)
     finally:
         shutil.rmtree(tmp, ignore_errors=True)
-    return 0
+    print(f"load average at the end {os.getloadavg()[0]:.1f}")
+    return 1 if failed else 0
 
 
 if __name__ == "__main__":
