@@ -3,8 +3,10 @@
 The TS is scanned directly (188-byte packets, numpy): a frame starts at a payload-unit-start
 packet on the video PID; its first TS packet is the run of PAT/PMT/SDT packets just before it;
 the keyframe flag is the adaptation field's random-access indicator; the PTS is in the PES
-header. The last frame in the file is trusted only if the old index has it (its bytes are then
-known to be complete); anything after the last trusted frame is cut off.
+header. The last frame in the file is trusted if the old index has it (its bytes are then known
+to be complete) or if its last TS packet ends its PES (the muxer pads only a PES's last packet,
+see tsdemux.ends_pes), so a frame whose index record the crash cut off is kept when it is whole;
+anything after the last trusted frame is cut off.
 """
 
 from __future__ import annotations
@@ -22,7 +24,7 @@ from appliance.recording.index import (
     FLAG_KEY, PTS_HZ, IndexRecord, SegmentIndex, parse_index, write_index_file,
 )
 from appliance.recording.segments import SegmentFiles, try_exclusive
-from appliance.recording.tsdemux import find_pids, pes_pts
+from appliance.recording.tsdemux import ends_pes, find_pids, pes_pts
 
 log = logging.getLogger("appliance.recording.repair")
 
@@ -35,6 +37,8 @@ class ScannedFrame:
     offset: int
     pts: int
     keyframe: bool
+    end: int = 0  # byte after its last video packet
+    whole: bool = False  # that packet ends the PES (the frame's bytes are all there)
 
 
 @dataclass
@@ -83,6 +87,11 @@ def scan_ts(data: bytes) -> tuple[list[ScannedFrame], int]:
         if pts is None:
             continue
         frames.append(ScannedFrame(j * TS_PACKET, pts, key))
+    video = np.flatnonzero(pid == video_pid)
+    for k, f in enumerate(frames):
+        limit = frames[k + 1].offset // TS_PACKET if k + 1 < len(frames) else n
+        last = int(video[np.searchsorted(video, limit) - 1])
+        f.end, f.whole = (last + 1) * TS_PACKET, ends_pes(pk[last])
     return frames, n * TS_PACKET
 
 
@@ -132,12 +141,15 @@ def _merge(
     old: SegmentIndex, frames: list[ScannedFrame], good_bytes: int, report: RepairReport
 ) -> tuple[list[IndexRecord], int]:
     by_pts = {int(r["pts"]): r for r in old.records}
-    # The last scanned frame has no end marker: trust it only if the old index vouches for it.
+    # The last scanned frame has no next frame after it: trust it if the old index vouches for it
+    # or if its last packet ends its PES.
     complete = frames[:-1]
     if frames:
         last = frames[-1]
         r = by_pts.get(last.pts)
         if r is not None and int(r["offset"]) == last.offset and last.offset + int(r["nbytes"]) <= good_bytes:
+            complete = frames
+        elif last.whole:
             complete = frames
     records: list[IndexRecord] = []
     hdr = old.header
@@ -159,7 +171,7 @@ def _merge(
             )
             report.rebuilt += 1
             if end is None:
-                end = good_bytes
+                end = f.end  # SI packets after it belong to a next frame that never came
         rec = IndexRecord(**{**_asdict(rec), "nbytes": end - rec.offset, "keyframe": f.keyframe})
         records.append(rec)
         prev = rec

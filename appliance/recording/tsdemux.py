@@ -71,6 +71,24 @@ def pes_pts(b: bytes | np.ndarray) -> int | None:
     return ((v[0] >> 1) & 7) << 30 | v[1] << 22 | (v[2] >> 1) << 15 | v[3] << 7 | (v[4] >> 1)
 
 
+def ends_pes(packet: np.ndarray) -> bool:
+    """Whether this TS packet is the last of its PES, as FFmpeg's muxer writes them.
+
+    The muxer fills every packet of a PES with payload and pads only the last one, with an
+    adaptation field of stuffing: so a packet that carries stuffing ends its PES, and a PES cut
+    short by a crash (its last whole packet a full one) shows none. A PES whose end exactly fills
+    its last packet shows none either: that frame is not trusted (the safe side)."""
+    afc = (int(packet[3]) >> 4) & 3
+    if not afc & 2:
+        return False
+    af_len = int(packet[4])
+    if af_len == 0:
+        return True  # one byte of stuffing: the length byte alone
+    flags = int(packet[5])
+    used = 1 + (6 if flags & 0x10 else 0) + (6 if flags & 0x08 else 0) + (1 if flags & 0x04 else 0)
+    return af_len > used and bool(np.all(packet[5 + used : 5 + af_len] == 0xFF))
+
+
 def access_units(data: bytes | memoryview, video_pid: int | None = None) -> list[AccessUnit]:
     """Every whole PES of the video PID in `data`, which must start on a packet boundary.
 

@@ -63,18 +63,35 @@ def test_missing_records_are_rebuilt_from_the_ts(seg, pristine):
     _, idx_bytes, idx = pristine
     seg.idx.write_bytes(idx_bytes[: HEADER_SIZE + 70 * RECORD_SIZE] + b"\x00" * 17)  # lost tail + torn record
     rep = check_and_repair(seg)
-    # The last frame in the file has no end marker and no record: it cannot be trusted, so it goes.
-    assert not rep.ok_before and rep.rebuilt == 9 and rep.records_after == 79
-    assert rep.ts_bytes_cut == int(idx.records["nbytes"][79])
+    # The last frame has no record, but its last TS packet ends its PES: it is whole and kept.
+    assert not rep.ok_before and rep.rebuilt == 10 and rep.records_after == 80 and rep.ts_bytes_cut == 0
     new = read_index(seg.idx, verify_all=True)
-    assert list(new.records["pts"]) == list(idx.records["pts"][:79])
-    assert list(new.records["offset"]) == list(idx.records["offset"][:79])
-    assert list(new.records["nbytes"]) == list(idx.records["nbytes"][:79])
+    assert list(new.records["pts"]) == list(idx.records["pts"])
+    assert list(new.records["offset"]) == list(idx.records["offset"])
+    assert list(new.records["nbytes"]) == list(idx.records["nbytes"])
     # Sensor times come back from the PTS and the header's base time (within a 90 kHz tick).
-    assert np.all(np.abs(new.records["t_ns"] - idx.records["t_ns"][:79]) <= 11_112)
-    assert list(new.records["seq"][70:]) == list(range(70, 79))
+    assert np.all(np.abs(new.records["t_ns"] - idx.records["t_ns"]) <= 11_112)
+    assert list(new.records["seq"][70:]) == list(range(70, 80))
     assert np.all(new.records["flags"][70:] & 2) and not np.any(new.records["flags"][:70] & 2)
-    assert ffprobe_count(seg.ts) == 79
+    assert ffprobe_count(seg.ts) == 80
+
+
+def test_a_last_frame_cut_at_a_packet_boundary_is_not_trusted(seg, pristine):
+    ts_bytes, idx_bytes, idx = pristine
+    frames, _ = scan_ts(ts_bytes)
+    assert sum(f.whole for f in frames) >= 76  # only a PES that exactly fills its last packet is not
+    assert all(f.end <= f.offset + int(n) for f, n in zip(frames, idx.records["nbytes"]))
+    k = 75  # a keyframe: many packets, PAT/PMT first
+    start, n_packets = int(idx.records["offset"][k]), int(idx.records["nbytes"][k]) // 188
+    for keep in (1, 3, n_packets // 2, n_packets - 1):
+        seg.ts.write_bytes(ts_bytes[: start + keep * 188])
+        seg.idx.write_bytes(idx_bytes[: HEADER_SIZE + k * RECORD_SIZE])
+        rep = check_and_repair(seg)
+        assert rep.records_after == k and seg.ts.stat().st_size == start, keep
+    seg.ts.write_bytes(ts_bytes[: start + n_packets * 188])  # all of it, still no record
+    seg.idx.write_bytes(idx_bytes[: HEADER_SIZE + k * RECORD_SIZE])
+    assert check_and_repair(seg).records_after == k + 1
+    assert ffprobe_count(seg.ts) == k + 1
 
 
 def test_ts_cut_inside_a_frame_loses_only_that_frame(seg, pristine):
