@@ -114,11 +114,21 @@ def h264_roundtrip(frames: list[np.ndarray], crf: int = 18, preset: str = "veryf
     return decoded
 
 
-def render_clip(seed: int, n_frames: int = 12, h264_share: float = 0.5, width: int = 1280, height: int = 720) -> Clip:
-    cfg, t_c = random_scene(seed, width, height)
+def render_clip(seed: int, n_frames: int = 12, h264_share: float = 0.5, width: int = 1280, height: int = 720,
+                preset: str | None = None) -> Clip:
+    """A clip of a random scene, or of the product's own `preset` world ("begira", "rally")."""
     rng = np.random.default_rng([seed, 0xC11B])
-    world = CourtWorld(cfg)
-    t0 = t_c + rng.uniform(-0.45, 0.45 - n_frames / FPS)
+    if preset is None:
+        cfg, t_c = random_scene(seed, width, height)
+        world = CourtWorld(cfg)
+    else:
+        from hw_mocks.presets import make_world
+
+        world = make_world(preset, int(seed), seen_s=0.2) if preset == "begira" else make_world(preset, int(seed))
+        cfg = world.config
+        t_c = world.bounces(0, int(6e9))[0].t_ns / 1e9
+    flight_at = world._flight_at  # the flight in the air at a time (rally: one of many)
+    t0 = t_c + rng.uniform(-0.3, 0.3 - n_frames / FPS)
     times = [int(round((t0 + k / FPS) * 1e9)) for k in range(n_frames)]
     frames = [world.render(t) for t in times]
     centers: list[tuple[float, float] | None] = []
@@ -131,8 +141,9 @@ def render_clip(seed: int, n_frames: int = 12, h264_share: float = 0.5, width: i
         ok = tr.visible and not tr.occluded and tr.center_px is not None
         centers.append(tr.center_px if ok else None)
         radii.append(tr.radius_px if ok else None)
-        if tr.center_mm is not None and ok:
-            ends = cfg.flights[0].position(np.array([t / 1e9 - exp_s / 2, t / 1e9 + exp_s / 2]))
+        fl = flight_at(t / 1e9)
+        if tr.center_mm is not None and ok and fl is not None:
+            ends = fl.position(np.array([t / 1e9 - exp_s / 2, t / 1e9 + exp_s / 2]))
             px = cfg.camera.project(ends)
             blur.append(float(np.linalg.norm(px[1] - px[0])) if np.all(np.isfinite(px)) else 0.0)
             dist.append(float(np.linalg.norm(np.array(tr.center_mm) - cfg.camera.center_mm)))
@@ -140,8 +151,8 @@ def render_clip(seed: int, n_frames: int = 12, h264_share: float = 0.5, width: i
             blur.append(0.0)
             dist.append(0.0)
     h264 = bool(rng.random() < h264_share)
-    if h264:
-        frames = h264_roundtrip(frames, crf=int(rng.choice([18, 18, 23, 28])))
+    if h264:  # the recorder's defaults (ultrafast, CRF 20) and rougher settings
+        frames = h264_roundtrip(frames, crf=int(rng.choice([18, 20, 20, 23, 28])), preset=str(rng.choice(["ultrafast", "veryfast"])))
     return Clip(frames, centers, radii, blur, dist, h264, seed)
 
 

@@ -103,10 +103,12 @@ def evaluate_clip(detector: BallDetector, clip: Clip, tol_px: float = 4.0) -> li
     return out
 
 
-def evaluate(detector: BallDetector, seeds: Iterable[int], n_frames: int = 12, h264_share: float = 0.5) -> Report:
+def evaluate(detector: BallDetector, seeds: Iterable[int], n_frames: int = 12, h264_share: float = 0.5,
+             preset: str | None = None) -> Report:
+    """`preset` None: the wide random scenes; "begira"/"rally": the product's own worlds."""
     rep = Report(Tally(), Tally(), {b[2]: Tally() for b in BLUR_BINS}, {b[2]: Tally() for b in DIST_BINS}, 0)
     for s in seeds:
-        clip = render_clip(int(s), n_frames=n_frames, h264_share=h264_share)
+        clip = render_clip(int(s), n_frames=n_frames, h264_share=h264_share, preset=preset)
         for t, blur, dist in evaluate_clip(detector, clip):
             rep.frames += 1
             rep.overall.add(t)

@@ -30,7 +30,9 @@ def build_dataset(n_clips: int, seed0: int = 0, cache: str | None = None, n_fram
     parts: dict[str, list[np.ndarray]] = {"x": [], "heat": [], "off": [], "mask": []}
     t0 = time.perf_counter()
     for k in range(n_clips):
-        clip = render_clip(seed0 + k, n_frames=n_frames)
+        # Every third scene is one of the product's own preset worlds (seeds disjoint from evaluation).
+        preset = (None, None, "begira", None, None, "rally")[k % 6]
+        clip = render_clip(seed0 + k, n_frames=n_frames, preset=preset)
         x, heat, off, mask = clip_samples(clip, rng, jitter_pos=3)
         for name, a in zip(("x", "heat", "off", "mask"), (x, heat, off, mask)):
             parts[name].append(a)

@@ -46,12 +46,15 @@ class Detection:
 
 @dataclass(frozen=True)
 class DetectorParams:
-    max_proposals: int = 8  # per frame, strongest motion first
+    max_proposals: int = 16  # per frame, strongest motion first
     min_motion: float = 4.0  # grey levels of the blurred three-frame difference a proposal must exceed
     noise_factor: float = 2.0  # ... and this many times the frame's typical (median) difference
     proposal_nms_px: float = 20.0  # full-resolution distance between two proposals
+    blur_px: int = 5  # box filter on the difference image: about a far ball's size (matched filter)
     score_threshold: float = 0.3  # candidate cells kept (the tracker weighs the rest)
     merge_px: float = 4.0  # hits closer than this in one frame are one ball
+    min_snr: float = 2.0  # refinement: blob contrast over the local noise
+    max_refine_shift_px: float = 1.5  # farther from the net's centre, the refinement caught something else
     batch: int = 256
 
 
@@ -104,10 +107,15 @@ class BallDetector:
             for u, v, score in _merge(hits.get(i, []), self.params.merge_px):
                 if not (x0 <= u < x1 and y0 <= v < y1):
                     continue
-                r = refine_center(gray, i, u, v)
-                if r is None or abs(r.u - u) > STRIDE * 1.5 or abs(r.v - v) > STRIDE * 1.5:
-                    continue  # the net saw a ball the pixels do not support, or refined onto another blob
-                dets.append(Detection(frame=i, u=r.u, v=r.v, radius_px=r.radius_px, score=score))
+                r = refine_center(gray, i, u, v, min_snr=self.params.min_snr)
+                if r is None:
+                    continue  # the net saw a ball the pixels do not support
+                if (r.u - u) ** 2 + (r.v - v) ** 2 > self.params.max_refine_shift_px**2:
+                    # The blob around the hit is not the ball alone (a shadow, a line, a limb
+                    # touching it): the net's own centre is the better one; keep the radius.
+                    dets.append(Detection(frame=i, u=u, v=v, radius_px=r.radius_px, score=score))
+                else:
+                    dets.append(Detection(frame=i, u=r.u, v=r.v, radius_px=r.radius_px, score=score))
             out.append(dets)
         log_event(
             log,
@@ -165,7 +173,7 @@ def propose(
         # Moving in both directions: the ball's current footprint, not its ghosts. Differences at
         # full resolution (a 2 px ball vanishes in a 1/4 image), box-blurred against noise, then
         # max-pooled to 1/4 resolution where peaks are cheap to find.
-        m = cv2.blur(cv2.min(cv2.absdiff(cur, a), cv2.absdiff(cur, b)), (3, 3))
+        m = cv2.blur(cv2.min(cv2.absdiff(cur, a), cv2.absdiff(cur, b)), (p.blur_px, p.blur_px))
         low = cv2.dilate(m, pool)[SCALE // 2 :: SCALE, SCALE // 2 :: SCALE].astype(np.float32)
         noise = float(np.median(low)) + 0.5
         # Centre-surround: a small isolated blob outranks the edge of a moving body.

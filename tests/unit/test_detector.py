@@ -93,3 +93,32 @@ def test_shipped_model_is_in_the_package_and_small() -> None:
 
     path = shipped_model_path()
     assert os.path.isfile(path) and os.path.getsize(path) < 5 * 1024 * 1024
+
+
+def test_shipped_model_on_held_out_preset_scenes() -> None:
+    """The product's own world (paper 001's set-up, H.264 as recorded), seeds never used in training."""
+    from training.evaluate import EVAL_SEED0, evaluate
+
+    det = BallDetector()
+    rep = evaluate(det, range(EVAL_SEED0 + 500, EVAL_SEED0 + 503), n_frames=12, h264_share=1.0, preset="begira")
+    t = rep.overall
+    assert t.tp + t.fn >= 20
+    assert t.f1 >= 0.9, (t.precision, t.recall)
+    assert t.rmse_px <= 1.5
+
+
+def test_roi_limits_the_detections() -> None:
+    from training.dataset import render_clip
+    from training.evaluate import EVAL_SEED0
+
+    clip = render_clip(EVAL_SEED0 + 501, n_frames=8, h264_share=0.0, preset="begira")
+    det = BallDetector()
+    full = det.detect(clip.frames)
+    ball = [d for i, row in enumerate(full) for d in row if clip.centers[i] is not None
+            and np.hypot(d.u - clip.centers[i][0], d.v - clip.centers[i][1]) < 4]
+    assert ball, "the ball is found without a roi"
+    u, v = ball[0].u, ball[0].v
+    away = (0, 0, 64, 64) if u > 200 or v > 200 else (1000, 600, 200, 100)
+    assert all(not row for row in det.detect(clip.frames, roi=away))
+    for row in det.detect(clip.frames, roi=(int(u) - 150, int(v) - 150, 300, 300)):
+        assert all(int(u) - 150 <= d.u < int(u) + 150 and int(v) - 150 <= d.v < int(v) + 150 for d in row)

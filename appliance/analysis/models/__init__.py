@@ -1,0 +1,1 @@
+"""Shipped model files (a package so the wheel carries them)."""
