@@ -12,6 +12,8 @@ import time
 from pathlib import Path
 from typing import Any, Callable
 
+import numpy as np
+
 from appliance.analysis.detector import shipped_model_path
 from appliance.config import Config, load_config
 from appliance.daemon.notify import Notifier
@@ -21,6 +23,7 @@ from drivers.base import monotonic_ns
 
 SEED = 2  # a rally whose first shots are all seen by camera a, b or both (see sim.ball_seen)
 PRESS_AFTER_S = 0.25
+STARTUP_S = 5.0  # the daemon streams within this of the world's time 0; shots after it are used
 
 
 def until(cond: Callable[[], Any], timeout_s: float, what: str = "condition") -> Any:
@@ -84,13 +87,21 @@ class Rig:
         (tmp / "dev").mkdir(exist_ok=True)
         self.box = VirtualButtonBox(tmp / "dev", seed=1)
         self.cable = ConsolePty()
-        self.epoch_ns = monotonic_ns()
-        self.data = sim_config(tmp, self.epoch_ns, button=self.box.path, console=self.cable.tty_path, **kw)
+        self.data = sim_config(tmp, 1, button=self.box.path, console=self.cable.tty_path, **kw)
         self.cfg_path = tmp / "courtside.toml"
         self.cfg_path.write_text(toml_text(self.data))
-        self.cfg: Config = load_config(self.cfg_path)
-        for cam in self.cfg.cameras:  # the installer's calibration: court marks, 0.5 px clicks
+        for cam in load_config(self.cfg_path).cameras:  # the installer's calibration: court marks, 0.5 px clicks
             write_sim_calibration(cam, cam.calibration)
+        # The world's clock starts now, so the same shots of the rally are measured on every run.
+        self.epoch_ns = monotonic_ns()
+        for cam in self.data["cameras"]:
+            cam["sim"]["world_t0_ns"] = self.epoch_ns
+        self.cfg_path.write_text(toml_text(self.data))
+        self.cfg: Config = load_config(self.cfg_path)
+        period_s = self.cfg.cameras[0].sim.period_s
+        window_s = self.cfg.trigger.before_s - PRESS_AFTER_S
+        # The first shot whose window (it bounces at ≥ 0.4 period into its slot) starts after STARTUP_S.
+        self.first_shot = int(np.ceil((STARTUP_S + window_s) / period_s - 0.4))
         self.sim = SimCameras(self.epoch_ns)
         self.sup = Supervisor(self.cfg, opener=self.sim.opener, notifier=Notifier(address=""))
         self.seen: list[tuple[float, str, dict[str, Any]]] = []
@@ -104,6 +115,8 @@ class Rig:
         until(lambda: len(self.sup.captures) == len(self.cfg.cameras)
               and all(s.ever_streamed.is_set() for s in self.sup.captures.values()), 20, "cameras streaming")
         until(lambda: self.sup.bridge is not None and self.sup.bridge.status().connected, 10, "button box connected")
+        late_s = (monotonic_ns() - self.epoch_ns) / 1e9 - STARTUP_S
+        assert late_s < 0, f"the daemon took {late_s + STARTUP_S:.1f} s to start (budget {STARTUP_S:g} s)"
         return self
 
     def __exit__(self, *exc: object) -> None:
@@ -114,13 +127,13 @@ class Rig:
         assert not self.thread.is_alive(), "the supervisor did not stop"
 
     # ------------------------------------------------------------------ the rally
-    def next_bounce(self, earliest_ns: int | None = None) -> TruthBounce:
-        """The next bounce some camera sees, late enough that its whole window is recorded."""
-        start = earliest_ns or monotonic_ns() + int((self.cfg.trigger.before_s - PRESS_AFTER_S + 0.1) * 1e9)
-        for b in self.sim.bounces(start, start + int(60e9)):
-            if b.seen_by:
-                return b
-        raise AssertionError("no visible bounce in the next minute")
+    def shot(self, k: int) -> TruthBounce:
+        """Shot k's first bounce (k counts from 0 at the world's time 0), on the sensor clock."""
+        period_ns = int(self.cfg.cameras[0].sim.period_s * 1e9)
+        (b,) = self.sim.bounces(self.epoch_ns + k * period_ns, self.epoch_ns + (k + 1) * period_ns)
+        window_start = b.t_ns + int((PRESS_AFTER_S - self.cfg.trigger.before_s) * 1e9)
+        assert window_start > monotonic_ns(), f"shot {k} began before the test reached it (machine too slow?)"
+        return b
 
     def press_after(self, b: TruthBounce, delay_s: float = PRESS_AFTER_S) -> int:
         """Press the button `delay_s` after the bounce; returns the press time (sensor clock)."""

@@ -222,7 +222,7 @@ def test_stop_closes_every_segment_decodable(tmp_path: Path) -> None:
 
 # ---------------------------------------------------------------------------- on the synthetic court
 from appliance.analysis.verdict import TOO_CLOSE, true_call  # noqa: E402
-from tests.e2e.rig import Rig, model_available  # noqa: E402
+from tests.e2e.rig import Rig, model_available, until  # noqa: E402
 
 needs_model = pytest.mark.skipif(not model_available(), reason="the ball detector model is not built yet (make model)")
 RALLIES = 10
@@ -232,15 +232,15 @@ TOLERANCE_MM = 10.0
 @needs_model
 def test_ten_rallies_pressed_on_the_button_are_all_called_right(tmp_path: Path) -> None:
     with Rig(tmp_path) as rig:
-        truths = []
-        earliest = None
-        for _ in range(RALLIES):
-            b = rig.next_bounce(earliest)
+        truths = [rig.shot(rig.first_shot + i) for i in range(RALLIES)]
+        assert all(b.seen_by for b in truths)  # every shot is seen by a camera (the seed is chosen so)
+        for b in truths:
             rig.press_after(b)
-            truths.append(b)
-            earliest = b.t_ns + int(1e9)
-        verdicts = rig.wait_kind("verdict", RALLIES, 90)
-        rig.wait_kind("replay", RALLIES, 60)
+        until(lambda: len(rig.payloads("verdict")) + len(rig.payloads("error")) >= RALLIES, 120, "every press served")
+        assert rig.payloads("error") == []
+        verdicts = rig.payloads("verdict")
+        measured = [v for v in verdicts if v.get("distance_to_line_mm") is not None]
+        rig.wait_kind("replay", len(measured), 60)
         st = rig.sup.status()
     triggers = rig.payloads("trigger")
     assert [t["source"] for t in triggers] == ["button"] * RALLIES
@@ -248,15 +248,18 @@ def test_ten_rallies_pressed_on_the_button_are_all_called_right(tmp_path: Path) 
     problems = []
     for truth, v in zip(truths, sorted(verdicts, key=lambda v: v["id"])):
         d = v.get("distance_to_line_mm")
+        per_cam = ", ".join(f"{c['camera']} {c.get('verdict')} {(c.get('bounce') or {}).get('distance_to_line_mm')}"
+                            for c in v.get("cameras") or [])
         want = true_call(truth.distance_to_line_mm, court.line_width_mm, court.contact_radius_mm, court.line_touch)
         if d is None:
-            problems.append(f"#{v['id']}: {v['verdict']} ({v.get('reason')}); truth {truth.distance_to_line_mm:+.1f} mm")
+            problems.append(f"#{v['id']}: {v['verdict']} ({v.get('reason')}; {per_cam}); truth "
+                            f"{truth.distance_to_line_mm:+.1f} mm at x={truth.x_mm:.0f} seen by {truth.seen_by}")
             continue
         lo, hi = v["ci95_mm"]
         ok_call = v["verdict"] == want or (v["verdict"] == TOO_CLOSE and lo <= truth.distance_to_line_mm <= hi)
         if not ok_call or abs(d - truth.distance_to_line_mm) > TOLERANCE_MM:
             problems.append(f"#{v['id']}: {v['verdict']} {d:+.1f} mm [{lo:+.1f}, {hi:+.1f}] by {v['camera']}; "
-                            f"truth {want} {truth.distance_to_line_mm:+.1f} mm at x={truth.x_mm:.0f} seen by {truth.seen_by}")
+                            f"truth {want} {truth.distance_to_line_mm:+.1f} mm at x={truth.x_mm:.0f} seen by {truth.seen_by} ({per_cam})")
     assert not problems, "\n".join(problems)
     # No frame dropped by capture, none by the recorders.
     for c in st["cameras"]:
@@ -271,9 +274,10 @@ def test_ten_rallies_pressed_on_the_button_are_all_called_right(tmp_path: Path) 
     for e, truth in zip(by_kind["verdict"], truths):
         assert e["source"] == "button"
         assert abs(e["t_trigger_ns"] - (truth.t_ns + int(0.25e9))) < 20_000_000  # the press time, not arrival
-        for key in ("camera", "verdict", "distance_to_line_mm", "ci95_mm", "timings_ms", "report", "replay", "cameras"):
+        for key in ("camera", "verdict", "timings_ms", "cameras"):
             assert e.get(key) is not None, (key, e)
-        assert Path(e["report"]).stat().st_size > 0
+        if e.get("distance_to_line_mm") is not None:
+            assert e["ci95_mm"] and Path(e["report"]).stat().st_size > 0 and e["replay"], e
         assert {c["camera"] for c in e["cameras"]} == {"a", "b"}
-    assert sorted(e["id"] for e in by_kind["replay"]) == [e["id"] for e in by_kind["verdict"]]
+    assert sorted(e["id"] for e in by_kind["replay"]) == [e["id"] for e in by_kind["verdict"] if e.get("replay")]
     assert all(Path(e["path"]).stat().st_size > 0 for e in by_kind["replay"])

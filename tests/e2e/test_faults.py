@@ -43,7 +43,7 @@ def _assert_right(rig: Rig, v: dict[str, Any], truth: Any) -> None:
 
 def test_a_press_during_an_analysis_is_queued_and_served_after_it(tmp_path: Path) -> None:
     with Rig(tmp_path, replay=False) as rig:
-        b = rig.next_bounce()
+        b = rig.shot(rig.first_shot)
         rig.press_after(b)
         first = until(lambda: rig.payloads("trigger"), 5, "first trigger")[0]
         until(lambda: rig.sup.worker.busy, 5, "analysis busy")
@@ -64,14 +64,16 @@ def test_a_press_during_an_analysis_is_queued_and_served_after_it(tmp_path: Path
 def test_a_camera_unplugged_mid_rally_is_reopened_and_the_next_trigger_is_right(tmp_path: Path) -> None:
     with Rig(tmp_path, replay=False) as rig:
         cam = rig.sim.camera("a")
-        time.sleep(0.5)
-        cam.unplug()  # mid-rally: the shot in flight is lost to camera a
+        lost = rig.shot(rig.first_shot)
+        while monotonic_ns() < lost.t_ns:
+            time.sleep(0.005)
+        cam.unplug()  # mid-rally, at a bounce: that shot is lost to camera a
         until(lambda: rig.sup.captures["a"].status().state == "reconnecting", 5, "a reconnecting")
         assert "reconnecting: a" in request(rig.sock, "status")["summary"]
         time.sleep(0.8)
         cam.replug()
         until(lambda: rig.sup.captures["a"].status().reopens == 1 and rig.sup.captures["a"].healthy, 10, "a reopened")
-        b = rig.next_bounce()
+        b = rig.shot(rig.first_shot + 2)
         rig.press_after(b)
         (v,) = until(lambda: _finished(rig), 60, "verdict")
         st = request(rig.sock, "status")
@@ -91,7 +93,7 @@ def test_the_button_box_unplugged_and_replugged_still_triggers(tmp_path: Path) -
         rig.box.replug()
         until(lambda: rig.sup.bridge.status().connected, 10, "box back")
         assert rig.sup.bridge.status().reconnects == 1
-        b = rig.next_bounce()
+        b = rig.shot(rig.first_shot + 1)
         t_press = rig.press_after(b)
         (trig,) = until(lambda: rig.payloads("trigger"), 5, "trigger from the replugged box")
         assert trig["source"] == "button"
@@ -126,7 +128,8 @@ def test_sighup_and_sigterm_on_a_real_courtside_run(tmp_path: Path) -> None:
     try:
         def streaming() -> bool:
             try:
-                return request(sock, "status")["cameras"][0]["state"] == "streaming"
+                cams = request(sock, "status")["cameras"]
+                return bool(cams) and cams[0]["state"] == "streaming"
             except DaemonNotRunning:
                 return proc.poll() is not None
         until(streaming, 30, "daemon streaming")
@@ -140,7 +143,7 @@ def test_sighup_and_sigterm_on_a_real_courtside_run(tmp_path: Path) -> None:
         operator.expect(r"last verdict:[^\r\n]*")
         console = operator.before + operator.match.group(0)
         for pattern in (r"camera a \[streaming, \d+ frames, 0 reopens\]: [\d.]+ fps, 0 dropped, "
-                        r"shutter 1/500 s \(2000 us\), gain 0\.0 dB",
+                        r"shutter 1/500 s \(2000 (u|µ)s\), gain 0\.0 dB",
                         r"written \d+, dropped 0", r"queue 0/16, done 0, restarts 0", r"last verdict: none yet"):
             assert re.search(pattern, cli.stdout), (pattern, cli.stdout)
             assert re.search(pattern, console), (pattern, console)
