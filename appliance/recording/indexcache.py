@@ -22,6 +22,7 @@ from appliance.recording.errors import IndexCorrupt
 from appliance.recording.index import HEADER_SIZE, RECORD_DTYPE, RECORD_SIZE, IndexHeader, SegmentIndex
 
 MAX_ENTRIES = 256  # whole indexes kept (a 60 s 50 fps segment's is 192 KB)
+MAX_SUMMARIES = 20_000  # more than a 72 h ring of 60 s segments; a few hundred bytes each
 
 
 @dataclass(frozen=True, slots=True)
@@ -106,7 +107,7 @@ class IndexCache:
             summary = SegmentSummary(header, n, first[0].copy(), last)
             with self._lock:
                 self._summaries[path] = (st.st_ino, st.st_size, summary)
-                if len(self._summaries) > 16 * self._max:
+                if len(self._summaries) > MAX_SUMMARIES:
                     self._summaries.clear()  # simple bound; rebuilding costs three reads a segment
             return summary
         finally:

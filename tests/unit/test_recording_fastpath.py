@@ -173,3 +173,23 @@ def test_courtside_clip_by_wall_clock_cuts_an_earlier_boots_recording(recorded, 
     assert seqs == list(range(175, 231)), (seqs[0], seqs[-1])
     r = subprocess.run(["ffmpeg", "-v", "error", "-i", str(out), "-f", "null", "-"], capture_output=True, text=True)
     assert r.returncode == 0 and r.stderr == ""
+
+
+def test_segment_listing_cache_follows_every_change(tmp_path, monkeypatch):
+    import appliance.recording.segments as segments_mod
+
+    cam = tmp_path / "cam0"
+    cam.mkdir()
+    for n in (1, 2):
+        (cam / f"{n:08d}-20240101T000000Z.ts").write_bytes(b"")
+    os.utime(cam, (time.time() - 60, time.time() - 60))  # settled: its listing is cached
+    listed = []
+    real = os.listdir
+    monkeypatch.setattr(segments_mod.os, "listdir", lambda p: listed.append(p) or real(p))
+    assert [s.number for s in list_segments(cam)] == [1, 2]
+    assert [s.number for s in list_segments(cam)] == [1, 2] and len(listed) == 1  # from the cache
+    (cam / "00000003-20240101T000000Z.ts").write_bytes(b"")  # a change moves the mtime
+    assert [s.number for s in list_segments(cam)] == [1, 2, 3]
+    (cam / "00000001-20240101T000000Z.ts").unlink()
+    assert [s.number for s in list_segments(cam)] == [2, 3]
+    assert list_segments(cam)[0].idx == cam / "00000002-20240101T000000Z.idx"
