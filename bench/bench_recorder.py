@@ -2,6 +2,8 @@
 
 - sustained encode+mux+index fps and CPU % for 1080p50 and 720p50, beside the `ffmpeg` CLI
   encoding the same raw frames to TS with the same x264 settings in the same run (ratio);
+- quality of the default against the first version's default (veryfast, CRF 18): PSNR of the
+  luma read back through extract, bitrate, encode CPU per frame;
 - two 720p50 recorders at once, paced in real time: queue growth and drops;
 - trigger → first decoded frame of a window (p50/p95), and a 3 s 720p50 window extracted and
   decoded, both from the segment being written, beside the first reader's way (av.open with its
@@ -100,6 +102,31 @@ def _enc(cfg: RecordingConfig) -> dict:
     return dict(preset=cfg.preset, tune=cfg.tune, crf=cfg.crf, bitrate_kbps=cfg.bitrate_kbps, gop_s=cfg.gop_s)
 
 
+def quality(tmp: Path, cfg: RecordingConfig, n: int = 75) -> str:
+    """PSNR of the recorded luma (through Recorder and extract) and its bitrate and encode CPU,
+    for the default and for the first version's default (veryfast, CRF 18, no tune), same frames."""
+    w, h = 1280, 720
+    pool = _pool(w, h)
+    rows = []
+    for label, enc in (("default", _enc(cfg)), ("veryfast/crf18", dict(preset="veryfast", tune="", crf=18,
+                                                                         bitrate_kbps=0, gop_s=cfg.gop_s))):
+        d = tmp / f"q-{label.replace('/', '-')}"
+        rec = Recorder("q", make_config(d, **enc, segment_s=600.0, queue_frames=n + 10), w, h, FPS)
+        rec.start()
+        c = _cpu_s()
+        for f in _frames(pool, n, 10**12):
+            rec.submit(f)
+        rec.close()
+        cpu_ms = (_cpu_s() - c) / n * 1e3
+        got = extract(d, "q", 10**12, 10**12 + n * 20_000_000)
+        mse = [np.mean((g.gray.astype(np.float32) - pool[g.record.seq % len(pool)]) ** 2) for g in got]
+        psnr = float(np.mean([10 * np.log10(255**2 / max(m, 1e-6)) for m in mse]))
+        mbit = rec.stats().bytes_written * 8 / (n / FPS) / 1e6
+        rows.append(f"{label} PSNR {psnr:.2f} dB, {mbit:.1f} Mbit/s, {cpu_ms:.1f} ms CPU a frame")
+        shutil.rmtree(d, ignore_errors=True)
+    return f"720p quality ({n} noisy synthetic frames, decoded by extract): " + "; ".join(rows)
+
+
 def throughput(tmp: Path, cfg: RecordingConfig, w: int, h: int, n: int) -> str:
     """Ours and the ffmpeg CLI alternately, twice each: the load moves, the ratio of sums less."""
     rows = []
@@ -111,8 +138,13 @@ def throughput(tmp: Path, cfg: RecordingConfig, w: int, h: int, n: int) -> str:
     cpu = np.mean([r[0][1] for r in rows])
     fcpu = np.mean([r[1][1] for r in rows])
     each = "; ".join(f"{a[0]:.0f} vs {b[0]:.0f}" for a, b in rows)
-    return (f"{h}p: recorder {fps:.1f} fps ({fps / FPS:.2f}x real time, CPU {cpu:.0f} %), "
-            f"ffmpeg CLI {ffps:.1f} fps (CPU {fcpu:.0f} %), ratio {fps / ffps:.2f} (target >= 0.9) [runs: {each}]")
+    # Frames per CPU-second moves less with the load than frames per second: what 2 free cores
+    # would give is about twice it (x264 keeps both busy).
+    per_cpu = fps / (cpu / 100)
+    fper_cpu = ffps / (fcpu / 100)
+    return (f"{h}p: recorder {fps:.1f} fps ({fps / FPS:.2f}x real time, CPU {cpu:.0f} %, {per_cpu:.0f} frames per "
+            f"CPU-second), ffmpeg CLI {ffps:.1f} fps (CPU {fcpu:.0f} %, {fper_cpu:.0f} per CPU-second), "
+            f"ratio {fps / ffps:.2f} (target >= 0.9) [runs: {each}]")
 
 
 class Paced:
@@ -268,7 +300,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--preset", help="x264 preset instead of the config default")
     ap.add_argument("--tune", help="x264 tune instead of the config default ('' for none)")
     ap.add_argument("--crf", type=int, help="CRF instead of the config default")
-    ap.add_argument("--only", choices=("throughput", "two_cameras", "live_reads", "rss_drift"), action="append",
+    ap.add_argument("--only", choices=("throughput", "quality", "two_cameras", "live_reads", "rss_drift"),
+                    action="append",
                     help="run only these sections (repeatable)")
     ap.add_argument("--decode-threads", choices=("SLICE", "AUTO", "FRAME", "NONE"), help="reader decoder threads")
     args = ap.parse_args(argv)
@@ -283,12 +316,13 @@ def main(argv: list[str] | None = None) -> int:
         reader_mod.DECODE_THREADS = args.decode_threads
     print(f"settings: preset {cfg.preset}, tune {cfg.tune or 'none'}, crf {cfg.crf}, bitrate_kbps {cfg.bitrate_kbps}, "
           f"gop {cfg.gop_s} s, load average {os.getloadavg()[0]:.1f}, "
-          f"High profile yuv420p; {os.cpu_count()} CPUs; ffmpeg CLI is Debian's (its own libx264 build)")
+          f"profile ceiling High (ultrafast streams are Constrained Baseline), yuv420p; {os.cpu_count()} CPUs; ffmpeg CLI is Debian's (its own libx264 build)")
     tmp = Path(tempfile.mkdtemp(prefix="bench_rec_"))
     try:
         sections = [
             (throughput, (tmp, cfg, 1920, 1080, args.frames_1080)),
             (throughput, (tmp, cfg, 1280, 720, args.frames_720)),
+            (quality, (tmp, cfg)),
             (two_cameras, (tmp / "two", cfg, args.two_seconds)),
             (live_reads, (tmp / "live", cfg, args.trials)),
             (rss_drift, (tmp / "rss", cfg, args.rss_seconds)),
