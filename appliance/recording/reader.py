@@ -232,10 +232,13 @@ def _decode_part(part: WindowPart, fd: int) -> Iterator[DecodedFrame]:
 
 
 def _luma(frame: av.VideoFrame) -> np.ndarray:
-    """The Y plane as a (h, w) uint8 view; the array keeps the decoded frame alive (no copy)."""
+    """The Y plane as a (h, w) uint8 array that keeps the decoded frame alive: a view (no copy)
+    when rows are not padded (widths that are multiples of 64, e.g. 320, 1280, 1920), else a
+    contiguous copy, so consumers always get a C-contiguous, writable array."""
     plane = frame.planes[0]
     h, w = frame.height, frame.width
-    return np.frombuffer(plane, np.uint8).reshape(h, plane.line_size)[:, :w]
+    y = np.frombuffer(plane, np.uint8).reshape(h, plane.line_size)
+    return y if plane.line_size == w else np.ascontiguousarray(y[:, :w])
 
 
 def latest_record(

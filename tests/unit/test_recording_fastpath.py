@@ -193,3 +193,17 @@ def test_segment_listing_cache_follows_every_change(tmp_path, monkeypatch):
     (cam / "00000001-20240101T000000Z.ts").unlink()
     assert [s.number for s in list_segments(cam)] == [2, 3]
     assert list_segments(cam)[0].idx == cam / "00000002-20240101T000000Z.idx"
+
+
+@pytest.mark.parametrize("width", [320, 200])  # 200: decoder rows padded to 208 or more
+def test_decoded_gray_is_contiguous_and_right_for_padded_widths(tmp_path, width):
+    src = SyntheticSource(width, 120, FPS, seed=23, t0_ns=T0)
+    rec = Recorder("cam0", make_config(tmp_path), width, 120, FPS)
+    rec.start()
+    record_frames(rec, src, range(30))
+    rec.close()
+    got = extract(tmp_path, "cam0", src.t_ns(20), src.t_ns(29))
+    assert [f.record.seq for f in got] == list(range(20, 30))
+    for f in got:
+        assert f.gray.shape == (120, width) and f.gray.flags.c_contiguous and f.gray.flags.writeable
+        assert np.abs(f.gray.astype(int) - src.image(f.record.seq)).mean() < 6.0
