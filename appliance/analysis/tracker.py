@@ -71,6 +71,7 @@ class _Hyp:
     kf: KalmanFilter
     points: list[TrackPoint]
     errors: list[float] = field(default_factory=list)  # prediction error of each smooth update
+    settled: bool = False  # the first update after a (re)start predicts from a guessed velocity
     last_frame: int = 0  # last frame with a measurement
     misses: int = 0
     jumps: int = 0
@@ -85,8 +86,16 @@ class _Hyp:
         return _rank(self.points, self.errors, self.jumps, p)
 
 
+def _mean_error(errors: list[float]) -> float:
+    """Mean prediction error without the worst tenth (a deflection, a detector slip)."""
+    if not errors:
+        return 0.0
+    e = np.sort(np.asarray(errors))
+    return float(np.mean(e[: max(1, int(math.ceil(0.9 * len(e))))]))
+
+
 def _rank(points: list[TrackPoint], errors: list[float], jumps: int, p: TrackerParams) -> float:
-    mean_err = float(np.mean(errors)) if errors else p.max_pred_error_px
+    mean_err = _mean_error(errors) if errors else p.max_pred_error_px
     total = sum(pt.score for pt in points)
     return total * math.exp(-mean_err / (2.0 * p.max_pred_error_px)) * (0.97**jumps)
 
@@ -167,7 +176,9 @@ def _run(detections: list[list[Detection]], t_ns: Sequence[int], p: TrackerParam
                     best, best_d2 = i, d2
             if best >= 0:
                 d = dets[best]
-                h.errors.append(float(math.hypot(d.u - pred[0], d.v - pred[1])))
+                if h.settled:
+                    h.errors.append(float(math.hypot(d.u - pred[0], d.v - pred[1])))
+                h.settled = True
                 kf.update(np.array([d.u, d.v]))
                 h.points.append(_point(f, t, d))
                 h.last_frame, h.misses = f, 0
@@ -231,7 +242,7 @@ def _prune(hyps: list[_Hyp], p: TrackerParams, ended: list[_Hyp]) -> list[_Hyp]:
 def _accept(h: _Hyp, p: TrackerParams) -> bool:
     if len(h.points) < p.min_length:
         return False
-    if h.errors and float(np.mean(h.errors)) > p.max_pred_error_px:
+    if h.errors and _mean_error(h.errors) > p.max_pred_error_px:
         return False
     uv = np.array([(pt.u, pt.v) for pt in h.points])
     extent = float(np.hypot(*(uv.max(axis=0) - uv.min(axis=0))))
@@ -239,7 +250,7 @@ def _accept(h: _Hyp, p: TrackerParams) -> bool:
 
 
 def _track(h: _Hyp, p: TrackerParams) -> Track:
-    mean_err = float(np.mean(h.errors)) if h.errors else 0.0
+    mean_err = _mean_error(h.errors)
     mean_score = float(np.mean([pt.score for pt in h.points]))
     return Track(points=list(h.points), score=mean_score * math.exp(-mean_err / (2.0 * p.max_pred_error_px)))
 

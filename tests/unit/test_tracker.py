@@ -93,3 +93,24 @@ def test_bad_timestamps_are_refused() -> None:
         track_ball([[], []], [0])
     with pytest.raises(UsageError):
         track_ball([[], []], [5, 5])
+
+
+def test_detector_and_tracker_on_a_rendered_bounce() -> None:
+    """End to end on the product's world: the track through the bounce is the ball, frame by frame."""
+    from appliance.analysis.detector import BallDetector
+    from hw_mocks.presets import make_world
+
+    world = make_world("begira", 1_000_700, seen_s=0.3)
+    bounce = world.bounces(0, int(6e9))[0]
+    times = [bounce.t_ns + (k - 20) * 20_000_000 for k in range(40)]
+    frames = [world.render(t) for t in times]
+    track = track_ball(BallDetector().detect(frames), times)
+    assert track is not None
+    truth = [world.frame_truth(t) for t in times]
+    visible = [k for k, t in enumerate(truth) if t.visible and not t.occluded]
+    # Every point on the ball (inside its disc; centre precision is the detector bench's business).
+    for p in track.points:
+        t = truth[p.frame]
+        assert np.hypot(p.u - t.center_px[0], p.v - t.center_px[1]) < max(3.0, 0.6 * t.radius_px)
+    assert len(track.points) >= 0.85 * len(visible)
+    assert {19, 20, 21} <= {p.frame for p in track.points}  # the contact lies between frames 19 and 21
