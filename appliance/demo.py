@@ -16,6 +16,7 @@ import subprocess
 import sys
 import tempfile
 import time
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -77,46 +78,97 @@ def _wait_event(events: Path, trigger_id: int, kind: str, timeout_s: float) -> d
     return None
 
 
-def main() -> int:
+@dataclass
+class SimAppliance:
+    """`courtside run` on the demo config with the simulated hardware around it."""
+
+    work: Path
+    cfg: Config
+    proc: subprocess.Popen
+    box: Any  # hw_mocks.button_box.VirtualButtonBox
+    cable: Any  # hw_mocks.console_pty.ConsolePty
+    operator: Any  # pexpect session on the operator's end of the console cable
+    worlds: dict[str, Any]
+    log: Any
+
+    @property
+    def sock(self) -> str:
+        return self.cfg.daemon.socket
+
+    def next_bounce(self, after_ns: int) -> TruthBounce:
+        return _next_bounce(self.cfg, self.worlds, after_ns)
+
+    def press_after(self, truth: TruthBounce, delay_s: float = PRESS_AFTER_BOUNCE_S) -> float:
+        """Press the button `delay_s` after the bounce; returns time.monotonic() of the press."""
+        while monotonic_ns() < truth.t_ns + int(delay_s * 1e9):
+            time.sleep(0.002)
+        self.box.press()
+        return time.monotonic()
+
+    def read_verdict_line(self) -> tuple[int, str]:
+        self.operator.expect(VERDICT_LINE)
+        return int(self.operator.match.group(1)), self.operator.match.group(0).strip()
+
+    def close(self) -> None:
+        if self.proc.poll() is None:
+            self.proc.send_signal(signal.SIGTERM)
+            try:
+                self.proc.wait(30)
+            except subprocess.TimeoutExpired:
+                self.proc.kill()
+        self.log.close()
+        self.box.stop()
+        self.cable.close()
+
+
+def launch(work: Path, say: Any = print) -> SimAppliance:
+    """Make the hardware, calibrate the cameras, start the daemon; returns once it is ready."""
     from hw_mocks.button_box import VirtualButtonBox
     from hw_mocks.console_pty import ConsolePty
 
-    t_start = time.monotonic()
-    work = Path(tempfile.mkdtemp(prefix="courtside-demo-"))
     (work / "dev").mkdir()
     box = VirtualButtonBox(work / "dev").start()
     cable = ConsolePty()
-    epoch_ns = monotonic_ns()
-    cfg_path = _write_config(work, box.path, cable.tty_path, epoch_ns)
-    cfg = load_config(cfg_path)
-    sock = cfg.daemon.socket
-    print(f"courtside demo in {work}")
-    print(f"  button box on {box.path}, console on {cable.tty_path}, daemon log {work / 'daemon.log'}")
+    cfg_path = _write_config(work, box.path, cable.tty_path, 1)
     # The installer's visit: calibrate each camera at the "court" before the appliance runs.
     worlds = {}
-    for cam in cfg.cameras:
+    for cam in load_config(cfg_path).cameras:
         worlds[cam.name] = sim_world(cam)
         cal = write_sim_calibration(cam, cam.calibration, world=worlds[cam.name])
-        print(f"  calibrated camera {cam.name} from {len(cal.marks_court_mm)} court marks "
-              f"(0.5 px clicks): RMS {cal.rms_px:.2f} px -> {cam.calibration}")
+        say(f"  calibrated camera {cam.name} from {len(cal.marks_court_mm)} court marks "
+            f"(0.5 px clicks): RMS {cal.rms_px:.2f} px -> {cam.calibration}")
+    cfg_path = _write_config(work, box.path, cable.tty_path, monotonic_ns())  # the rally starts now
+    cfg = load_config(cfg_path)
     log = open(work / "daemon.log", "w")
     proc = subprocess.Popen([sys.executable, "-m", "appliance.cli", "--config", str(cfg_path), "run"],
                             stdout=log, stderr=subprocess.STDOUT, cwd=ROOT, env=dict(os.environ))
-    operator = cable.operator(timeout_s=60)
+    app = SimAppliance(work, cfg, proc, box, cable, cable.operator(timeout_s=60), worlds, log)
     try:
-        _wait_ready(proc, sock, 40)
-        t_streaming = monotonic_ns()
-        truth = _next_bounce(cfg, worlds, t_streaming + int((cfg.trigger.before_s + 0.3) * 1e9))
+        _wait_ready(proc, cfg.daemon.socket, 40)
+    except BaseException:
+        app.close()
+        raise
+    return app
+
+
+def main() -> int:
+    t_start = time.monotonic()
+    work = Path(tempfile.mkdtemp(prefix="courtside-demo-"))
+    print(f"courtside demo in {work} (daemon log {work / 'daemon.log'})")
+    try:
+        app = launch(work)
+    except Exception as exc:  # the demo explains itself; the daemon's log has the details
+        print(f"demo failed: {exc} (see {work / 'daemon.log'})")
+        return 1
+    cfg, sock = app.cfg, app.sock
+    print(f"  button box on {app.box.path}, console on {app.cable.tty_path}")
+    try:
+        truth = app.next_bounce(monotonic_ns() + int((cfg.trigger.before_s + 0.3) * 1e9))
         print(f"daemon ready after {time.monotonic() - t_start:.1f} s; waiting for the next bounce "
               f"({(truth.t_ns - monotonic_ns()) / 1e9:.1f} s)")
-        while monotonic_ns() < truth.t_ns + int(PRESS_AFTER_BOUNCE_S * 1e9):
-            time.sleep(0.005)
-        box.press()
-        t_press = time.monotonic()
+        t_press = app.press_after(truth)
         print(f"button pressed {PRESS_AFTER_BOUNCE_S:.1f} s after the bounce")
-        operator.expect(VERDICT_LINE)
-        console_line = operator.match.group(0).strip()
-        trigger_id = int(operator.match.group(1))
+        trigger_id, console_line = app.read_verdict_line()
         print(f"console: {console_line}   ({time.monotonic() - t_press:.1f} s after the press)")
         v = request(sock, "verdict", n=trigger_id)
         for c in v.get("cameras") or []:
@@ -138,27 +190,19 @@ def main() -> int:
         print(f"replay:  {replay['path'] if replay else 'not rendered'}"
               + (f" (rendered in {replay['render_ms'] / 1000:.1f} s)" if replay else ""))
         print(f"events:  {Path(cfg.outputs.dir) / 'events.jsonl'}")
-        operator.send("status\r")
-        operator.expect(r"last verdict:[^\r\n]*")
+        op = app.operator
+        op.send("status\r")
+        op.expect(r"last verdict:[^\r\n]*")
         print("console `status`:\n  " + "\n  ".join(
-            ln for ln in (operator.before + operator.match.group(0)).splitlines()
-            if ln.strip() and "status" not in ln[:20]))
+            ln for ln in (op.before + op.match.group(0)).splitlines() if ln.strip() and "status" not in ln[:20]))
         print("`courtside status`:\n" + format_status(request(sock, "status")))
         print(f"demo finished in {time.monotonic() - t_start:.1f} s")
         return 0 if d is not None else 1
-    except Exception as exc:  # the demo explains itself; the daemon's log has the details
+    except Exception as exc:
         print(f"demo failed: {exc} (see {work / 'daemon.log'})")
         return 1
     finally:
-        if proc.poll() is None:
-            proc.send_signal(signal.SIGTERM)
-            try:
-                proc.wait(30)
-            except subprocess.TimeoutExpired:
-                proc.kill()
-        log.close()
-        box.stop()
-        cable.close()
+        app.close()
 
 
 if __name__ == "__main__":

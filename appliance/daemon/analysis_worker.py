@@ -44,7 +44,9 @@ def _child_main(cfg: Config, jobs: "mp.Queue[Any]", results: "mp.Queue[Any]", ni
     from appliance.log import setup_logging
 
     setup_logging(cfg.logging.level, cfg.logging.modules)
-    from appliance.daemon.pipeline import run_job  # heavy imports happen here, in the child
+    from appliance.daemon.pipeline import run_job, warm_up  # heavy imports happen here, in the child
+
+    warm_up(cfg)  # the first trigger must not pay for loading the model
 
     while True:
         item = jobs.get()

@@ -50,6 +50,28 @@ def _get_detector(cfg: Config) -> Any:
     return _detector
 
 
+def warm_up(cfg: Config) -> None:
+    """Load the detector and the measurement code before the first trigger needs them. A missing
+    model is not an error here: the trigger reports it, with its hint."""
+    from appliance.analysis import measure  # noqa: F401  (imports the fit and the tracker)
+    from appliance.analysis.detector import ModelError
+    from appliance.recording import reader  # noqa: F401
+
+    t0 = time.perf_counter()
+    try:
+        _get_detector(cfg)
+    except ModelError as exc:
+        log_event(log, "detector_not_loaded", logging.WARNING, error=exc.message)
+        return
+    for cam in cfg.cameras:
+        if cam.calibration and Path(cam.calibration).exists():
+            try:
+                _calibration(cam)
+            except CourtsideError:
+                pass  # reported when a trigger needs it
+    log_event(log, "analysis_warm", ms=round((time.perf_counter() - t0) * 1e3, 1))
+
+
 def trajectory_samples(b: Any, ball_radius_mm: float, before_s: float = 0.6, after_s: float = 0.4,
                        n: int = 201) -> tuple[np.ndarray, np.ndarray]:
     """The fitted two-arc flight around the contact, sampled for the replay (no drag)."""

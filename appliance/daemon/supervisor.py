@@ -365,7 +365,7 @@ class Supervisor:
             self._emit("verdict", {"id": rec.id, **result})
         elif stage == "replay":
             self.events.append({"kind": "replay", "id": rec.id, "path": msg.get("path"),
-                                "render_ms": msg.get("render_ms")})
+                                "render_ms": msg.get("render_ms"), "frames": msg.get("frames")})
             self._emit("replay", {"id": rec.id, "path": msg.get("path")})
         elif stage == "error":
             rec.error = str(msg.get("error"))
