@@ -90,6 +90,8 @@ def test_unit_has_the_contract() -> None:
     for dev in ("char-video4linux", "char-ttyACM", "char-usb_device"):
         assert dev in allowed
     assert "BindsTo" not in parser["Unit"]
+    # Capture runs above the default priority; the analysis process (nice 10 below it) stays positive-sum.
+    assert int(svc["Nice"]) < 0
 
 
 @pytest.mark.skipif(shutil.which("systemd-sysusers") is None or shutil.which("systemd-tmpfiles") is None,
