@@ -284,6 +284,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--no-encode", action="store_true", help="skip the H.264 round trip")
     ap.add_argument("--out", help="also write the figures to this file")
     ap.add_argument("--no-doc", action="store_true", help="do not update docs/benchmarks.md")
+    ap.add_argument("--cases", help="write one JSON line per bounce (truth, estimates, intervals) here")
     a = ap.parse_args(argv)
     n = 20 if a.quick else a.bounces
     jobs = [(a.seed + i, a.centres, not a.no_encode) for i in range(n)]
@@ -296,6 +297,13 @@ def main(argv: list[str] | None = None) -> int:
             cases = pool.map(run_case, jobs, chunksize=1)
     else:
         cases = [run_case(j) for j in jobs]
+    if a.cases:
+        import json
+
+        with open(a.cases, "w") as f:
+            for c in cases:
+                f.write(json.dumps({"seed": c.seed, "distance_from_camera_mm": round(c.distance_from_camera_mm), "truth_mm": c.truth_mm,
+                                    "players": c.players, "results": c.results}) + "\n")
     text = report(cases)
     text += (f"\ncentres: {a.centres}; H.264: {'no' if a.no_encode or a.centres != 'detector' else 'veryfast CRF 18 GOP 0.5 s'}; "
              f"seeds {a.seed}..{a.seed + n - 1}; {time.perf_counter() - t0:.0f} s wall, "

@@ -30,6 +30,7 @@ from appliance.log import log_event
 log = logging.getLogger("courtside.analysis.bounce")
 
 G_MM_S2 = 9806.65
+CORE_FRAMES = 6  # frame periods either side of a split that seed its robust solution
 GRAVITY = np.array([0.0, 0.0, -G_MM_S2])
 Z95 = 1.959964
 
@@ -162,19 +163,27 @@ def _linear_solve(cam: _Camera, uv_ideal: np.ndarray, dt: np.ndarray, r_mm: floa
     return theta
 
 
-def _robust_linear_solve(cam: _Camera, uv_ideal: np.ndarray, dt: np.ndarray, r_mm: float, huber_px: float) -> np.ndarray | None:
-    """_linear_solve reweighted twice with Huber weights, so that a stray detection (a shoe, a
-    reflection) does not move the solution of a hypothesis."""
-    w = np.ones(len(dt))
+def _robust_linear_solve(
+    cam: _Camera, uv_ideal: np.ndarray, dt: np.ndarray, r_mm: float, huber_px: float, core_s: float
+) -> tuple[np.ndarray | None, np.ndarray]:
+    """_linear_solve started on the frames nearest the contact (|dt| <= core_s), then grown to the
+    whole window with Huber weights and hard rejection, so that stray detections (a shoe, the
+    ball's shadow while the ball is above the view) do not move the hypothesis. Returns the
+    solution and the final weights."""
+    w = (np.abs(dt) <= core_s).astype(float)
+    if np.sum(w[dt < 0] > 0) < 3 or np.sum(w[dt >= 0] > 0) < 3:
+        w = np.ones(len(dt))
     theta = None
-    for _ in range(3):
+    for it in range(5):
         theta = _linear_solve(cam, uv_ideal, dt, r_mm, w)
         if theta is None:
-            return None
+            return None, w
         r = _residuals(np.concatenate([[0.0], theta]), cam, uv_ideal, dt, r_mm, 0.0).reshape(-1, 2)
         e = np.hypot(r[:, 0], r[:, 1])
-        w = np.sqrt(np.minimum(1.0, 2.0 * huber_px / np.maximum(e, 1e-9)))
-    return theta
+        w = np.sqrt(np.minimum(1.0, 2.0 * huber_px / np.maximum(e, 1e-9)))  # Huber
+        if it >= 2:  # the solution has settled: strays far beyond the loss scale go
+            w = np.where(e < 6.0 * huber_px, w, 0.0)
+    return theta, w
 
 
 def _residuals(p: np.ndarray, cam: _Camera, uv: np.ndarray, t_s: np.ndarray, r_mm: float, k: float) -> np.ndarray:
@@ -184,11 +193,12 @@ def _residuals(p: np.ndarray, cam: _Camera, uv: np.ndarray, t_s: np.ndarray, r_m
 
 # --------------------------------------------------------------------------- scanning
 def scan_contact_times(
-    cam: _Camera, uv_ideal: np.ndarray, t_s: np.ndarray, r_mm: float, t_lo: float, t_hi: float, step_s: float
+    cam: _Camera, uv_ideal: np.ndarray, t_s: np.ndarray, r_mm: float, t_lo: float, t_hi: float, step_s: float,
+    w: np.ndarray | None = None,
 ) -> list[tuple[float, float, np.ndarray]]:
-    """(rms_px, t_c, p) for every t_c on a grid, solved linearly."""
+    """(rms_px, t_c, p) for every t_c on a grid, solved linearly (observations weighted by w)."""
     out = []
-    w = np.ones(len(t_s))
+    w = np.ones(len(t_s)) if w is None else w
     for tc in np.arange(t_lo, t_hi + 1e-12, step_s):
         dt = t_s - tc
         if np.sum(dt < 0) < 3 or np.sum(dt >= 0) < 3:
@@ -197,7 +207,7 @@ def scan_contact_times(
         if theta is None:
             continue
         p = np.concatenate([[tc], theta])
-        r = _residuals(p, cam, uv_ideal, t_s, r_mm, 0.0).reshape(-1, 2)
+        r = _residuals(p, cam, uv_ideal, t_s, r_mm, 0.0).reshape(-1, 2)[w > 0]
         out.append((float(np.sqrt(np.mean(np.sum(r * r, axis=1)))), float(tc), p))
     return out
 
@@ -241,7 +251,7 @@ def find_bounce_candidates(
         if k + 1 - lo < params.min_side_frames - 1 or hi - k - 1 < params.min_side_frames - 1:
             continue
         dt = t_s[lo:hi] - tc
-        theta = _robust_linear_solve(cam, uv[lo:hi], dt, params.ball_radius_mm, params.huber_px)
+        theta, w = _robust_linear_solve(cam, uv[lo:hi], dt, params.ball_radius_mm, params.huber_px, CORE_FRAMES * half_s / W)
         if theta is None:
             continue
         p = np.concatenate([[tc], theta])
@@ -249,7 +259,11 @@ def find_bounce_candidates(
             continue
         r = _residuals(p, cam, uv[lo:hi], t_s[lo:hi], params.ball_radius_mm, 0.0).reshape(-1, 2)
         e = np.sqrt(np.sum(r * r, axis=1))
-        errs[k] = float(np.median(e))  # median: a hit or a stray point in the window does not hide it
+        if np.sum(w[dt < 0] > 0) < params.min_side_frames - 1 or np.sum(w[dt >= 0] > 0) < params.min_side_frames - 1:
+            continue
+        # median over every point of the window: a few strays do not hide a bounce, and a split
+        # that explains only part of the window does not pass for one
+        errs[k] = float(np.median(e))
     limit = params.max_rms_px if max_rms_px is None else max_rms_px
     cands = []
     for k in range(n):
@@ -296,14 +310,26 @@ def fit_bounce(
     t_s = (win.t_ns - t0).astype(float) * 1e-9
     k = split_index - lo
     frame_dt = _frame_dt_s(t_s)
+    # Robust weights from a coarse scan of the contact time: the hypothesis keeping most points
+    # (then the tightest) decides which points are strays.
+    best_w: tuple[int, float, np.ndarray] | None = None
+    for tc in np.linspace(t_s[k] - 0.5 * frame_dt, t_s[k + 1] + 0.5 * frame_dt, 9):
+        theta, w = _robust_linear_solve(cam, uv, t_s - tc, r_mm, params.huber_px, CORE_FRAMES * frame_dt)
+        if theta is None or not np.any(w > 0):
+            continue
+        e = np.hypot(*_residuals(np.concatenate([[tc], theta]), cam, uv, t_s, r_mm, 0.0).reshape(-1, 2).T)
+        cand = (int(np.sum(w > 0)), -float(np.median(e[w > 0])), w)
+        if best_w is None or cand[:2] > best_w[:2]:
+            best_w = cand
+    w0 = best_w[2] if best_w is not None else np.ones(len(t_s))
     scan = scan_contact_times(
-        cam, uv, t_s, r_mm, t_s[k] - 0.5 * frame_dt, t_s[k + 1] + 0.5 * frame_dt, params.scan_step_s
+        cam, uv, t_s, r_mm, t_s[k] - 0.5 * frame_dt, t_s[k + 1] + 0.5 * frame_dt, params.scan_step_s, w0
     )
     if not scan:
         raise BounceError("the bounce has too few ball positions on one side", reason="ball_not_seen_at_bounce")
     starts = _local_minima(scan, params.starts)
 
-    keep = np.ones(len(t_s), bool)
+    keep = w0 > 0  # stray points the robust start rejected stay out
     best = None
     for _round in range(2):
         for p0 in starts if best is None else [best.x]:

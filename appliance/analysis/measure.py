@@ -24,6 +24,7 @@ from appliance.log import log_event
 log = logging.getLogger("courtside.analysis.measure")
 
 METHODS = ("ballistic", "begira2d")
+CONFIDENT_SIGMA_MM = 25.0  # a fit this sure of its contact is a bounce, wherever it lies
 
 
 class ClipError(CourtsideError):
@@ -171,12 +172,13 @@ def measure_track(
             return _no_bounce("ball_not_seen_at_bounce", timings, **extra)
         return _no_bounce(last_error.reason if last_error else "no_bounce", timings, **extra)
     fits.sort(key=lambda f: f.t_ns)
-    # The call is on the last bounce that can be one; a spurious split late in the track (the
-    # ball leaving the view) must not hide the real bounce before it.
+    # The call is on the last bounce. A vague fit late in the track (a split where the ball leaves
+    # the view, its contact outside the view or the calibrated area) must not hide the real bounce
+    # before it; a confident one is the operator's bounce, seen where it cannot be called.
     problems = [_implausible(f, obs, calibration, frame_dt) for f in fits]
     usable = [f for f, why in zip(fits, problems) if why is None]
-    if not usable:
-        return _no_bounce(problems[-1] or "no_bounce", timings, bounces=fits, **extra)
+    if problems[-1] is not None and (not usable or fits[-1].sigma_mm < CONFIDENT_SIGMA_MM):
+        return _no_bounce(problems[-1], timings, bounces=fits, **extra)
     last = usable[-1]
     fits = usable
     t1 = time.perf_counter()
