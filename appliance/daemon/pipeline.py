@@ -13,6 +13,7 @@ import numpy as np
 
 from appliance.config import CameraConfig, Config
 from appliance.daemon.analysis_worker import AnalysisJob
+from appliance.daemon.fusion import fuse
 from appliance.errors import CourtsideError
 from appliance.log import log_event
 
@@ -151,13 +152,16 @@ def run_job(job: AnalysisJob, cfg: Config) -> Iterator[dict[str, Any]]:
     chosen = best or next((r for r in per_camera if r.get("frames")), per_camera[0])
     out_dir = Path(job.out_dir)
     stem = f"{job.id:06d}"
+    fused = fuse({r["camera"]: r["bounce"] for r in per_camera if r.get("bounce")}, cfg.court.line_width_mm,
+                 cfg.court.contact_radius_mm, cfg.court.line_touch)
     result: dict[str, Any] = {
-        "verdict": chosen.get("verdict"),
-        "camera": chosen.get("camera"),
-        "reason": chosen.get("reason"),
+        "verdict": fused.verdict if fused else chosen.get("verdict"),
+        "camera": chosen.get("camera"),  # the most certain camera: its report and trajectory are shown
+        "called_by": fused.cameras if fused else [],
+        "reason": fused.reason if fused else chosen.get("reason"),
         "bounce": chosen.get("bounce"),
-        "distance_to_line_mm": chosen["bounce"]["distance_to_line_mm"] if chosen.get("bounce") else None,
-        "ci95_mm": chosen["bounce"]["ci95_mm"] if chosen.get("bounce") else None,
+        "distance_to_line_mm": round(fused.distance_to_line_mm, 2) if fused else None,
+        "ci95_mm": [round(fused.ci95_mm[0], 2), round(fused.ci95_mm[1], 2)] if fused else None,
         "cameras": [{k: v for k, v in r.items() if not k.startswith("_")} for r in per_camera],
         "timings_ms": dict(chosen.get("timings_ms") or {}),
         "report": None,
@@ -188,8 +192,9 @@ def run_job(job: AnalysisJob, cfg: Config) -> Iterator[dict[str, Any]]:
 
         b = m.bounce
         t_traj, xyz = trajectory_samples(b, cfg.court.ball_diameter_mm / 2)
-        inp = ReplayInput(t_traj, xyz, int(b.t_ns), b.x_mm, b.y_mm, b.distance_to_line_mm,
-                          (float(b.ci95_mm[0]), float(b.ci95_mm[1])), m.verdict, cfg.court.line_width_mm,
+        d_mm, ci = float(result["distance_to_line_mm"]), result["ci95_mm"]  # the call, as announced
+        inp = ReplayInput(t_traj, xyz, int(b.t_ns), b.x_mm, b.y_mm, d_mm,
+                          (float(ci[0]), float(ci[1])), str(result["verdict"]), cfg.court.line_width_mm,
                           cfg.court.ball_diameter_mm, cfg.court.contact_radius_mm,
                           title=f"COURTSIDE REPLAY #{job.id}  {chosen.get('camera')}")
         s = ReplaySettings(width=cfg.outputs.replay_width, height=cfg.outputs.replay_height, fps=cfg.outputs.replay_fps)

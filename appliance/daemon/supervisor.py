@@ -556,7 +556,10 @@ def _verdict_line(trigger_id: int, result: dict[str, Any]) -> str:
     ci = result.get("ci95_mm") or [None, None]
     text = f"#{trigger_id} {verdict_text(verdict, float(d))}"
     if ci[0] is not None:
-        text += f" (95% {ci[0]:+.0f}..{ci[1]:+.0f} mm, {result.get('camera', '')})"
+        cams = "+".join(result.get("called_by") or []) or result.get("camera", "")
+        text += f" (95% {ci[0]:+.0f}..{ci[1]:+.0f} mm, {cams})"
+    if result.get("reason"):  # e.g. the cameras disagree
+        text += f": {result['reason']}"
     return text
 
 
