@@ -169,3 +169,38 @@ def test_sighup_and_sigterm_on_a_real_courtside_run(tmp_path: Path) -> None:
     assert not Path(sock).exists()
     text = (tmp_path / "daemon.log").read_text()
     assert "config_reloaded" in text and "daemon_stopped" in text and "Traceback" not in text
+
+
+def test_sim_ports_give_the_daemon_its_own_button_box_and_console(tmp_path: Path) -> None:
+    import pexpect.fdpexpect
+
+    from appliance.config import parse_config
+    from appliance.daemon.notify import Notifier
+    from appliance.daemon.sim import SimCameras
+    from appliance.daemon.supervisor import Supervisor
+
+    data = sim_config(tmp_path, monotonic_ns(), cameras=("a",), button="sim", console="sim", replay=False)
+    sup = Supervisor(parse_config(data), opener=SimCameras().opener, notifier=Notifier(address=""))
+    seen: list[str] = []
+    sup.listeners.append(lambda kind, p: seen.append(kind))
+    import threading
+
+    th = threading.Thread(target=sup.run, daemon=True)
+    th.start()
+    try:
+        until(lambda: sup.bridge is not None and sup.bridge.status().connected, 15, "sim box connected")
+        tty = until(lambda: sup.status()["console"].get("tty"), 5, "console tty")
+        fd = os.open(tty, os.O_RDWR | os.O_NOCTTY)
+        try:
+            term = pexpect.fdpexpect.fdspawn(fd, timeout=10, encoding="ascii", codec_errors="replace")
+            term.send("status\r")
+            term.expect(r"button box: state=connected")
+            sup.bridge.press()
+            until(lambda: "trigger" in seen, 5, "trigger from the sim box")
+            term.expect(r"#1 ")  # the call (or why there is none) is announced on the console
+        finally:
+            os.close(fd)
+    finally:
+        sup.request_stop()
+        th.join(30)
+    assert not th.is_alive()
