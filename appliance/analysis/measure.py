@@ -86,19 +86,28 @@ def _no_bounce(reason: str, timings: dict[str, float], **kw: Any) -> Measurement
     return Measurement(verdict=NO_BOUNCE, bounce=None, reason=reason, timings_ms=timings, **kw)
 
 
-def _two_balls(tracks: list[Any], min_overlap: int = 10) -> bool:
-    """A second moving ball seen over the same frames as the first, almost as well."""
-    if len(tracks) < 2:
-        return False
-    a = {p.frame for p in tracks[0].points}
-    for other in tracks[1:]:
+def _bounces_in(track: Any, calibration: Calibration, params: BallisticParams) -> bool:
+    obs = _observations(sorted(track.points, key=lambda p: p.t_ns))
+    return bool(find_bounce_candidates(obs, calibration, params, max_rms_px=1.5))
+
+
+def _choose_ball(tracks: list[Any], calibration: Calibration, params: BallisticParams, min_overlap: int = 10, looked_at: int = 4) -> tuple[Any, bool]:
+    """The ball's track, and whether a second ball bounces over the same frames almost as well
+    (then which bounce the operator means is not known). A track that no bounce on the court
+    explains (a shadow, a shoe, junk strung together) is neither the ball nor a second ball."""
+    bouncing = [t for t in tracks[:looked_at] if _bounces_in(t, calibration, params)]
+    if not bouncing:
+        return tracks[0], False
+    main = bouncing[0]
+    a = {p.frame for p in main.points}
+    for other in bouncing[1:]:
         b = {p.frame for p in other.points}
-        if len(a & b) >= min_overlap and other.score >= 0.6 * tracks[0].score:
-            uv_a = np.array([[p.u, p.v] for p in tracks[0].points if p.frame in b])
+        if len(a & b) >= min_overlap and other.score >= 0.6 * main.score:
+            uv_a = np.array([[p.u, p.v] for p in main.points if p.frame in b])
             uv_b = np.array([[p.u, p.v] for p in other.points if p.frame in a])
             if len(uv_a) == len(uv_b) and np.median(np.hypot(*(uv_a - uv_b).T)) > 10.0:
-                return True
-    return False
+                return main, True
+    return main, False
 
 
 def _observations(points: Sequence[Any]) -> Observations:
@@ -233,9 +242,11 @@ def measure_detections(
     timings["track"] = (time.perf_counter() - t0) * 1e3
     if not tracks:
         return _no_bounce("no_ball", timings)
-    if _two_balls(tracks):
+    prm = params or BallisticParams(ball_radius_mm=court.ball_diameter_mm / 2.0)
+    ball, two = _choose_ball(tracks, calibration, prm)
+    if two:
         return _no_bounce("two_balls", timings)
-    return measure_track(tracks[0].points, calibration, court, method, params, timings)
+    return measure_track(ball.points, calibration, court, method, params, timings)
 
 
 # --------------------------------------------------------------------------- clips

@@ -98,3 +98,13 @@ def test_decode_clip_errors_and_times(tmp_path):
     frames, t_ns = decode_clip(path)
     assert len(frames) == 6 and frames[0].shape == (48, 64)
     assert np.allclose(np.diff(t_ns), 20_000_000, atol=20_000)
+
+
+def test_a_second_track_that_does_not_bounce_is_no_second_ball(cal):
+    # e.g. the ball's shadow or a shoe strung into a track: it moves, but no bounce explains it
+    rng = np.random.default_rng(27)
+    a = observe(_shot(30.0), rng)
+    junk = [(200.0 + 9.0 * i, 600.0 - 2.0 * i + 0.5 * np.sin(i)) for i in range(len(a))]
+    dets = [[Detection(i, *a.uv[i], 5.0, 0.95), Detection(i, *junk[i], 5.0, 0.93)] for i in range(len(a))]
+    m = measure_detections(dets, a.t_ns.tolist(), cal, COURT)
+    assert m.verdict == "OUT" and abs(m.bounce.distance_to_line_mm - 30.0) < 8.0
