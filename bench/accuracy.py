@@ -315,7 +315,7 @@ def main(argv: list[str] | None = None) -> int:
     if not a.no_doc and n >= 200:  # only full runs are kept in the docs
         from bench.run_all import update_doc
 
-        update_doc("accuracy", text)
+        update_doc("accuracy" if a.centres == "detector" else "accuracy_oracle", text)
     return 0
 
 

@@ -331,7 +331,7 @@ def fit_bounce(
 
     keep = w0 > 0  # stray points the robust start rejected stay out
     best = None
-    for _round in range(2):
+    for _round in range(3):
         for p0 in starts if best is None else [best.x]:
             sol = _refine(p0, cam, uv, t_s, keep, params)
             if best is None or sol.cost < best.cost:
@@ -340,7 +340,8 @@ def fit_bounce(
         r = _residuals(best.x, cam, uv, t_s, r_mm, params.drag_per_mm).reshape(-1, 2)
         e = np.hypot(r[:, 0], r[:, 1])
         scale = 1.4826 * np.median(e[keep]) + 1e-9
-        new_keep = keep & (e <= max(params.reject_sigma * scale, 2.0 * params.huber_px))
+        # every point is judged again, so one the robust start dropped wrongly comes back
+        new_keep = e <= max(params.reject_sigma * scale, 2.0 * params.huber_px)
         exposure_bent = np.abs(t_s - best.x[0]) < 0.5 * params.exposure_s
         new_keep &= ~exposure_bent
         dt = t_s - best.x[0]
