@@ -30,9 +30,10 @@ log = logging.getLogger("courtside.daemon.sim")
 CLICK_NOISE_PX = 0.5
 BOARD_FOCAL_ERROR = 0.003  # relative error of f from a lab board calibration
 BOARD_K1_ERROR = 0.003
-# Frames the mock sensor holds for a slow reader. 4 (V4L2's usual minimum) leaves 80 ms at 50 fps:
-# a loaded shared machine stalls a thread longer than that now and then.
-MOCK_BUFFERS = 16
+# Frames the mock sensor holds for a slow reader. 4 (V4L2's usual minimum) leaves 80 ms at 50 fps;
+# a loaded shared machine stalls a thread longer than that now and then, and the mock renders each
+# frame on the reader's CPU, which a real sensor does not. 32 is V4L2's most (VIDEO_MAX_FRAME).
+MOCK_BUFFERS = 32
 
 
 def sim_world(cam: CameraConfig) -> Any:

@@ -7,6 +7,7 @@ from the world, mapped onto the sensor clock through the cameras' shared world o
 from __future__ import annotations
 
 import json
+import multiprocessing as mp
 import threading
 import time
 from pathlib import Path
@@ -72,6 +73,56 @@ def sim_config(tmp: Path, epoch_ns: int, *, cameras: tuple[str, ...] = ("a", "b"
     }
 
 
+def _box_main(link_dir: str, commands: Any, replies: Any) -> None:
+    from hw_mocks.button_box import VirtualButtonBox
+
+    box = VirtualButtonBox(link_dir, seed=1).start()
+    replies.put(box.path)
+    while True:
+        cmd = commands.get()
+        if cmd == "stop":
+            box.stop()
+            replies.put((cmd, None))
+            return
+        rec = getattr(box, cmd)()
+        replies.put((cmd, getattr(rec, "scheduled_ns", None)))
+
+
+class BoxProcess:
+    """The virtual button box in its own process, as on its own chip: its 1 kHz firmware loop
+    must not share the daemon's GIL (the real box shares nothing with the host)."""
+
+    def __init__(self, link_dir: Path) -> None:
+        ctx = mp.get_context("fork")
+        self._commands, self._replies = ctx.Queue(), ctx.Queue()
+        self._proc = ctx.Process(target=_box_main, args=(str(link_dir), self._commands, self._replies), daemon=True)
+        self._proc.start()
+        self.path: str = self._replies.get(timeout=10)
+
+    def _do(self, cmd: str) -> int | None:
+        self._commands.put(cmd)
+        done, value = self._replies.get(timeout=10)
+        assert done == cmd
+        return value
+
+    def press(self) -> int:
+        """Press now; returns when the pin changes (CLOCK_MONOTONIC ns)."""
+        t = self._do("press")
+        assert t is not None
+        return t
+
+    def unplug(self) -> None:
+        self._do("unplug")
+
+    def replug(self) -> None:
+        self._do("replug")
+
+    def stop(self) -> None:
+        if self._proc.is_alive():
+            self._do("stop")
+        self._proc.join(5)
+
+
 def model_available() -> bool:
     return Path(shipped_model_path()).is_file()
 
@@ -80,12 +131,11 @@ class Rig:
     """`with Rig(tmp) as rig:` the daemon runs in a thread; press the virtual button with `press_after`."""
 
     def __init__(self, tmp: Path, **kw: Any) -> None:
-        from hw_mocks.button_box import VirtualButtonBox
         from hw_mocks.console_pty import ConsolePty
 
         self.tmp = tmp
         (tmp / "dev").mkdir(exist_ok=True)
-        self.box = VirtualButtonBox(tmp / "dev", seed=1)
+        self.box = BoxProcess(tmp / "dev")
         self.cable = ConsolePty()
         self.data = sim_config(tmp, 1, button=self.box.path, console=self.cable.tty_path, **kw)
         self.cfg_path = tmp / "courtside.toml"
@@ -110,7 +160,6 @@ class Rig:
         self.sock = str(tmp / "d.sock")
 
     def __enter__(self) -> "Rig":
-        self.box.start()
         self.thread.start()
         until(lambda: len(self.sup.captures) == len(self.cfg.cameras)
               and all(s.ever_streamed.is_set() for s in self.sup.captures.values()), 20, "cameras streaming")
@@ -136,12 +185,11 @@ class Rig:
         return b
 
     def press_after(self, b: TruthBounce, delay_s: float = PRESS_AFTER_S) -> int:
-        """Press the button `delay_s` after the bounce; returns the press time (sensor clock)."""
+        """Press the button `delay_s` after the bounce; returns when the pin changed (CLOCK_MONOTONIC)."""
         t = b.t_ns + int(delay_s * 1e9)
-        while monotonic_ns() < t:
-            time.sleep(0.002)
-        self.box.press()
-        return t
+        while (left_ns := t - monotonic_ns()) > 0:
+            time.sleep(left_ns / 1e9)
+        return self.box.press()
 
     def payloads(self, kind: str) -> list[dict[str, Any]]:
         return [p for _, k, p in self.seen if k == kind]

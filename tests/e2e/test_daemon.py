@@ -234,8 +234,7 @@ def test_ten_rallies_pressed_on_the_button_are_all_called_right(tmp_path: Path) 
     with Rig(tmp_path) as rig:
         truths = [rig.shot(rig.first_shot + i) for i in range(RALLIES)]
         assert all(b.seen_by for b in truths)  # every shot is seen by a camera (the seed is chosen so)
-        for b in truths:
-            rig.press_after(b)
+        pressed = [rig.press_after(b) for b in truths]
         until(lambda: len(rig.payloads("verdict")) + len(rig.payloads("error")) >= RALLIES, 120, "every press served")
         assert rig.payloads("error") == []
         verdicts = rig.payloads("verdict")
@@ -260,7 +259,6 @@ def test_ten_rallies_pressed_on_the_button_are_all_called_right(tmp_path: Path) 
         if not ok_call or abs(d - truth.distance_to_line_mm) > TOLERANCE_MM:
             problems.append(f"#{v['id']}: {v['verdict']} {d:+.1f} mm [{lo:+.1f}, {hi:+.1f}] by {v['camera']}; "
                             f"truth {want} {truth.distance_to_line_mm:+.1f} mm at x={truth.x_mm:.0f} seen by {truth.seen_by} ({per_cam})")
-    assert not problems, "\n".join(problems)
     # No frame dropped by capture, none by the recorders.
     for c in st["cameras"]:
         assert c["frames_dropped"] == 0, c
@@ -271,9 +269,9 @@ def test_ten_rallies_pressed_on_the_button_are_all_called_right(tmp_path: Path) 
     for e in events:
         by_kind.setdefault(e["kind"], []).append(e)
     assert [e["id"] for e in by_kind["verdict"]] == [v["id"] for v in sorted(verdicts, key=lambda v: v["id"])]
-    for e, truth in zip(by_kind["verdict"], truths):
+    for e, t_pin in zip(by_kind["verdict"], pressed):
         assert e["source"] == "button"
-        assert abs(e["t_trigger_ns"] - (truth.t_ns + int(0.25e9))) < 20_000_000  # the press time, not arrival
+        assert abs(e["t_trigger_ns"] - t_pin) < 10_000_000  # the press itself on the host clock, not the arrival
         for key in ("camera", "verdict", "timings_ms", "cameras"):
             assert e.get(key) is not None, (key, e)
         if e.get("distance_to_line_mm") is not None:
@@ -281,3 +279,5 @@ def test_ten_rallies_pressed_on_the_button_are_all_called_right(tmp_path: Path) 
         assert {c["camera"] for c in e["cameras"]} == {"a", "b"}
     assert sorted(e["id"] for e in by_kind["replay"]) == [e["id"] for e in by_kind["verdict"] if e.get("replay")]
     assert all(Path(e["path"]).stat().st_size > 0 for e in by_kind["replay"])
+    # Last, so that a measurement that is not accurate enough yet does not hide the checks above.
+    assert not problems, "\n".join(problems)

@@ -99,7 +99,7 @@ def test_the_button_box_unplugged_and_replugged_still_triggers(tmp_path: Path) -
         assert trig["source"] == "button"
         until(lambda: _finished(rig), 60, "trigger served")
     ev = next(e for e in read_events(tmp_path / "out") if e["kind"] == "verdict")
-    assert abs(ev["t_trigger_ns"] - t_press) < 20_000_000  # press time on the host clock after the reboot
+    assert abs(ev["t_trigger_ns"] - t_press) < 10_000_000  # press time on the host clock after the reboot
 
 
 def _probe_frames(path: Path) -> int:
