@@ -33,8 +33,12 @@ from appliance.config import RecordingConfig
 import av
 
 from appliance.recording import reader as reader_mod
-from appliance.recording.reader import BoundedReader, clip_to_file, extract, latest_record, plan_window
+from appliance.recording.reader import (
+    BoundedReader, clip_to_file, extract, iter_extract, latest_record, plan_window,
+)
+from appliance.recording.index import read_index
 from appliance.recording.recorder import Recorder
+from appliance.recording.segments import list_segments
 from appliance.recording.synthetic import SyntheticFrame, SyntheticSource, make_config
 from appliance.recording.writer import EncoderSettings
 
@@ -190,8 +194,9 @@ def two_cameras(rec_dir: Path, cfg: RecordingConfig, seconds: float) -> str:
 
 
 def first_reader(rec_dir: Path, camera: str, t_from_ns: int, t_to_ns: int) -> int:
-    """Baseline: the first reader's way (av.open and its probe, frame threads, luma copied)."""
-    n = 0
+    """Baseline: the first reader's way (av.open and its probe, frame threads, luma copied and
+    kept, as it returned them)."""
+    kept = []
     for part in plan_window(rec_dir, camera, t_from_ns, t_to_ns):
         fd = os.open(part.seg.ts, os.O_RDONLY)
         try:
@@ -208,13 +213,21 @@ def first_reader(rec_dir: Path, camera: str, t_from_ns: int, t_to_ns: int) -> in
                     if i is None or i < part.wanted:
                         continue
                     plane = frame.planes[0]
-                    np.frombuffer(plane, np.uint8).reshape(frame.height, plane.line_size)[:, : frame.width].copy()
-                    n += 1
+                    kept.append(np.frombuffer(plane, np.uint8).reshape(frame.height, plane.line_size)[:, : frame.width].copy())
                     if i >= part.stop - 1:
                         break
         finally:
             os.close(fd)
-    return n
+    return len(kept)
+
+
+def _first_of_window(rec_dir: Path, camera: str, t_from_ns: int, t_to_ns: int) -> int:
+    frames = iter_extract(rec_dir, camera, t_from_ns, t_to_ns)
+    try:
+        next(frames)
+    finally:
+        frames.close()
+    return 1
 
 
 def _timed(fn, *args) -> tuple[float, int]:
@@ -228,38 +241,41 @@ def live_reads(rec_dir: Path, cfg: RecordingConfig, trials: int) -> str:
     rec.start()
     feed = Paced(rec, 1280, 720)
     feed.thread.start()
-    period_ns = round(1e9 / FPS)
     try:
         time.sleep(4.0)
         rng = np.random.default_rng(0)
         first_ms, base_ms = [], []
         for k in range(trials):
-            last = latest_record(rec_dir, "live")
-            t_from = last.t_ns - int(rng.uniform(0.2, 3.0) * 1e9)
-            # One frame period: one frame, two where the paced feed caught up after a stall.
-            window = (rec_dir, "live", t_from, t_from + period_ns - 1)
-            runs = [(extract, first_ms), (first_reader, base_ms)]
-            for fn, out in runs if k % 2 == 0 else runs[::-1]:
+            # A window starting at a recorded frame 0.2..3 s old (picked from the live index: the
+            # paced feed has jitter). Ours: the first frame out of iter_extract for the whole
+            # window; the baseline reads a one-frame window (the least it can do for that frame).
+            t = read_index(list_segments(rec_dir / "live")[-1].idx).records["t_ns"]
+            t_frame = int(t[np.searchsorted(t, t[-1] - int(rng.uniform(0.2, 3.0) * 1e9))])
+            runs = [(_first_of_window, (rec_dir, "live", t_frame, t_frame + 3_000_000_000), first_ms),
+                    (first_reader, (rec_dir, "live", t_frame, t_frame), base_ms)]
+            for fn, window, out in runs if k % 2 == 0 else runs[::-1]:
                 s, n = _timed(fn, *window)
-                assert n >= 1, f"{fn.__name__} got no frame for one frame period"
+                assert n == 1, f"{fn.__name__} got {n} frames for a one-frame window"
                 out.append(s * 1e3)
             time.sleep(0.05)
         windows, base_windows = [], []
-        for _ in range(3):
+        for k in range(6):
             last = latest_record(rec_dir, "live")
             window = (rec_dir, "live", last.t_ns - 3_000_000_000 + 1, last.t_ns)
-            windows.append(_timed(extract, *window))
-            base_windows.append(_timed(first_reader, *window))
+            pair = [(extract, windows), (first_reader, base_windows)]
+            for fn, out in pair if k % 2 == 0 else pair[::-1]:
+                out.append(_timed(fn, *window))
     finally:
         feed.stop.set()
         feed.thread.join()
         rec.close()
     p50, p95 = np.percentile(first_ms, [50, 95])
     b50, b95 = np.percentile(base_ms, [50, 95])
-    w = ", ".join(f"{s:.3f} s ({n} frames)" for s, n in windows)
-    bw = ", ".join(f"{s:.3f} s" for s, _ in base_windows)
+    w = ", ".join(f"{s:.3f}" for s, _ in windows) + f" s ({min(n for _, n in windows)}+ frames)"
+    bw = ", ".join(f"{s:.3f}" for s, _ in base_windows) + " s"
     ratio = sum(s for s, _ in windows) / sum(s for s, _ in base_windows)
-    return (f"trigger -> first decoded frame (live 720p50 segment, {trials} trials, decoder threads "
+    return (f"trigger -> first decoded frame of a 3 s window (iter_extract, live 720p50 segment, {trials} trials, "
+            f"decoder threads "
             f"{reader_mod.DECODE_THREADS}): p50 {p50:.1f} ms, p95 {p95:.1f} ms (target < 50 ms); first reader's way "
             f"p50 {b50:.1f} ms, p95 {b95:.1f} ms; ratio p95 {p95 / b95:.2f}\n"
             f"3 s 720p50 window extracted+decoded from the live segment: {w} (target < 0.6 s); "

@@ -12,8 +12,8 @@ Where the time goes, and what keeps it short (bench/bench_recorder.py measures i
   where every frame is) and fed to a bare h264 CodecContext, instead of `av.open`, whose
   stream-info probe decodes the keyframe a second time;
 - decoding: from the keyframe only up to the last frame wanted, slice threads;
-- gray: a view of the decoded frame's Y plane (the frame stays alive with it), no conversion
-  and no copy.
+- gray: the Y plane copied out (no colour conversion); cheaper than keeping decoded frames
+  alive as views, see _luma.
 """
 
 from __future__ import annotations
@@ -151,23 +151,33 @@ def extract(
 
     Raises NoRecording when no recorded frame falls in the window. A corrupt or truncated
     segment is skipped with a warning (its frames are missing from the result)."""
+    return list(iter_extract(recordings_dir, camera_name, t_from_ns, t_to_ns, by_wall=by_wall))
+
+
+def iter_extract(
+    recordings_dir: str | os.PathLike[str], camera_name: str, t_from_ns: int, t_to_ns: int, *, by_wall: bool = False
+) -> Iterator[DecodedFrame]:
+    """`extract` as a generator: each frame as soon as it is decoded, so a consumer can start on
+    the first frames of a window while the rest decode. The segments stay held (the ring cannot
+    delete them) until the generator is exhausted or closed."""
     parts = plan_window(recordings_dir, camera_name, t_from_ns, t_to_ns, by_wall=by_wall)
-    out: list[DecodedFrame] = []
+    n = 0
     with ExitStack() as stack:
         held = [(p, _open_held(p.seg, stack)) for p in parts]
         for part, fd in held:
             if fd is None:
                 continue
             try:
-                out.extend(_decode_part(part, fd))
+                for frame in _decode_part(part, fd):
+                    n += 1
+                    yield frame
             except (av.error.FFmpegError, OSError, ValueError) as exc:
                 log_event(log, "segment_skipped", logging.WARNING, path=str(part.seg.ts), reason=str(exc))
-    if not out:
+    if not n:
         raise NoRecording(
             f"no recorded frames of camera {camera_name} between t_ns={t_from_ns} and {t_to_ns}",
             hint="check that the camera is recording and the window is not older than the ring keeps",
         )
-    return out
 
 
 def _open_held(seg: SegmentFiles, stack: ExitStack) -> int | None:
@@ -232,13 +242,14 @@ def _decode_part(part: WindowPart, fd: int) -> Iterator[DecodedFrame]:
 
 
 def _luma(frame: av.VideoFrame) -> np.ndarray:
-    """The Y plane as a (h, w) uint8 array that keeps the decoded frame alive: a view (no copy)
-    when rows are not padded (widths that are multiples of 64, e.g. 320, 1280, 1920), else a
-    contiguous copy, so consumers always get a C-contiguous, writable array."""
+    """The Y plane copied into a (h, w) C-contiguous uint8 array.
+
+    A copy, not a view: a view keeps the whole decoded frame (chroma and padding) alive, so the
+    decoder allocates fresh buffers for every frame; measured over a 3 s window that cost more
+    CPU (page faults) than copying the luma out of the decoder's reused, warm buffers."""
     plane = frame.planes[0]
     h, w = frame.height, frame.width
-    y = np.frombuffer(plane, np.uint8).reshape(h, plane.line_size)
-    return y if plane.line_size == w else np.ascontiguousarray(y[:, :w])
+    return np.frombuffer(plane, np.uint8).reshape(h, plane.line_size)[:, :w].copy()
 
 
 def latest_record(

@@ -207,3 +207,24 @@ def test_decoded_gray_is_contiguous_and_right_for_padded_widths(tmp_path, width)
     for f in got:
         assert f.gray.shape == (120, width) and f.gray.flags.c_contiguous and f.gray.flags.writeable
         assert np.abs(f.gray.astype(int) - src.image(f.record.seq)).mean() < 6.0
+
+
+def test_iter_extract_yields_early_and_holds_the_segment_until_closed(recorded):
+    from appliance.recording.reader import iter_extract
+    from appliance.recording.segments import try_exclusive
+
+    d, src = recorded
+    seg = list_segments(d / "cam0")[2]
+    gen = iter_extract(d, "cam0", src.t_ns(210), src.t_ns(290))
+    first = next(gen)
+    assert first.record.seq == 210
+    fd = os.open(seg.ts, os.O_RDONLY)
+    try:
+        assert not try_exclusive(fd)  # the ring could not delete it now
+        rest = [f.record.seq for f in gen]
+        assert rest == list(range(211, 291))
+        assert try_exclusive(fd)  # released once the generator is done
+    finally:
+        os.close(fd)
+    with pytest.raises(NoRecording):
+        next(iter_extract(d, "cam0", src.t_ns(1000), src.t_ns(1001)))
