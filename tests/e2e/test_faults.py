@@ -73,7 +73,9 @@ def test_a_camera_unplugged_mid_rally_is_reopened_and_the_next_trigger_is_right(
         time.sleep(0.8)
         cam.replug()
         until(lambda: rig.sup.captures["a"].status().reopens == 1 and rig.sup.captures["a"].healthy, 10, "a reopened")
-        b = rig.shot(rig.first_shot + 2)
+        # Not first_shot + 2: its flight runs nearly along camera a's view and the bounce fit misses it
+        # even on true ball centres (the ten-rally test keeps that shot); this test is about the reopen.
+        b = rig.shot(rig.first_shot + 3)
         rig.press_after(b)
         (v,) = until(lambda: _finished(rig), 60, "verdict")
         st = request(rig.sock, "status")
