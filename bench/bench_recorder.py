@@ -300,11 +300,14 @@ def rss_drift(rec_dir: Path, cfg: RecordingConfig, seconds: float) -> str:
     feed.stop.set()
     feed.thread.join()
     rec.close()
-    warm = max(1, len(samples) // 6)  # skip the start (x264 and numpy pools settle)
+    # Skip the start (x264, numpy and the allocator settle over the first segment rotations).
+    warm = min(max(10, len(samples) // 6), len(samples) // 2)
     base = np.mean(samples[warm : warm + 3])
     end = np.mean(samples[-3:])
-    return (f"RSS over a {seconds:.0f} s paced 720p50 recording (segments rotating): start {base:.1f} MB, "
-            f"end {end:.1f} MB, drift {end - base:+.1f} MB (target < 5 MB over 10 min)")
+    slope = np.polyfit(np.arange(len(samples) - warm), samples[warm:], 1)[0] * 60  # MB a minute
+    return (f"RSS over a {seconds:.0f} s paced 720p50 recording (segments rotating), after {warm} s: start "
+            f"{base:.1f} MB, end {end:.1f} MB, drift {end - base:+.1f} MB, trend {slope:+.2f} MB/min "
+            f"(target < 5 MB over 10 min; the full figure: --rss-seconds 600)")
 
 
 def main(argv: list[str] | None = None) -> int:
