@@ -7,7 +7,16 @@ the 2D centres are observed, through the calibrated camera; each frame keeps its
 Why it works from one camera: for a fixed contact time t_c and no drag, the projection equations
 are linear in (x_c, y_c, v_in, v_out), so a dense scan over t_c solves each hypothesis globally
 (every direction at once) and the best few seed a robust nonlinear refinement. That avoids the
-wrong minima of a ball flying straight at or away from the camera.
+wrong minima of a ball flying straight at or away from the camera. The linear hypotheses are
+solved robustly (seeded on the frames nearest the split, then Huber-reweighted with hard
+rejection), so a stray detection or the ball's shadow does not move them; windows are taken by
+time, so a gap in the track does not pull far points in.
+
+What limits it (accuracy bench, 0.3 px centre noise per axis): the contact's position along the
+flight is fixed by where the two arcs meet, which is poorly conditioned when the ball flies
+almost along the viewing direction with a shallow descent; the fit's own interval says so. The
+ball's image radius and a "no sidespin" prior (v_out ∥ v_in in the court plane) were weighed
+with the Fisher information on the bench's geometry and add almost nothing, so neither is used.
 
 Uncertainty: the fit's covariance (residual scale from the data) plus the calibration's, carried
 through the implicit-function sensitivity of the solution to the calibration parameters.

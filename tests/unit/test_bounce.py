@@ -119,7 +119,7 @@ def test_begira_baseline_is_millimetre_class_on_clean_tracks(cal):
     for _ in range(12):
         shot = random_shot(rng)
         errors.append(abs(begira_fit(observe(shot, rng, noise_px=0.2), cal, BALL_R).distance_to_line_mm - shot.y_mm))
-    assert np.median(errors) < 8.0
+    assert np.median(errors) < 6.0
 
 
 def test_a_stray_detection_and_a_gap_do_not_hide_the_bounce(cal):
