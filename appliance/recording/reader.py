@@ -18,6 +18,7 @@ Where the time goes, and what keeps it short (bench/bench_recorder.py measures i
 
 from __future__ import annotations
 
+import itertools
 import logging
 import os
 import time
@@ -34,7 +35,7 @@ from appliance.recording.errors import IndexCorrupt, NoRecording
 from appliance.recording.index import IndexRecord, SegmentIndex, current_boot_id, read_last_record
 from appliance.recording.indexcache import DEFAULT_CACHE, IndexCache
 from appliance.recording.segments import SegmentFiles, camera_dir, hold, list_segments
-from appliance.recording.tsdemux import access_units
+from appliance.recording.tsdemux import AccessUnit, access_units, find_pids, packets
 
 log = logging.getLogger("appliance.recording.reader")
 
@@ -44,6 +45,7 @@ _OPEN_OPTIONS = {"probesize": "32768", "analyzeduration": "0"}  # for av.open (c
 # cores with no added delay; frame threads hold frames back and, on a busy 2-core box (the
 # encoders run beside the reader), measured no faster over a 3 s window.
 DECODE_THREADS = "SLICE"
+CHUNK_FRAMES = 8  # frames read and split at a time (a 720p frame is ~15 KB, a keyframe ~100 KB)
 
 
 @dataclass(slots=True)
@@ -215,6 +217,27 @@ def read_span(fd: int, start: int, end: int) -> bytes:
     return data
 
 
+def _chunks(part: WindowPart, n: int = CHUNK_FRAMES) -> Iterator[tuple[int, int]]:
+    """Byte ranges of runs of up to n records from the keyframe: records end where the next begins."""
+    recs = part.index.records
+    for a in range(part.first, part.stop, n):
+        b = min(a + n, part.stop) - 1
+        yield int(recs["offset"][a]), int(recs["offset"][b]) + int(recs["nbytes"][b])
+
+
+def _access_units(part: WindowPart, fd: int) -> Iterator[AccessUnit]:
+    """The window's frames read and split a few at a time: the first frame is decoded before the
+    rest of a long window is even read."""
+    video_pid = None
+    for start, end in _chunks(part):
+        data = read_span(fd, start, end)
+        if video_pid is None:  # PAT/PMT lead the keyframe the part starts at
+            video_pid = find_pids(packets(data))[1]
+            if video_pid is None:
+                raise ValueError("no H.264 stream in the segment at its indexed keyframe")
+        yield from access_units(data, video_pid)
+
+
 def _decode_part(part: WindowPart, fd: int) -> Iterator[DecodedFrame]:
     clipped = clip_to_file(part, fd)
     if clipped is None:
@@ -222,16 +245,14 @@ def _decode_part(part: WindowPart, fd: int) -> Iterator[DecodedFrame]:
     part = clipped
     recs = part.index.records
     by_pts = {int(p): i for i, p in enumerate(recs["pts"][part.first : part.stop], start=part.first)}
-    units = access_units(read_span(fd, part.start_offset, part.end_offset))
     ctx = av.CodecContext.create("h264", "r")
     ctx.thread_type = DECODE_THREADS
-    packets = []
-    for unit in units:
-        packet = av.Packet(unit.data)
-        packet.pts = unit.pts
-        packets.append(packet)
-    packets.append(None)  # flush: frame threads hold the last frames back
-    for packet in packets:
+    for unit in itertools.chain(_access_units(part, fd), [None]):  # None flushes what threads hold
+        if unit is None:
+            packet = None
+        else:
+            packet = av.Packet(unit.data)
+            packet.pts = unit.pts
         for frame in ctx.decode(packet):
             i = by_pts.get(frame.pts)
             if i is None or i < part.wanted:

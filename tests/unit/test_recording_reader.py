@@ -73,7 +73,9 @@ def test_extract_decodes_only_from_the_keyframe_before_the_window(recorded, monk
     extract(d, "cam0", t(160), t(170))
     idx = read_index(list_segments(d / "cam0")[1].idx)
     recs = idx.records
-    assert spans == [(int(recs["offset"][50]), int(recs["offset"][70] + recs["nbytes"][70]))]
+    # Read a few frames at a time, contiguously, from the keyframe at 50 to the end of frame 70.
+    assert spans[0][0] == int(recs["offset"][50]) and spans[-1][1] == int(recs["offset"][70] + recs["nbytes"][70])
+    assert all(a[1] == b[0] for a, b in zip(spans, spans[1:]))
 
 
 def test_no_frames_in_window_is_a_typed_error(recorded):
