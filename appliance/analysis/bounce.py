@@ -270,9 +270,9 @@ def find_bounce_candidates(
         e = np.sqrt(np.sum(r * r, axis=1))
         if np.sum(w[dt < 0] > 0) < params.min_side_frames - 1 or np.sum(w[dt >= 0] > 0) < params.min_side_frames - 1:
             continue
-        # median over every point of the window: a few strays do not hide a bounce, and a split
-        # that explains only part of the window does not pass for one
-        errs[k] = float(np.median(e))
+        # a high quantile over every point of the window: a few strays do not hide a bounce, and
+        # a split that explains only part of the window does not pass for one
+        errs[k] = float(np.quantile(e, 0.7))
     limit = params.max_rms_px if max_rms_px is None else max_rms_px
     cands = []
     for k in range(n):
@@ -285,7 +285,7 @@ def find_bounce_candidates(
     cands.sort(key=lambda c: c[1])
     kept: list[tuple[int, float]] = []
     for c in cands:
-        if all(abs(t_s[c[0]] - t_s[q[0]]) > 0.5 * half_s for q in kept):
+        if all(abs(t_s[c[0]] - t_s[q[0]]) > CORE_FRAMES * half_s / W for q in kept):
             kept.append(c)
     return sorted(kept)
 
@@ -366,6 +366,8 @@ def fit_bounce(
     n_in, n_out = int(np.sum(keep & (dt < 0))), int(np.sum(keep & (dt >= 0)))
     if n_in < params.min_side_frames - 1 or n_out < params.min_side_frames - 1:
         raise BounceError("the ball is not seen on both sides of the bounce", hint="the bounce may be outside the view", reason="ball_not_seen_at_bounce")
+    if np.sum(~keep) > max(3, len(keep) // 3):
+        raise BounceError("two arcs meeting on the court explain too few of the ball's positions", reason="no_bounce")
     r = _residuals(p, cam, uv, t_s, r_mm, params.drag_per_mm).reshape(-1, 2)[keep]
     rms = float(np.sqrt(np.mean(np.sum(r * r, axis=1))))
     if rms > params.max_rms_px:

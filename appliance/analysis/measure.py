@@ -188,7 +188,9 @@ def measure_track(
     usable = [f for f, why in zip(fits, problems) if why is None]
     if problems[-1] is not None and (not usable or fits[-1].sigma_mm < CONFIDENT_SIGMA_MM):
         return _no_bounce(problems[-1], timings, bounces=fits, **extra)
-    last = usable[-1]
+    # a vague fit after a sure one is a split where the ball leaves the view, not a later bounce
+    confident = [f for f in usable if f.sigma_mm < CONFIDENT_SIGMA_MM]
+    last = (confident or usable)[-1]
     fits = usable
     t1 = time.perf_counter()
     v = decide(last.distance_to_line_mm, last.ci95_mm, court.line_width_mm, court.contact_radius_mm, court.line_touch)
