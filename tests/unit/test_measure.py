@@ -108,3 +108,12 @@ def test_a_second_track_that_does_not_bounce_is_no_second_ball(cal):
     dets = [[Detection(i, *a.uv[i], 5.0, 0.95), Detection(i, *junk[i], 5.0, 0.93)] for i in range(len(a))]
     m = measure_detections(dets, a.t_ns.tolist(), cal, COURT)
     assert m.verdict == "OUT" and abs(m.bounce.distance_to_line_mm - 30.0) < 8.0
+
+
+def test_the_call_is_on_the_bounce_not_on_the_ball_leaving_the_view(cal):
+    # half a second of flight either side of the contact, as in the trigger window
+    rng = np.random.default_rng(28)
+    m = measure_track(_points(observe(_shot(-40.0), rng, n_side=25)), cal, COURT)
+    assert m.verdict == "IN"
+    assert abs(m.bounce.t_ns - 5_000_000_000) < 3_000_000  # contact at t0_ns
+    assert abs(m.bounce.distance_to_line_mm + 40.0) < 8.0
