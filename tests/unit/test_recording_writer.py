@@ -96,9 +96,9 @@ def test_every_keyframe_is_a_standalone_cut_point(recorded, tmp_path):
     profile = subprocess.run(
         ["ffprobe", "-v", "error", "-show_entries", "stream=profile,pix_fmt,width,height", "-of", "csv=p=0",
          str(seg.ts)], capture_output=True, text=True, check=True).stdout.strip()
-    # We ask x264 for High at most; ultrafast uses only Constrained Baseline tools (a subset).
+    # High profile as the issue asks: the writer turns CABAC and 8x8 transforms back on for ultrafast.
     fields = profile.splitlines()[0].split(",")  # ffprobe prints the stream section twice
-    assert fields[0] in ("High", "Main", "Constrained Baseline"), profile
+    assert fields[0] == "High", profile
     assert fields[1:] == ["320", "180", "yuv420p"], profile
 
 
