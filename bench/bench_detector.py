@@ -20,7 +20,7 @@ N_EVAL = int(os.environ.get("BENCH_DETECTOR_CLIPS", "40"))
 
 
 def _speed(det: BallDetector) -> tuple[float, float]:
-    clip = render_clip(EVAL_SEED0 + 999, n_frames=30, h264_share=1.0)
+    clip = render_clip(EVAL_SEED0 + 999, n_frames=30, h264_share=1.0, preset="begira")
     frames = clip.frames
     det.detect(frames[:5])  # warm-up
     t0 = time.perf_counter()
@@ -41,9 +41,12 @@ def main() -> None:
     det = BallDetector(threads=1)
     ours_ms, dense_ms = _speed(det)
     print(f"detector: {ours_ms:.2f} ms per 720p frame (1 thread); dense CNN over the frame {dense_ms:.1f} ms; ratio {dense_ms / ours_ms:.1f}x")
-    rep = evaluate(det, range(EVAL_SEED0, EVAL_SEED0 + N_EVAL))
-    print(f"held-out quality, {N_EVAL} scenes (seeds {EVAL_SEED0}..), 4 px tolerance; goals F1 >= 0.98, unblurred RMSE <= 0.3 px")
-    print(format_report(rep))
+    for preset, label in (("begira", "paper 001's set-up (begira preset, H.264 half the time)"),
+                          (None, "wide random scenes (training distribution, harder: small far balls, high gain)")):
+        rep = evaluate(det, range(EVAL_SEED0, EVAL_SEED0 + N_EVAL), preset=preset)
+        print(f"\nheld-out quality, {label}: {N_EVAL} scenes (seeds {EVAL_SEED0}..), 4 px tolerance;"
+              " goals F1 >= 0.98, unblurred RMSE <= 0.3 px")
+        print(format_report(rep))
 
 
 if __name__ == "__main__":

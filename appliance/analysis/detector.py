@@ -55,6 +55,11 @@ class DetectorParams:
     merge_px: float = 4.0  # hits closer than this in one frame are one ball
     min_snr: float = 2.0  # refinement: blob contrast over the local noise
     max_refine_shift_px: float = 1.5  # farther from the net's centre, the refinement caught something else
+    # Centre of a detection: "net" (the network's cell offset, which has learnt that a lit ball is
+    # brighter on top: 0.74 px RMSE on held-out begira scenes) or "refined" (the silhouette
+    # centroid unless it strayed: 0.81 px there, pulled towards the light). The refinement always
+    # gives the radius and vetoes hits the pixels do not support.
+    centre: str = "net"
     batch: int = 256
 
 
@@ -110,7 +115,7 @@ class BallDetector:
                 r = refine_center(gray, i, u, v, min_snr=self.params.min_snr)
                 if r is None:
                     continue  # the net saw a ball the pixels do not support
-                if (r.u - u) ** 2 + (r.v - v) ** 2 > self.params.max_refine_shift_px**2:
+                if self.params.centre == "net" or (r.u - u) ** 2 + (r.v - v) ** 2 > self.params.max_refine_shift_px**2:
                     # The blob around the hit is not the ball alone (a shadow, a line, a limb
                     # touching it): the net's own centre is the better one; keep the radius.
                     dets.append(Detection(frame=i, u=u, v=v, radius_px=r.radius_px, score=score))

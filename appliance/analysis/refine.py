@@ -27,6 +27,8 @@ class Refined:
     radius_px: float
     contrast: float  # peak background-subtracted signal, grey levels
     snr: float  # contrast over the local noise
+    u_bright: float = 0.0  # contrast-weighted centroid: pulled towards the lit side of the ball
+    v_bright: float = 0.0
 
 
 def background_indices(index: int, n_frames: int, offsets: Sequence[int] = BACKGROUND_OFFSETS) -> list[int]:
@@ -119,4 +121,5 @@ def refine_center(
     cxy = float((w * dx * dy).sum() / tw)
     lam_min = 0.5 * (cxx + cyy) - math.sqrt(0.25 * (cxx - cyy) ** 2 + cxy * cxy)
     radius = 2.0 * math.sqrt(max(lam_min, 0.0))
-    return Refined(u=x0 + cx, v=y0 + cy, radius_px=radius, contrast=peak, snr=peak / noise)
+    return Refined(u=x0 + cx, v=y0 + cy, radius_px=radius, contrast=peak, snr=peak / noise,
+                   u_bright=x0 + mx, v_bright=y0 + my)
