@@ -233,9 +233,11 @@ def crop_stack(gray: Sequence[np.ndarray], i: int, ox: int, oy: int) -> np.ndarr
     """(3, CROP, CROP) float32 of frames i-1, i, i+1 with top-left (ox, oy); ends and edges replicated."""
     n = len(gray)
     h, w = gray[i].shape
+    idx = (max(i - 1, 0), i, min(i + 1, n - 1))
+    if 0 <= ox and ox + CROP <= w and 0 <= oy and oy + CROP <= h:  # fast path: plain slices
+        return np.stack([gray[j][oy : oy + CROP, ox : ox + CROP] for j in idx]).astype(np.float32)
     xs = np.clip(np.arange(ox, ox + CROP), 0, w - 1)
     ys = np.clip(np.arange(oy, oy + CROP), 0, h - 1)
-    idx = (max(i - 1, 0), i, min(i + 1, n - 1))
     return np.stack([gray[j][np.ix_(ys, xs)] for j in idx]).astype(np.float32)
 
 
