@@ -2,8 +2,9 @@
 
     python -m training.train_detector --out appliance/analysis/models/ball_detector.onnx
 
-Reproducible: scene seeds 0..clips-1 for training (evaluation uses seeds from 1_000_000 up), torch
-seeded, CPU only. CenterNet-style loss: focal loss on the centre heatmap, L1 on the cell offset.
+Reproducible data: scene seeds 0..clips-1 for training (evaluation uses seeds from 1_000_000 up),
+torch seeded, CPU only. The training length is a time budget (--minutes; the machine is shared), so
+the number of steps, and the weights, depend on the CPU's speed. Defaults = the shipped model (v4). CenterNet-style loss: focal loss on the centre heatmap, L1 on the cell offset.
 """
 
 from __future__ import annotations
@@ -140,8 +141,8 @@ def export(model: BallNet, path: str) -> None:
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--out", required=True, help="the .onnx file to write")
-    ap.add_argument("--clips", type=int, default=400, help="rendered training scenes")
-    ap.add_argument("--minutes", type=float, default=12.0, help="training time budget (CPU)")
+    ap.add_argument("--clips", type=int, default=240, help="rendered training scenes")
+    ap.add_argument("--minutes", type=float, default=16.0, help="training time budget (CPU)")
     ap.add_argument("--threads", type=int, default=2)
     ap.add_argument("--frames", type=int, default=24, help="consecutive frames rendered per scene")
     ap.add_argument("--cache", default=None, help="npz file to keep the rendered samples in")
