@@ -34,6 +34,8 @@ class Clip:
     distance_mm: list[float]  # camera to ball
     h264: bool
     seed: int
+    exposure_us: float = 0.0  # of every frame
+    K: np.ndarray | None = None  # the camera's intrinsic matrix (as a calibration would give it)
 
 
 def random_scene(seed: int, width: int = 1280, height: int = 720) -> tuple[SceneConfig, float]:
@@ -92,14 +94,24 @@ def random_scene(seed: int, width: int = 1280, height: int = 720) -> tuple[Scene
     return cfg, t_c
 
 
-def h264_roundtrip(frames: list[np.ndarray], crf: int = 18, preset: str = "veryfast") -> list[np.ndarray]:
-    """Encode grey frames with libx264 (recorder defaults) into MPEG-TS in memory and decode them."""
+def recorder_x264_options(crf: int | None = None) -> dict[str, str]:
+    """The recorder's own libx264 options (appliance/recording/writer.py), optionally at another CRF."""
+    from appliance.recording.writer import EncoderSettings
+
+    enc = EncoderSettings() if crf is None else EncoderSettings(crf=int(crf))
+    return enc.x264_options(FPS)
+
+
+def h264_roundtrip(frames: list[np.ndarray], crf: int = 18, preset: str = "veryfast",
+                   options: dict[str, str] | None = None) -> list[np.ndarray]:
+    """Encode grey frames with libx264 into MPEG-TS in memory and decode them. `options` (e.g.
+    recorder_x264_options()) replaces preset/crf when given."""
     h, w = frames[0].shape
     buf = io.BytesIO()
     with av.open(buf, mode="w", format="mpegts") as out:
         st = out.add_stream("libx264", rate=int(FPS))
         st.width, st.height, st.pix_fmt = w, h, "yuv420p"
-        st.codec_context.options = {"preset": preset, "crf": str(crf)}
+        st.codec_context.options = dict(options) if options else {"preset": preset, "crf": str(crf)}
         for f in frames:
             vf = av.VideoFrame.from_ndarray(np.repeat(f[:, :, None], 3, axis=2), format="rgb24")
             for pkt in st.encode(vf.reformat(format="yuv420p")):
@@ -115,8 +127,9 @@ def h264_roundtrip(frames: list[np.ndarray], crf: int = 18, preset: str = "veryf
 
 
 def render_clip(seed: int, n_frames: int = 12, h264_share: float = 0.5, width: int = 1280, height: int = 720,
-                preset: str | None = None) -> Clip:
-    """A clip of a random scene, or of the product's own `preset` world ("begira", "rally")."""
+                preset: str | None = None, encoder: dict[str, str] | None = None) -> Clip:
+    """A clip of a random scene, or of the product's own `preset` world ("begira", "rally").
+    `encoder`: libx264 options for the H.264 round trip (default: a random rough setting)."""
     rng = np.random.default_rng([seed, 0xC11B])
     if preset is None:
         cfg, t_c = random_scene(seed, width, height)
@@ -152,8 +165,9 @@ def render_clip(seed: int, n_frames: int = 12, h264_share: float = 0.5, width: i
             dist.append(0.0)
     h264 = bool(rng.random() < h264_share)
     if h264:  # the recorder's defaults (ultrafast, CRF 20) and rougher settings
-        frames = h264_roundtrip(frames, crf=int(rng.choice([18, 20, 20, 23, 28])), preset=str(rng.choice(["ultrafast", "veryfast"])))
-    return Clip(frames, centers, radii, blur, dist, h264, seed)
+        crf, x264_preset = int(rng.choice([18, 20, 20, 23, 28])), str(rng.choice(["ultrafast", "veryfast"]))
+        frames = h264_roundtrip(frames, crf=crf, preset=x264_preset, options=encoder)
+    return Clip(frames, centers, radii, blur, dist, h264, seed, float(cfg.exposure_us), np.asarray(cfg.camera.K, float))
 
 
 def heat_target(cx: float, cy: float, sigma_cells: float = 0.8) -> tuple[np.ndarray, np.ndarray, tuple[int, int] | None]:

@@ -134,3 +134,87 @@ def format_report(rep: Report) -> str:
     for k, t in rep.by_distance.items():
         lines.append(row(f"dist {k}", t))
     return "\n".join(lines)
+
+
+# --------------------------------------------------------------------------- tracked-point refinement
+@dataclass
+class CentreErrors:
+    """Centre and radius errors of tracked points matched to the truth by frame."""
+
+    err_px: list[float] = field(default_factory=list)
+    r_err_px: list[float] = field(default_factory=list)
+
+    def add(self, e: float, r: float) -> None:
+        self.err_px.append(e)
+        self.r_err_px.append(r)
+
+    @property
+    def n(self) -> int:
+        return len(self.err_px)
+
+    @property
+    def rmse_px(self) -> float:
+        return float(np.sqrt(np.mean(np.square(self.err_px)))) if self.err_px else float("nan")
+
+    @property
+    def radius_bias_px(self) -> float:
+        return float(np.mean(self.r_err_px)) if self.r_err_px else float("nan")
+
+
+@dataclass
+class RefineReport:
+    before: dict[str, CentreErrors]  # "all", "blur …", "dist …"
+    after: dict[str, CentreErrors]
+    seconds_per_point: float
+
+
+def evaluate_refinement(detector: BallDetector, seeds: Iterable[int], n_frames: int = 30,
+                        preset: str = "begira", tol_px: float = 4.0) -> RefineReport:
+    """Detect → track → refine_track on clips round-tripped at the recorder's encoder settings;
+    errors of the tracked points before (detector centres) and after refinement. Points farther
+    than tol_px from the truth are another object (not a centre error) and are left out of both."""
+    import time
+
+    from appliance.analysis.refine import refine_track
+    from appliance.analysis.tracker import track_ball
+    from training.dataset import recorder_x264_options
+
+    keys = ["all"] + [f"blur {b[2]}" for b in BLUR_BINS] + [f"dist {b[2]}" for b in DIST_BINS]
+    before = {k: CentreErrors() for k in keys}
+    after = {k: CentreErrors() for k in keys}
+    spent, n_pts = 0.0, 0
+    for s in seeds:
+        clip = render_clip(int(s), n_frames=n_frames, h264_share=1.0, preset=preset, encoder=recorder_x264_options())
+        t_ns = [int(round(k * 1e9 / 50.0)) for k in range(len(clip.frames))]
+        track = track_ball(detector.detect(clip.frames), t_ns)
+        if track is None:
+            continue
+        t0 = time.perf_counter()
+        K = clip.K
+        ref = refine_track(clip.frames, track, clip.exposure_us, float(K[0, 0]), (float(K[0, 2]), float(K[1, 2])))
+        spent += time.perf_counter() - t0
+        n_pts += len(track.points)
+        refined = {q.frame: q for q in ref.points}
+        for q in track.points:
+            truth = clip.centers[q.frame]
+            if truth is None:
+                continue
+            e0 = float(np.hypot(q.u - truth[0], q.v - truth[1]))
+            if e0 > tol_px:
+                continue
+            r = refined[q.frame]
+            e1 = float(np.hypot(r.u - truth[0], r.v - truth[1]))
+            rt = float(clip.radii[q.frame] or 0.0)
+            for k in ("all", f"blur {_bin(clip.blur_px[q.frame], BLUR_BINS)}", f"dist {_bin(clip.distance_mm[q.frame], DIST_BINS)}"):
+                before[k].add(e0, q.radius_px - rt)
+                after[k].add(e1, r.radius_px - rt)
+    return RefineReport(before, after, spent / max(1, n_pts))
+
+
+def format_refine_report(rep: RefineReport) -> str:
+    lines = ["group          n   RMSE px before  after   radius bias px before  after"]
+    for k in rep.before:
+        b, a = rep.before[k], rep.after[k]
+        lines.append(f"{k:<12} {b.n:>4}   {b.rmse_px:8.3f}  {a.rmse_px:8.3f}   {b.radius_bias_px:+10.3f}  {a.radius_bias_px:+8.3f}")
+    lines.append(f"refinement {rep.seconds_per_point * 1e3:.2f} ms per tracked point")
+    return "\n".join(lines)

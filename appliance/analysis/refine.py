@@ -10,12 +10,22 @@ profile, whose variance is r²/4, so r = 2·sqrt(λ_min) holds blurred or not.
 
 from __future__ import annotations
 
+import dataclasses
+import logging
 import math
 from dataclasses import dataclass
-from typing import Sequence
+from typing import TYPE_CHECKING, Sequence
 
 import cv2
 import numpy as np
+
+from appliance.errors import UsageError
+from appliance.log import log_event
+
+if TYPE_CHECKING:  # the tracker imports the detector, which imports this module
+    from appliance.analysis.tracker import Track, TrackPoint
+
+log = logging.getLogger("courtside.analysis.refine")
 
 BACKGROUND_OFFSETS = (-4, -2, 2, 4)  # far enough that a moving ball has left its own footprint
 
@@ -123,3 +133,259 @@ def refine_center(
     radius = 2.0 * math.sqrt(max(lam_min, 0.0))
     return Refined(u=x0 + cx, v=y0 + cy, radius_px=radius, contrast=peak, snr=peak / noise,
                    u_bright=x0 + mx, v_bright=y0 + my)
+
+
+# --------------------------------------------------------------------------- model fit on a track
+@dataclass(frozen=True)
+class SphereFitParams:
+    margin_px: int = 4  # patch border beyond the swept ball
+    time_step_px: float = 1.0  # the exposure is sampled every this many px of travel
+    max_shift_px: float = 3.0  # a fit farther than this from its start caught something else: keep the start
+    radius_gain: float = 1.15  # start radius = detection radius × this (second moments underestimate shaded balls)
+    min_radius_px: float = 0.8
+    free_blur_ratio: float = 0.35  # velocities before/after differing by this share: the blur is fitted too
+    robust_sigma: float = 3.0  # pixels whose residual exceeds this many σ are down-weighted (a limb, a shadow)
+    min_explained: float = 25.0  # a fit must remove this many noise variances of signal (≈ SNR 5)
+    shading_order: int = 2  # 1: brightness linear in the normal; 2: quadratic (Lambertian under any light)
+
+
+@dataclass(frozen=True)
+class SphereFit:
+    u: float
+    v: float
+    radius_px: float
+    blur_u_px: float
+    blur_v_px: float
+    rms: float  # residual grey levels
+    explained: float  # squared residual the sphere removes, in units of the noise variance
+    ok: bool
+
+
+@dataclass(frozen=True)
+class OutlineGeometry:
+    """How a pinhole camera draws a sphere off its axis: an ellipse stretched along the radial
+    direction e (from the principal point), semi-axes r·secθ across and r·sec²θ along it, its
+    centre tanθ·(r·secθ)²/f farther out than the projected centre (r = f·tan of the angular
+    radius, the on-axis image radius)."""
+
+    ex: float = 1.0
+    ey: float = 0.0
+    sec: float = 1.0  # secθ of the ray through the ball
+    tan_over_f: float = 0.0  # tanθ / f, 1/px
+
+    @classmethod
+    def at(cls, u: float, v: float, focal_px: float | None, principal_px: tuple[float, float] | None) -> "OutlineGeometry":
+        if not focal_px or principal_px is None:
+            return cls()
+        dx, dy = u - principal_px[0], v - principal_px[1]
+        rho = math.hypot(dx, dy)
+        if rho < 1e-6:
+            return cls()
+        tan = rho / focal_px
+        return cls(dx / rho, dy / rho, math.sqrt(1.0 + tan * tan), tan / focal_px)
+
+
+def _sphere_basis(xs: np.ndarray, ys: np.ndarray, u: float, v: float, r: float, bu: float, bv: float,
+                  step_px: float, order: int = 2, geom: OutlineGeometry = OutlineGeometry()) -> np.ndarray:
+    """Exposure-averaged coverage × shading terms of a sphere's image whose centre moves from
+    (u, v) − b/2 to (u, v) + b/2: (4, P) for order 1 (1, nx, ny, nz), (9, P) for order 2 (the
+    quadratic terms too: a Lambertian sphere under a distant light is close to second order in
+    its normal, Ramamoorthi & Hanrahan 2001). Anti-aliased by each pixel's signed distance to the
+    outline (area coverage to first order), so the model is smooth in u, v, r."""
+    k = max(1, int(math.ceil(math.hypot(bu, bv) / step_px)))
+    s = (np.arange(k) + 0.5) / k - 0.5
+    a_t = r * geom.sec
+    a_r = a_t * geom.sec
+    off = geom.tan_over_f * a_t * a_t
+    ex, ey = geom.ex, geom.ey
+    dx = xs[None, :] - (u + off * ex + s * bu)[:, None]
+    dy = ys[None, :] - (v + off * ey + s * bv)[:, None]
+    pr = (dx * ex + dy * ey) / a_r  # normalised ellipse coordinates: radial, tangential
+    pt = (dy * ex - dx * ey) / a_t
+    rho = np.sqrt(pr * pr + pt * pt) + 1e-9
+    grad = np.sqrt((pr / a_r) ** 2 + (pt / a_t) ** 2) / rho  # |∇ρ| in 1/px
+    cov = np.clip((1.0 - rho) / grad + 0.5, 0.0, 1.0)
+    nx = pr * ex - pt * ey  # the sphere's normal seen in the image axes
+    ny = pr * ey + pt * ex
+    nz = np.sqrt(np.clip(1.0 - rho * rho, 0.0, None))
+    terms = [cov, cov * nx, cov * ny, cov * nz]
+    if order >= 2:
+        terms += [cov * nx * ny, cov * nx * nz, cov * ny * nz, cov * nx * nx, cov * ny * ny]
+    return np.stack([t.mean(0) for t in terms])
+
+
+def fit_sphere(
+    frames: Sequence[np.ndarray],
+    index: int,
+    u0: float,
+    v0: float,
+    r0: float,
+    blur_uv: tuple[float, float],
+    fit_blur: bool = False,
+    fix_radius: bool = False,
+    params: SphereFitParams | None = None,
+    geom: OutlineGeometry = OutlineGeometry(),
+) -> SphereFit:
+    """Least-squares fit of a lit sphere moving linearly over the exposure to frames[index].
+
+    Model per pixel: I = B·(1 − C) + Σ_k c_k·A_k, with B the temporal-median background, C the
+    exposure-averaged coverage and A_k the coverage-weighted normal components (1, nx, ny, nz):
+    brightness linear in the sphere's normal is a smooth shading term (lit top, dark underside)
+    with an unknown contrast. The shading coefficients are linear and solved exactly for each
+    (u, v, r[, blur]) (variable projection), so scipy only searches 3 (or 5) parameters.
+    """
+    from scipy.optimize import least_squares
+
+    p = params or SphereFitParams()
+    bu, bv = float(blur_uv[0]), float(blur_uv[1])
+    half = int(math.ceil(r0 * 1.3 * geom.sec**2 + 0.5 * max(abs(bu), abs(bv)) + p.margin_px))
+    size = 2 * half + 1
+    x0, y0 = int(round(u0)) - half, int(round(v0)) - half
+    nb = background_indices(index, len(frames))
+    fail = SphereFit(u0, v0, r0, bu, bv, float("inf"), 0.0, False)
+    if not nb:
+        return fail
+    cur = _patch(frames[index], x0, y0, size).ravel().astype(np.float64)
+    bg = np.median(np.stack([_patch(frames[j], x0, y0, size) for j in nb]), axis=0).ravel().astype(np.float64)
+    gy, gx = np.mgrid[y0 : y0 + size, x0 : x0 + size]
+    xs, ys = gx.ravel().astype(np.float64), gy.ravel().astype(np.float64)
+    d = cur - bg
+    weights = np.ones_like(d)
+
+    def unpack(q: np.ndarray) -> tuple[float, float, float, float, float]:
+        r = r0 if fix_radius else q[2]
+        k = 2 if fix_radius else 3
+        b = (q[k], q[k + 1]) if fit_blur else (bu, bv)
+        return q[0], q[1], max(r, p.min_radius_px), b[0], b[1]
+
+    def solve(q: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        u, v, r, b0, b1 = unpack(q)
+        A = _sphere_basis(xs, ys, u, v, r, b0, b1, p.time_step_px, p.shading_order, geom)
+        target = d + A[0] * bg  # I − B(1 − C)
+        Aw = A * weights
+        G = Aw @ A.T + 1e-6 * np.eye(len(A))
+        coef = np.linalg.solve(G, Aw @ target)
+        return (target - coef @ A) * np.sqrt(weights), coef
+
+    s = 2 * p.max_shift_px
+    q0 = [u0, v0]
+    lo, hi = [u0 - s, v0 - s], [u0 + s, v0 + s]
+    if not fix_radius:
+        q0.append(max(r0, p.min_radius_px))
+        lo.append(p.min_radius_px)
+        hi.append(max(3.0 * r0, r0 + 4.0))
+    if fit_blur:
+        q0 += [bu, bv]
+        lo += [-np.inf, -np.inf]
+        hi += [np.inf, np.inf]
+    q = np.array(q0, float)
+    try:
+        for _ in range(2):
+            q = least_squares(lambda q: solve(q)[0], q, bounds=(lo, hi), diff_step=1e-3, max_nfev=60).x
+            # Reweight once: pixels the sphere cannot explain (a limb, a shadow, a code block) count less.
+            res, _ = solve(q)
+            sigma = max(1.4826 * float(np.median(np.abs(res))), 0.5)
+            weights = 1.0 / np.maximum(1.0, (np.abs(res) / (p.robust_sigma * sigma)) ** 2)
+    except (ValueError, np.linalg.LinAlgError):
+        return fail
+    res, coef = solve(q)
+    rms = float(np.sqrt(np.mean(res * res)))
+    u, v, r, b0, b1 = unpack(q)
+    # What the ball explains: the squared residual of "no ball here" (I = B) minus the fit's, in
+    # units of the noise; a fit that explains little has found nothing to measure.
+    explained = float(np.sum(weights * d * d) - np.sum(res * res)) / (sigma * sigma)
+    ok = bool(math.hypot(u - u0, v - v0) <= p.max_shift_px and r > p.min_radius_px and explained > p.min_explained)
+    return SphereFit(float(u), float(v), float(r), float(b0), float(b1), rms, explained, ok)
+
+
+def _blur_vectors(points: Sequence["TrackPoint"], exposure_s: Sequence[float]) -> list[tuple[float, float, bool]]:
+    """Image travel during each point's exposure from its track neighbours, and whether the motion
+    changes there (a bounce, a deflection: then the fit takes the blur as free parameters)."""
+    out: list[tuple[float, float, bool]] = []
+    n = len(points)
+    for k, pt in enumerate(points):
+        vel: list[np.ndarray] = []
+        for a, b in ((k - 1, k), (k, k + 1)):
+            if 0 <= a and b < n and points[b].t_ns > points[a].t_ns:
+                dt = (points[b].t_ns - points[a].t_ns) * 1e-9
+                vel.append(np.array([points[b].u - points[a].u, points[b].v - points[a].v]) / dt)
+        if not vel:
+            out.append((0.0, 0.0, True))
+            continue
+        v = np.mean(vel, axis=0)
+        turn = len(vel) == 2 and float(np.linalg.norm(vel[1] - vel[0])) > SphereFitParams.free_blur_ratio * max(
+            float(np.linalg.norm(v)), 1e-9)
+        e = exposure_s[k]
+        out.append((float(v[0] * e), float(v[1] * e), turn))
+    return out
+
+
+def _smooth_radius(t_s: np.ndarray, r_px: np.ndarray, ok: np.ndarray, half_window: int = 4) -> np.ndarray:
+    """The image radius follows the ball's distance, which changes smoothly: a local robust line
+    of 1/r against time (±half_window points) replaces each point's own noisy radius."""
+    out = r_px.copy()
+    idx = np.flatnonzero(ok)
+    if len(idx) < 3:
+        return out
+    for k in range(len(r_px)):
+        near = idx[np.argsort(np.abs(idx - k), kind="stable")[: 2 * half_window + 1]]
+        tt, ir = t_s[near] - t_s[k], 1.0 / r_px[near]
+        w = np.ones_like(tt)
+        for _ in range(3):  # IRLS with Huber weights against a stray radius
+            c = np.polyfit(tt, ir, 1, w=w)
+            res = ir - np.polyval(c, tt)
+            sig = max(1.4826 * float(np.median(np.abs(res))), 1e-4)
+            w = np.sqrt(1.0 / np.maximum(1.0, np.abs(res) / (2.0 * sig)))
+        out[k] = 1.0 / max(float(c[1]), 1e-3)
+    return out
+
+
+def refine_track(
+    frames: Sequence[np.ndarray],
+    track: "Track",
+    exposure_us: float | Sequence[float],
+    focal_px: float | None = None,
+    principal_px: tuple[float, float] | None = None,
+    params: SphereFitParams | None = None,
+) -> "Track":
+    """The track with each point's centre and radius from a moving-sphere fit (fit_sphere).
+
+    `frames` are the grey frames the track's `frame` indices refer to; `exposure_us` is one value
+    or one per frame (the recording index has it per frame). The blur vector of a point is its
+    image velocity from the track's neighbours × its exposure. `focal_px` and `principal_px`
+    (from the calibration's K) give the off-axis ellipse of the outline; without them it is a
+    circle. Two passes: centre and radius per point, then the centre again with the radius
+    smoothed along the track (radius and centre trade off when the underside is dark). A point
+    whose fit fails or strays keeps the detector's centre.
+    """
+    p = params or SphereFitParams()
+    pts = sorted(track.points, key=lambda q: q.t_ns)
+    if np.ndim(exposure_us) == 0:
+        exp_s = [float(exposure_us) * 1e-6] * len(pts)  # type: ignore[arg-type]
+    else:
+        per_frame = list(exposure_us)  # type: ignore[arg-type]
+        if len(per_frame) != len(frames):
+            raise UsageError(f"{len(per_frame)} exposures for {len(frames)} frames",
+                             hint="pass one exposure_us per frame, or one for all")
+        exp_s = [float(per_frame[q.frame]) * 1e-6 for q in pts]
+    blurs = _blur_vectors(pts, exp_s)
+    geoms = [OutlineGeometry.at(q.u, q.v, focal_px, principal_px) for q in pts]
+    first = [fit_sphere(frames, q.frame, q.u, q.v, max(q.radius_px, 1.0) * p.radius_gain, (bu, bv), fit_blur=free,
+                        params=p, geom=g) for q, (bu, bv, free), g in zip(pts, blurs, geoms)]
+    ok = np.array([f.ok for f in first])
+    t_s = np.array([q.t_ns for q in pts], float) * 1e-9
+    radius = _smooth_radius(t_s, np.array([f.radius_px for f in first]), ok)
+    out = []
+    refined = 0
+    for q, f, r, g in zip(pts, first, radius, geoms):
+        if not f.ok:
+            out.append(q)
+            continue
+        s = fit_sphere(frames, q.frame, f.u, f.v, float(r), (f.blur_u_px, f.blur_v_px), fix_radius=True, params=p, geom=g)
+        if s.ok and math.hypot(s.u - q.u, s.v - q.v) <= p.max_shift_px:
+            refined += 1
+            out.append(dataclasses.replace(q, u=s.u, v=s.v, radius_px=float(r)))
+        else:
+            out.append(q)
+    log_event(log, "refine_track", level=logging.DEBUG, points=len(pts), refined=refined)
+    return dataclasses.replace(track, points=out)
