@@ -419,8 +419,9 @@ def _uncertainty(
         JtJ_inv = np.linalg.pinv(JtJ)
     m = J.shape[0]
     dof = max(m - len(p), 1)
-    sigma_px = max(math.sqrt(float(np.sum(res(p) ** 2)) / dof), params.sigma_floor_px)
-    sig_fit = sigma_px * math.sqrt(max(JtJ_inv[2, 2], 0.0))
+    r0 = res(p)
+    sigma_px = max(math.sqrt(float(np.sum(r0**2)) / dof), params.sigma_floor_px)
+    sig_fit = sigma_px * math.sqrt(max(JtJ_inv[2, 2], 0.0)) * _correlation_inflation(r0.reshape(-1, 2), t - p[0])
 
     if cal.param_cov is None:
         return sig_fit, 0.0
@@ -440,6 +441,24 @@ def _uncertainty(
     g = dp_dc[2]
     sig_cal = math.sqrt(max(float(g @ cal.param_cov @ g), 0.0))
     return sig_fit, sig_cal
+
+
+def _correlation_inflation(r: np.ndarray, dt: np.ndarray) -> float:
+    """sqrt((1 + ρ) / (1 − ρ)) for the lag-1 autocorrelation ρ of the residuals along each arc.
+
+    White centre noise averages down over the frames; a detector error that drifts slowly along
+    the track (a lit top pulling the centre, blur changing with speed) does not, and the residuals
+    show it as correlation between neighbouring frames: the effective number of frames shrinks."""
+    num = den = 0.0
+    for side in (dt < 0, dt >= 0):
+        q = r[side]
+        if len(q) < 3:
+            continue
+        q = q - q.mean(axis=0)
+        num += float(np.sum(q[1:] * q[:-1]))
+        den += float(np.sum(q * q))
+    rho = min(max(num / den, 0.0), 0.8) if den > 0 else 0.0
+    return math.sqrt((1.0 + rho) / (1.0 - rho))
 
 
 def _cal_residuals(p: np.ndarray, cal: Calibration, obs_uv: np.ndarray, t_s: np.ndarray, r_mm: float, k: float) -> np.ndarray:
