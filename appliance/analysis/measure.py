@@ -210,8 +210,11 @@ def measure_frames(
     model_path: str | None = None,
     threads: int = 1,
     timings: dict[str, float] | None = None,
+    exposure_us: float | Sequence[float] | None = None,
 ) -> Measurement:
-    """Gray frames (h, w) uint8 with their sensor times → Measurement."""
+    """Gray frames (h, w) uint8 with their sensor times → Measurement. `exposure_us` (one value, or
+    one per frame as the recording index has it) turns on the sub-pixel refinement of the ball's
+    track (refine.refine_track); None leaves the detector's centres."""
     timings = {} if timings is None else timings
     if len(frames) == 0:
         return _no_bounce("no_frames", timings)
@@ -224,7 +227,8 @@ def measure_frames(
         detector = BallDetector(model_path or None, threads=threads)
     detections = detector.detect(frames)
     timings["detect"] = (time.perf_counter() - t0) * 1e3
-    return measure_detections(detections, t_ns, calibration, court, method, params, timings)
+    return measure_detections(detections, t_ns, calibration, court, method, params, timings,
+                              frames=frames if exposure_us is not None else None, exposure_us=exposure_us)
 
 
 def measure_detections(
@@ -235,6 +239,8 @@ def measure_detections(
     method: str = "ballistic",
     params: BallisticParams | None = None,
     timings: dict[str, float] | None = None,
+    frames: Sequence[np.ndarray] | None = None,
+    exposure_us: float | Sequence[float] | None = None,
 ) -> Measurement:
     from appliance.analysis.tracker import candidate_tracks
 
@@ -248,6 +254,13 @@ def measure_detections(
     ball, two = _choose_ball(tracks, calibration, prm)
     if two:
         return _no_bounce("two_balls", timings)
+    if frames is not None and exposure_us is not None:
+        from appliance.analysis.refine import refine_track
+
+        t1 = time.perf_counter()
+        K = np.asarray(calibration.K, float)
+        ball = refine_track(frames, ball, exposure_us, float(K[0, 0]), (float(K[0, 2]), float(K[1, 2])))
+        timings["refine"] = (time.perf_counter() - t1) * 1e3
     return measure_track(ball.points, calibration, court, method, params, timings)
 
 

@@ -145,7 +145,7 @@ class SphereFitParams:
     min_radius_px: float = 0.8
     free_blur_ratio: float = 0.35  # velocities before/after differing by this share: the blur is fitted too
     robust_sigma: float = 3.0  # pixels whose residual exceeds this many σ are down-weighted (a limb, a shadow)
-    min_explained: float = 25.0  # a fit must remove this many noise variances of signal (≈ SNR 5)
+    min_explained: float = 60.0  # noise variances of signal a fit must remove (pure noise gives ~12 with 12 parameters)
     shading_order: int = 2  # 1: brightness linear in the normal; 2: quadratic (Lambertian under any light)
 
 
@@ -203,7 +203,7 @@ def _sphere_basis(xs: np.ndarray, ys: np.ndarray, u: float, v: float, r: float, 
     pr = (dx * ex + dy * ey) / a_r  # normalised ellipse coordinates: radial, tangential
     pt = (dy * ex - dx * ey) / a_t
     rho = np.sqrt(pr * pr + pt * pt) + 1e-9
-    grad = np.sqrt((pr / a_r) ** 2 + (pt / a_t) ** 2) / rho  # |∇ρ| in 1/px
+    grad = np.maximum(np.sqrt((pr / a_r) ** 2 + (pt / a_t) ** 2) / rho, 1e-6)  # |∇ρ| in 1/px
     cov = np.clip((1.0 - rho) / grad + 0.5, 0.0, 1.0)
     nx = pr * ex - pt * ey  # the sphere's normal seen in the image axes
     ny = pr * ey + pt * ex

@@ -1,0 +1,92 @@
+"""refine_track: the moving lit-sphere fit recovers sub-pixel centres of blurred, shaded balls."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from appliance.analysis.refine import fit_sphere, refine_track
+from appliance.analysis.tracker import Track, TrackPoint
+from appliance.errors import UsageError
+
+FRAME_DT_NS = 20_000_000
+
+
+def shaded_clip(r: float = 4.0, vel_px: tuple[float, float] = (30.0, 3.0), blur_share: float = 0.2, n: int = 11,
+                seed: int = 0, size: tuple[int, int] = (72, 400)) -> tuple[list[np.ndarray], list[tuple[float, float]]]:
+    """A Lambertian sphere lit from the upper left, its underside darker than the court, moving
+    `vel_px` per frame and smeared over blur_share of it; 6× supersampled, 12 exposure steps."""
+    rng = np.random.default_rng(seed)
+    h, w = size
+    yy, xx = np.mgrid[0:h, 0:w].astype(float)
+    court = 70 + 12 * np.sin(xx / 9.0) + 8 * np.cos(yy / 6.0)
+    ss, steps = 6, 12
+    sub = (np.arange(-2 * ss, 2 * ss) + 0.5) / ss  # local supersampled window is cheaper than the frame
+    light = np.array([-0.5, -0.8, 0.6])
+    light /= np.linalg.norm(light)
+    frames, truth = [], []
+    for k in range(n):
+        c = np.array([30.0 + vel_px[0] * k, 30.0 + vel_px[1] * k - 0.5 * k * k * 0.3])
+        img = court.copy()
+        acc_a = np.zeros((h, w))
+        acc_l = np.zeros((h, w))
+        x0, y0 = int(c[0] - vel_px[0] * blur_share) - 8, int(c[1] - 10)
+        x1, y1 = int(c[0] + vel_px[0] * blur_share) + 9, int(c[1] + 10)
+        gy, gx = np.mgrid[y0 * ss : y1 * ss, x0 * ss : x1 * ss].astype(float)
+        px, py = (gx + 0.5) / ss - 0.5, (gy + 0.5) / ss - 0.5
+        for s in (np.arange(steps) + 0.5) / steps - 0.5:
+            cc = c + s * blur_share * np.array(vel_px)
+            nx, ny = (px - cc[0]) / r, (py - cc[1]) / r
+            inside = nx * nx + ny * ny <= 1.0
+            nz = np.sqrt(np.clip(1 - nx * nx - ny * ny, 0, None))
+            lam = np.clip(nx * light[0] + ny * light[1] + nz * light[2], 0, None)
+            L = 220.0 * (0.15 + 0.85 * lam)
+            acc_a[y0:y1, x0:x1] += inside.reshape(y1 - y0, ss, x1 - x0, ss).mean(axis=(1, 3))
+            acc_l[y0:y1, x0:x1] += (inside * L).reshape(y1 - y0, ss, x1 - x0, ss).mean(axis=(1, 3))
+        a, lsum = acc_a / steps, acc_l / steps
+        img = img * (1 - a) + lsum + rng.normal(0, 1.5, (h, w))
+        frames.append(np.clip(img, 0, 255).astype(np.uint8))
+        truth.append((float(c[0]), float(c[1])))
+    return frames, truth
+
+
+def _track(truth: list[tuple[float, float]], r: float, seed: int, sigma_px: float = 0.8) -> Track:
+    rng = np.random.default_rng(seed)
+    pts = [TrackPoint(frame=k, t_ns=k * FRAME_DT_NS, u=u + rng.normal(0, sigma_px), v=v + rng.normal(0, sigma_px),
+                      radius_px=r * 0.75, score=0.9) for k, (u, v) in enumerate(truth)]
+    return Track(points=pts, score=0.9)
+
+
+def _rmse(track: Track, truth: list[tuple[float, float]], frames: range) -> float:
+    e = [np.hypot(p.u - truth[p.frame][0], p.v - truth[p.frame][1]) for p in track.points if p.frame in frames]
+    return float(np.sqrt(np.mean(np.square(e))))
+
+
+def test_refined_centres_of_a_blurred_shaded_ball_are_sub_pixel() -> None:
+    frames, truth = shaded_clip(seed=1)
+    exposure_us = 0.2 * FRAME_DT_NS / 1000.0  # the smear is 0.2 of a frame's travel
+    before = _track(truth, 4.0, seed=2)
+    after = refine_track(frames, before, exposure_us)
+    inner = range(1, len(frames) - 1)
+    assert _rmse(before, truth, inner) > 0.6
+    assert _rmse(after, truth, inner) < 0.25  # a strong clamped light leaves ~0.15 px towards it
+    radii = [p.radius_px for p in after.points]
+    assert abs(float(np.median(radii)) - 4.0) < 0.4  # the start was 3 px
+    # the same points with the exposure ignored (no blur in the model) are measurably worse
+    unblurred = refine_track(frames, before, 0.0)
+    assert _rmse(unblurred, truth, inner) > _rmse(after, truth, inner)
+
+
+def test_a_fit_on_empty_court_keeps_the_detector_point() -> None:
+    frames, truth = shaded_clip(seed=3)
+    f = fit_sphere(frames, 5, 200.0, 60.0, 4.0, (6.0, 0.6))
+    assert not f.ok
+    track = Track([TrackPoint(5, 5 * FRAME_DT_NS, 380.0, 10.0, 3.0, 0.5), TrackPoint(6, 6 * FRAME_DT_NS, 390.0, 12.0, 3.0, 0.5)], 0.5)
+    out = refine_track(frames, track, 4000.0)
+    assert [(p.u, p.v) for p in out.points] == [(380.0, 10.0), (390.0, 12.0)]
+
+
+def test_per_frame_exposures_must_match_the_frames() -> None:
+    frames, truth = shaded_clip(n=5, seed=4)
+    with pytest.raises(UsageError):
+        refine_track(frames, _track(truth, 4.0, seed=5), [2000.0] * 3)
