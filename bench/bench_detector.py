@@ -14,9 +14,10 @@ import numpy as np
 
 from appliance.analysis.detector import CROP, BallDetector, crop_stack
 from training.dataset import render_clip
-from training.evaluate import EVAL_SEED0, evaluate, format_report
+from training.evaluate import EVAL_SEED0, evaluate, evaluate_refinement, format_refine_report, format_report
 
 N_EVAL = int(os.environ.get("BENCH_DETECTOR_CLIPS", "40"))
+N_REFINE = int(os.environ.get("BENCH_REFINE_CLIPS", "12"))
 
 
 def _speed(det: BallDetector) -> tuple[float, float]:
@@ -39,6 +40,10 @@ def _speed(det: BallDetector) -> tuple[float, float]:
 
 def main() -> None:
     det = BallDetector(threads=1)
+    rep = evaluate_refinement(det, range(EVAL_SEED0, EVAL_SEED0 + N_REFINE))
+    print(f"tracked-point refinement (refine_track) on {N_REFINE} held-out begira clips of 30 frames, H.264 at the"
+          " recorder's settings; before = detector centres, goal <= 0.3 px")
+    print(format_refine_report(rep) + "\n")
     ours_ms, dense_ms = _speed(det)
     print(f"detector: {ours_ms:.2f} ms per 720p frame (1 thread); dense CNN over the frame {dense_ms:.1f} ms; ratio {dense_ms / ours_ms:.1f}x")
     for preset, label in (("begira", "paper 001's set-up (begira preset, H.264 half the time)"),

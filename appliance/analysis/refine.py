@@ -211,7 +211,7 @@ def _sphere_basis(xs: np.ndarray, ys: np.ndarray, u: float, v: float, r: float, 
     terms = [cov, cov * nx, cov * ny, cov * nz]
     if order >= 2:
         terms += [cov * nx * ny, cov * nx * nz, cov * ny * nz, cov * nx * nx, cov * ny * ny]
-    return np.stack([t.mean(0) for t in terms])
+    return np.stack(terms).mean(axis=1)
 
 
 def fit_sphere(
@@ -281,7 +281,8 @@ def fit_sphere(
     q = np.array(q0, float)
     try:
         for _ in range(2):
-            q = least_squares(lambda q: solve(q)[0], q, bounds=(lo, hi), diff_step=1e-3, max_nfev=60).x
+            # a thousandth of a pixel is plenty: loose tolerances halve the evaluations
+            q = least_squares(lambda q: solve(q)[0], q, bounds=(lo, hi), diff_step=1e-3, xtol=1e-4, ftol=1e-5, max_nfev=40).x
             # Reweight once: pixels the sphere cannot explain (a limb, a shadow, a code block) count less.
             res, _ = solve(q)
             sigma = max(1.4826 * float(np.median(np.abs(res))), 0.5)
