@@ -11,7 +11,7 @@ import logging
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Sequence
+from typing import Any, Callable, Sequence
 
 import numpy as np
 
@@ -306,12 +306,18 @@ def measure_clip(
     params: BallisticParams | None = None,
     model_path: str | None = None,
     threads: int = 1,
+    exposure_us: float | Sequence[float] | Callable[[np.ndarray], float | Sequence[float] | None] | None = None,
 ) -> tuple[Measurement, list[np.ndarray]]:
-    """Decode and measure a clip; returns the measurement and the frames (for the report)."""
+    """Decode and measure a clip; returns the measurement and the frames (for the report).
+    `exposure_us` as measure_frames', or a function of the decoded frame times (ns) that gives
+    them (the clip's index knows each frame's shutter, matched by time)."""
     timings: dict[str, float] = {}
     t0 = time.perf_counter()
     frames, t_ns = decode_clip(path)
     timings["decode"] = (time.perf_counter() - t0) * 1e3
-    m = measure_frames(frames, t_ns, calibration, court, method, detector, params, model_path, threads, timings)
+    if callable(exposure_us):
+        exposure_us = exposure_us(t_ns)
+    m = measure_frames(frames, t_ns, calibration, court, method, detector, params, model_path, threads, timings,
+                       exposure_us=exposure_us)
     m.timings_ms["total"] = (time.perf_counter() - t0) * 1e3
     return m, frames
