@@ -123,3 +123,61 @@ def test_calibrate_cli_writes_and_checks(setup, capsys):
     assert rc == 0 and cv2.imread(str(setup / "o.png")) is not None
     rc = main(["calibrate", "--marks", str(setup / "marks.json"), "--out", str(setup / "c2.json"), "--image-size", "1920x1080"])
     assert rc != 0 and "1920x1080" in capsys.readouterr().err
+
+
+# ---------------------------------------------------------------------------- the frames' exposure
+def _write_idx(path, n, exposures, pts0):
+    from appliance.recording.index import IndexHeader, IndexRecord, write_index_file
+
+    recs = [IndexRecord(k, pts0 + k * 1800, 10**9 + k * 20_000_000, 0, 0, 0, k == 0, float(e), 6.0)
+            for k, e in zip(range(n), exposures)]
+    write_index_file(path, IndexHeader(W, H, 50.0, bytes(16), 10**9), recs)
+
+
+@pytest.mark.parametrize("pts0", [90_000, 0])  # the clip's own PTS, and an index offset from them
+def test_index_exposures_match_decoded_frames_by_pts(tmp_path, pts0):
+    from appliance.analysis.cli_measure import index_exposures
+
+    exposures = [1000.0 + 100 * k for k in range(12)]
+    exposures[5] = 0.0  # a repaired record: no exposure known
+    _write_idx(tmp_path / "c.idx", 12, exposures, pts0)
+    # decoded frame times as decode_clip gives them (from the PTS), one frame lost at the end
+    t_ns = (np.arange(11) * 1800 + 90_000) * 100_000 // 9
+    got = index_exposures(tmp_path / "c.idx", t_ns)
+    want = [e if e > 0 else float(np.median([x for x in exposures if x > 0])) for e in exposures[:11]]
+    assert got == pytest.approx(want)
+
+
+def _measure_json(setup, capsys, *extra):
+    rc = main(["measure", str(setup / "clip.ts"), "--calibration", str(setup / "calib.json"), "--json",
+               "--ball-diameter-mm", str(2 * BALL_R), *extra])
+    assert rc == 0
+    return json.loads(capsys.readouterr().out)
+
+
+def test_measure_takes_the_exposure_from_the_index_option_or_config_and_says_when_it_has_none(setup, capsys):
+    _clip(setup / "clip.ts", Shot(4000.0, 70.0, np.array([9000.0, 800.0, -5000.0]), np.array([7200.0, 640.0, 3000.0])))
+    # no index, no option, no config: measured on the detector's centres, and it says so
+    doc = _measure_json(setup, capsys)
+    assert doc["exposure"] == {"source": "none", "exposure_us": None, "refined": False}
+    assert any("refinement skipped" in n for n in doc["notes"])
+    assert "refine" not in doc["timings_ms"]
+    # --exposure-us in the units an operator types
+    doc = _measure_json(setup, capsys, "--exposure-us", "1/500")
+    assert doc["exposure"] == {"source": "option", "exposure_us": 2000.0, "refined": True}
+    assert doc["notes"] == [] and "refine" in doc["timings_ms"]
+    assert doc["verdict"] == "OUT" and abs(doc["bounce"]["distance_to_line_mm"] - 70.0) < 10.0
+    # the configured camera's shutter
+    (setup / "c.toml").write_text('[[cameras]]\nname = "a"\ndriver = "mock"\nexposure_us = 1500\n')
+    doc = _measure_json(setup, capsys, "--config", str(setup / "c.toml"))
+    assert doc["exposure"]["source"] == "config" and doc["exposure"]["exposure_us"] == 1500.0
+    assert doc["exposure"]["refined"] is True
+    # the index beside the clip wins over both
+    _write_idx(setup / "clip.idx", 24, [800.0] * 24, 90_000)
+    doc = _measure_json(setup, capsys, "--exposure-us", "2ms", "--config", str(setup / "c.toml"))
+    assert doc["exposure"] == {"source": "index", "exposure_us": 800.0, "refined": True}
+    # a shutter that cannot be read is a usage error with a hint, not a traceback
+    (setup / "clip.idx").unlink()
+    rc = main(["measure", str(setup / "clip.ts"), "--calibration", str(setup / "calib.json"), "--exposure-us", "fast"])
+    err = capsys.readouterr().err
+    assert rc == 2 and "1/500" in err and "Traceback" not in err
