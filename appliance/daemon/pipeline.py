@@ -101,6 +101,9 @@ def _measure_camera(cfg: Config, cam: CameraConfig, job: AnalysisJob, detector: 
     timings["extract"] = (time.perf_counter() - t1) * 1e3
     frames = [d.gray for d in decoded]
     t_ns = [int(d.record.t_ns) for d in decoded]
+    # Each frame's own shutter, as the index recorded it (a console `shutter` applies mid-window):
+    # the track refinement models the ball's blur as velocity × exposure.
+    exposure_us = [float(d.record.exposure_us) for d in decoded]
     out: dict[str, Any] = {"camera": cam.name, "frames": len(frames), "complete": bool(recorded),
                            "t_first_ns": t_ns[0] if t_ns else None, "t_last_ns": t_ns[-1] if t_ns else None}
     if not frames:
@@ -113,7 +116,8 @@ def _measure_camera(cfg: Config, cam: CameraConfig, job: AnalysisJob, detector: 
     cal = _calibration(cam)
     court = CourtGeometry.from_config(cfg.court)
     m = measure_frames(frames, t_ns, cal, court, cfg.analysis.method, detector=detector(),
-                       threads=cfg.analysis.threads, timings=timings)
+                       threads=cfg.analysis.threads, timings=timings, exposure_us=_usable_exposures(exposure_us))
+    out["refined"] = "refine" in timings
     timings["total"] = (time.perf_counter() - t0) * 1e3
     out.update(m.to_json())
     out["timings_ms"] = {k: round(v, 1) for k, v in timings.items()}
@@ -121,6 +125,16 @@ def _measure_camera(cfg: Config, cam: CameraConfig, job: AnalysisJob, detector: 
     out["_frames"] = frames
     out["_cal"] = cal
     return out
+
+
+def _usable_exposures(exposure_us: list[float]) -> list[float] | None:
+    """The per-frame exposures; a frame whose record lacks one (repair may write 0) takes the
+    median of the others. None when no record has one: the refinement is then skipped."""
+    e = np.asarray(exposure_us, float)
+    ok = np.isfinite(e) & (e > 0)
+    if not ok.any():
+        return None
+    return np.where(ok, e, float(np.median(e[ok]))).tolist()
 
 
 def _pick(per_camera: list[dict[str, Any]]) -> dict[str, Any] | None:
