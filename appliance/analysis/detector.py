@@ -171,14 +171,22 @@ def propose(
     pool = np.ones((SCALE, SCALE), np.uint8)
     nms2 = (p.proposal_nms_px / SCALE) ** 2
     out: list[list[tuple[float, float]]] = []
+    # |frame i − frame i+1| serves frames i and i+1: computed once (one full-res pass saved per frame)
+    nxt_diff: np.ndarray | None = None
+    prev_diff: np.ndarray | None = None
     for i in range(n):
-        a = gray[i - 1] if i > 0 else gray[min(i + 1, n - 1)]
-        b = gray[i + 1] if i + 1 < n else gray[max(i - 2, 0)]
         cur = gray[i]
+        if i + 1 < n:
+            nxt_diff = cv2.absdiff(cur, gray[i + 1])
+            d_b = nxt_diff
+        else:
+            d_b = cv2.absdiff(cur, gray[max(i - 2, 0)])
+        d_a = prev_diff if i > 0 and prev_diff is not None else (d_b if i + 1 < n else cv2.absdiff(cur, gray[min(i + 1, n - 1)]))
+        prev_diff = nxt_diff
         # Moving in both directions: the ball's current footprint, not its ghosts. Differences at
         # full resolution (a 2 px ball vanishes in a 1/4 image), box-blurred against noise, then
         # max-pooled to 1/4 resolution where peaks are cheap to find.
-        m = cv2.blur(cv2.min(cv2.absdiff(cur, a), cv2.absdiff(cur, b)), (p.blur_px, p.blur_px))
+        m = cv2.blur(cv2.min(d_a, d_b), (p.blur_px, p.blur_px))
         low = cv2.dilate(m, pool)[SCALE // 2 :: SCALE, SCALE // 2 :: SCALE].astype(np.float32)
         noise = float(np.median(low)) + 0.5
         # Centre-surround: a small isolated blob outranks the edge of a moving body.

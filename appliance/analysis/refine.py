@@ -348,6 +348,8 @@ def refine_track(
     focal_px: float | None = None,
     principal_px: tuple[float, float] | None = None,
     params: SphereFitParams | None = None,
+    half_window: int | None = None,
+    around_frame: int | None = None,
 ) -> "Track":
     """The track with each point's centre and radius from a moving-sphere fit (fit_sphere).
 
@@ -358,9 +360,19 @@ def refine_track(
     circle. Two passes: centre and radius per point, then the centre again with the radius
     smoothed along the track (radius and centre trade off when the underside is dark). A point
     whose fit fails or strays keeps the detector's centre.
+
+    `half_window` (frames) limits the fits to the points within that many frames of
+    `around_frame` (default: bounce_frame(track), where the motion breaks): the centres there
+    decide the contact, and a point costs ~25 ms (two fits), so a ball seen for the whole 3 s window would
+    otherwise take seconds. None refines every point.
     """
     p = params or SphereFitParams()
     pts = sorted(track.points, key=lambda q: q.t_ns)
+    if half_window is not None and pts:
+        centre = bounce_frame(track) if around_frame is None else int(around_frame)
+        inside = [abs(q.frame - centre) <= half_window for q in pts]
+    else:
+        inside = [True] * len(pts)
     if np.ndim(exposure_us) == 0:
         exp_s = [float(exposure_us) * 1e-6] * len(pts)  # type: ignore[arg-type]
     else:
@@ -369,24 +381,43 @@ def refine_track(
             raise UsageError(f"{len(per_frame)} exposures for {len(frames)} frames",
                              hint="pass one exposure_us per frame, or one for all")
         exp_s = [float(per_frame[q.frame]) * 1e-6 for q in pts]
-    blurs = _blur_vectors(pts, exp_s)
-    geoms = [OutlineGeometry.at(q.u, q.v, focal_px, principal_px) for q in pts]
-    first = [fit_sphere(frames, q.frame, q.u, q.v, max(q.radius_px, 1.0) * p.radius_gain, (bu, bv), fit_blur=free,
-                        params=p, geom=g) for q, (bu, bv, free), g in zip(pts, blurs, geoms)]
-    ok = np.array([f.ok for f in first])
-    t_s = np.array([q.t_ns for q in pts], float) * 1e-9
-    radius = _smooth_radius(t_s, np.array([f.radius_px for f in first]), ok)
-    out = []
+    blurs = _blur_vectors(pts, exp_s)  # from all points: a window's end still has both neighbours
+    sel = [k for k, keep in enumerate(inside) if keep]
+    geoms = [OutlineGeometry.at(pts[k].u, pts[k].v, focal_px, principal_px) for k in sel]
+    first = []
+    for k, g in zip(sel, geoms):
+        q, (bu, bv, free) = pts[k], blurs[k]
+        first.append(fit_sphere(frames, q.frame, q.u, q.v, max(q.radius_px, 1.0) * p.radius_gain, (bu, bv),
+                                fit_blur=free, params=p, geom=g))
+    ok = np.array([f.ok for f in first], bool)
+    t_s = np.array([pts[k].t_ns for k in sel], float) * 1e-9
+    radius = _smooth_radius(t_s, np.array([f.radius_px for f in first], float), ok)
+    out = list(pts)
     refined = 0
-    for q, f, r, g in zip(pts, first, radius, geoms):
+    for k, f, r, g in zip(sel, first, radius, geoms):
+        q = pts[k]
         if not f.ok:
-            out.append(q)
             continue
         s = fit_sphere(frames, q.frame, f.u, f.v, float(r), (f.blur_u_px, f.blur_v_px), fix_radius=True, params=p, geom=g)
         if s.ok and math.hypot(s.u - q.u, s.v - q.v) <= p.max_shift_px:
             refined += 1
-            out.append(dataclasses.replace(q, u=s.u, v=s.v, radius_px=float(r)))
-        else:
-            out.append(q)
-    log_event(log, "refine_track", level=logging.DEBUG, points=len(pts), refined=refined)
+            out[k] = dataclasses.replace(q, u=s.u, v=s.v, radius_px=float(r))
+    log_event(log, "refine_track", level=logging.DEBUG, points=len(pts), fitted=len(sel), refined=refined)
     return dataclasses.replace(track, points=out)
+
+
+def bounce_frame(track: "Track") -> int:
+    """The frame where the track's motion breaks: the tracker's last velocity restart if it forked
+    there (Track.jump_frames), else the largest change of the image velocity between consecutive
+    steps (a bounce, a deflection); the middle point for a track too short to tell."""
+    pts = sorted(track.points, key=lambda q: q.t_ns)
+    jumps = [f for f in getattr(track, "jump_frames", []) or [] if pts and pts[0].frame < f < pts[-1].frame]
+    if jumps:
+        return int(jumps[-1])
+    if len(pts) < 3:
+        return int(pts[len(pts) // 2].frame) if pts else 0
+    t = np.array([q.t_ns for q in pts], float) * 1e-9
+    uv = np.array([[q.u, q.v] for q in pts], float)
+    vel = np.diff(uv, axis=0) / np.diff(t)[:, None]
+    change = np.linalg.norm(np.diff(vel, axis=0), axis=1)  # at points 1..n-2
+    return int(pts[1 + int(np.argmax(change))].frame)

@@ -47,6 +47,7 @@ class TrackPoint:
 class Track:
     points: list[TrackPoint]
     score: float  # 0..1: mean detection score discounted by the mean prediction error
+    jump_frames: list[int] = field(default_factory=list)  # frames where the motion model restarted (a bounce)
 
 
 @dataclass(frozen=True)
@@ -252,7 +253,8 @@ def _accept(h: _Hyp, p: TrackerParams) -> bool:
 def _track(h: _Hyp, p: TrackerParams) -> Track:
     mean_err = _mean_error(h.errors)
     mean_score = float(np.mean([pt.score for pt in h.points]))
-    return Track(points=list(h.points), score=mean_score * math.exp(-mean_err / (2.0 * p.max_pred_error_px)))
+    return Track(points=list(h.points), score=mean_score * math.exp(-mean_err / (2.0 * p.max_pred_error_px)),
+                 jump_frames=list(h.jump_frames))
 
 
 def candidate_tracks(

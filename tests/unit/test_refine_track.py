@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from appliance.analysis.refine import fit_sphere, refine_track
+from appliance.analysis.refine import bounce_frame, fit_sphere, refine_track
 from appliance.analysis.tracker import Track, TrackPoint
 from appliance.errors import UsageError
 
@@ -90,3 +90,34 @@ def test_per_frame_exposures_must_match_the_frames() -> None:
     frames, truth = shaded_clip(n=5, seed=4)
     with pytest.raises(UsageError):
         refine_track(frames, _track(truth, 4.0, seed=5), [2000.0] * 3)
+
+
+def test_a_window_refines_only_the_points_around_the_given_frame() -> None:
+    frames, truth = shaded_clip(seed=1)
+    exposure_us = 0.2 * FRAME_DT_NS / 1000.0
+    before = _track(truth, 4.0, seed=2)
+    after = refine_track(frames, before, exposure_us, half_window=2, around_frame=5)
+    moved = {p.frame for p, q in zip(before.points, after.points) if (p.u, p.v) != (q.u, q.v)}
+    assert moved and moved <= set(range(3, 8))  # nothing outside 5 ± 2 is touched
+    assert _rmse(after, truth, range(3, 8)) < 0.3 < _rmse(before, truth, range(3, 8))
+
+
+def _v_track(bounce: int, n: int = 20, jump_frames: list[int] | None = None) -> Track:
+    """Image track falling to a bounce at frame `bounce`, then rising: the velocity flips there."""
+    pts = []
+    for k in range(n):
+        t = k - bounce
+        v = 300.0 - 8.0 * abs(t) + 0.05 * t * t
+        pts.append(TrackPoint(k, k * FRAME_DT_NS, 100.0 + 12.0 * k, v, 4.0, 0.9))
+    return Track(points=pts, score=0.9, jump_frames=jump_frames or [])
+
+
+def test_bounce_frame_is_where_the_motion_breaks() -> None:
+    assert bounce_frame(_v_track(13)) == 13
+    assert bounce_frame(_v_track(6)) == 6
+    # the tracker's restart is taken when it lies inside the track (not at its last point)
+    assert bounce_frame(_v_track(13, jump_frames=[12, 19])) == 12
+    # a two-point track: one of its own frames
+    frames, truth = shaded_clip(seed=1, n=5)
+    short = Track(points=_track(truth, 4.0, seed=2).points[:2], score=0.9)
+    assert bounce_frame(short) in (0, 1)
