@@ -10,14 +10,21 @@ from __future__ import annotations
 import os
 import time
 
+from typing import Callable
+
+import cv2
 import numpy as np
 
-from appliance.analysis.detector import CROP, BallDetector, crop_stack
+from appliance.analysis.detector import CROP, BallDetector, _gather_crops, crop_stack, propose
+from appliance.analysis.refine import bounce_frame, refine_track
+from appliance.analysis.tracker import track_ball
 from training.dataset import render_clip
 from training.evaluate import EVAL_SEED0, evaluate, evaluate_refinement, format_refine_report, format_report
 
 N_EVAL = int(os.environ.get("BENCH_DETECTOR_CLIPS", "40"))
 N_REFINE = int(os.environ.get("BENCH_REFINE_CLIPS", "12"))
+N_SPLIT = int(os.environ.get("BENCH_SPLIT_FRAMES", "30"))  # render_clip spans at most 0.6 s (30 frames at 50 fps)
+REFINE_HALF_WINDOW = 6  # frames each side of the bounce (the window measure may pass to refine_track)
 
 
 def _speed(det: BallDetector) -> tuple[float, float]:
@@ -38,8 +45,71 @@ def _speed(det: BallDetector) -> tuple[float, float]:
     return ours_ms, dense_ms
 
 
+def _median_ms(fn: Callable[[], object], repeats: int = 3) -> float:
+    runs = []
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        fn()
+        runs.append((time.perf_counter() - t0) * 1e3)
+    return float(np.median(runs))
+
+
+def _diff_twice(gray: list[np.ndarray], blur_px: int) -> None:
+    """The previous proposal differencing: both differences of every frame computed afresh."""
+    n = len(gray)
+    for i in range(n):
+        a = gray[i - 1] if i > 0 else gray[min(i + 1, n - 1)]
+        b = gray[i + 1] if i + 1 < n else gray[max(i - 2, 0)]
+        cv2.blur(cv2.min(cv2.absdiff(gray[i], a), cv2.absdiff(gray[i], b)), (blur_px, blur_px))
+
+
+def _diff_once(gray: list[np.ndarray], blur_px: int) -> None:
+    """The current proposal differencing (detector.propose): |i − (i+1)| computed once, used twice."""
+    n = len(gray)
+    prev = None
+    for i in range(n):
+        nxt = cv2.absdiff(gray[i], gray[i + 1]) if i + 1 < n else cv2.absdiff(gray[i], gray[max(i - 2, 0)])
+        cv2.blur(cv2.min(prev if prev is not None else nxt, nxt), (blur_px, blur_px))
+        prev = nxt
+
+
+def _split(det: BallDetector) -> None:
+    """ms per 720p frame of each detector stage, and refine_track ms per point: full vs windowed."""
+    clip = render_clip(EVAL_SEED0 + 998, n_frames=N_SPLIT, h264_share=1.0, preset="begira")
+    g = list(clip.frames)
+    h, w = g[0].shape
+    n = len(g)
+    props = propose(g, (0, 0, w, h), det.params)
+    crops, owners = _gather_crops(g, props)
+    stages = {
+        "differencing (previous: 2 diffs/frame)": _median_ms(lambda: _diff_twice(g, det.params.blur_px)),
+        "differencing (now: 1 diff/frame)": _median_ms(lambda: _diff_once(g, det.params.blur_px)),
+        "proposals (all steps, now)": _median_ms(lambda: propose(g, (0, 0, w, h), det.params)),
+        "crop cutting": _median_ms(lambda: _gather_crops(g, props)),
+        f"network ({len(owners) / n:.1f} crops/frame, batched)": _median_ms(lambda: det._run_model(crops, owners)),
+        "whole detect()": _median_ms(lambda: det.detect(g)),
+    }
+    print(f"detector split on a {n}-frame 720p begira clip, ms per frame (median of 3):")
+    for k, v in stages.items():
+        print(f"  {k:<44} {v / n:6.2f}")
+    print(f"  ratio differencing previous / now: {stages['differencing (previous: 2 diffs/frame)'] / stages['differencing (now: 1 diff/frame)']:.2f}")
+    track = track_ball(det.detect(g), [int(round(k * 1e9 / 50.0)) for k in range(n)])
+    if track is None:
+        print("refine_track: no track in the split clip")
+        return
+    K = clip.K
+    args = (g, track, clip.exposure_us, float(K[0, 0]), (float(K[0, 2]), float(K[1, 2])))
+    full = _median_ms(lambda: refine_track(*args), repeats=1)
+    win = _median_ms(lambda: refine_track(*args, half_window=REFINE_HALF_WINDOW), repeats=1)
+    m = len(track.points)
+    print(f"refine_track on a {m}-point track: full {full / m:.1f} ms/point ({full:.0f} ms), "
+          f"window ±{REFINE_HALF_WINDOW} frames around bounce_frame={bounce_frame(track)}: {win:.0f} ms; "
+          f"ratio full / windowed {full / max(win, 1e-6):.1f}x")
+
+
 def main() -> None:
     det = BallDetector(threads=1)
+    _split(det)
     rep = evaluate_refinement(det, range(EVAL_SEED0, EVAL_SEED0 + N_REFINE))
     print(f"tracked-point refinement (refine_track) on {N_REFINE} held-out begira clips of 30 frames, H.264 at the"
           " recorder's settings; before = detector centres, goal <= 0.3 px")
