@@ -25,6 +25,7 @@ from drivers.base import monotonic_ns
 SEED = 2  # a rally whose first shots are all seen by camera a, b or both (see sim.ball_seen)
 PRESS_AFTER_S = 0.25
 STARTUP_S = 5.0  # the daemon streams within this of the world's time 0; shots after it are used
+SIM_SIZE = (640, 360)  # the mock cameras' image (see the decision in docs: 720p does not run here in real time)
 
 
 def until(cond: Callable[[], Any], timeout_s: float, what: str = "condition") -> Any:
@@ -59,7 +60,7 @@ def sim_config(tmp: Path, epoch_ns: int, *, cameras: tuple[str, ...] = ("a", "b"
                console: str = "", period_s: float = 2.5, before_s: float = 1.0, after_s: float = 0.3,
                replay: bool = True) -> dict[str, Any]:
     return {
-        "cameras": [{"name": n, "driver": "mock", "width": 640, "height": 360, "fps": 50.0,
+        "cameras": [{"name": n, "driver": "mock", "width": SIM_SIZE[0], "height": SIM_SIZE[1], "fps": 50.0,
                      "calibration": str(tmp / f"calib_{n}.json"),
                      "sim": {"preset": "rally", "seed": SEED, "viewpoint": n, "period_s": period_s,
                              "world_t0_ns": epoch_ns}} for n in cameras],

@@ -245,6 +245,7 @@ def test_ten_rallies_pressed_on_the_button_are_all_called_right(tmp_path: Path) 
     assert [t["source"] for t in triggers] == ["button"] * RALLIES
     court = rig.cfg.court
     problems = []
+    rows = []  # every shot, printed (pytest -rP shows it) so a run reports its errors per shot
     for truth, v in zip(truths, sorted(verdicts, key=lambda v: v["id"])):
         d = v.get("distance_to_line_mm")
         per_cam = ", ".join(f"{c['camera']} {c.get('verdict')} {(c.get('bounce') or {}).get('distance_to_line_mm')}"
@@ -256,13 +257,17 @@ def test_ten_rallies_pressed_on_the_button_are_all_called_right(tmp_path: Path) 
             continue
         lo, hi = v["ci95_mm"]
         ok_call = v["verdict"] == want or (v["verdict"] == TOO_CLOSE and lo <= truth.distance_to_line_mm <= hi)
+        rows.append(f"#{v['id']}: {v['verdict']} {d:+.1f} mm by {v['camera']}, truth {want} {truth.distance_to_line_mm:+.1f} mm "
+                    f"at x={truth.x_mm:.0f}: error {d - truth.distance_to_line_mm:+.1f} mm ({per_cam})")
         if not ok_call or abs(d - truth.distance_to_line_mm) > TOLERANCE_MM:
             problems.append(f"#{v['id']}: {v['verdict']} {d:+.1f} mm [{lo:+.1f}, {hi:+.1f}] by {v['camera']}; "
                             f"truth {want} {truth.distance_to_line_mm:+.1f} mm at x={truth.x_mm:.0f} seen by {truth.seen_by} ({per_cam})")
-    # No frame dropped by capture, none by the recorders.
-    for c in st["cameras"]:
-        assert c["frames_dropped"] == 0, c
-        assert c["recorder"]["dropped_by_queue"] == 0 and c["recorder"]["dropped_disk_full"] == 0, c["recorder"]
+    print("\n".join(rows))
+    # No frame dropped by capture, none by the recorders (reported with the accuracy, last: either
+    # must not hide the other).
+    dropped = [f"camera {c['name']}: {c['frames_dropped']} frames dropped by capture, recorder {c['recorder']}"
+               for c in st["cameras"] if c["frames_dropped"] or c["recorder"]["dropped_by_queue"]
+               or c["recorder"]["dropped_disk_full"]]
     # events.jsonl: one durable verdict per press with everything a reviewer needs, and its replay.
     events = read_events(tmp_path / "out")
     by_kind: dict[str, list[dict[str, Any]]] = {}
@@ -280,4 +285,4 @@ def test_ten_rallies_pressed_on_the_button_are_all_called_right(tmp_path: Path) 
     assert sorted(e["id"] for e in by_kind["replay"]) == [e["id"] for e in by_kind["verdict"] if e.get("replay")]
     assert all(Path(e["path"]).stat().st_size > 0 for e in by_kind["replay"])
     # Last, so that a measurement that is not accurate enough yet does not hide the checks above.
-    assert not problems, "\n".join(problems)
+    assert not dropped + problems, "\n".join(dropped + problems)
