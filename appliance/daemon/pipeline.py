@@ -87,7 +87,7 @@ def trajectory_samples(b: Any, ball_radius_mm: float, before_s: float = 0.6, aft
 
 
 def _measure_camera(cfg: Config, cam: CameraConfig, job: AnalysisJob, detector: Callable[[], Any]) -> dict[str, Any]:
-    from appliance.analysis.measure import CourtGeometry, measure_frames
+    from appliance.analysis.measure import CourtGeometry
     from appliance.recording.reader import extract, wait_until_recorded
 
     timings: dict[str, float] = {}
@@ -115,8 +115,8 @@ def _measure_camera(cfg: Config, cam: CameraConfig, job: AnalysisJob, detector: 
         return out
     cal = _calibration(cam)
     court = CourtGeometry.from_config(cfg.court)
-    m = measure_frames(frames, t_ns, cal, court, cfg.analysis.method, detector=detector(),
-                       threads=cfg.analysis.threads, timings=timings, exposure_us=_usable_exposures(exposure_us))
+    m = measure_window(frames, t_ns, _usable_exposures(exposure_us), cal, court, cfg.analysis.method, detector(),
+                       job.t_trigger_ns, timings)
     out["refined"] = "refine" in timings
     timings["total"] = (time.perf_counter() - t0) * 1e3
     out.update(m.to_json())
@@ -125,6 +125,41 @@ def _measure_camera(cfg: Config, cam: CameraConfig, job: AnalysisJob, detector: 
     out["_frames"] = frames
     out["_cal"] = cal
     return out
+
+
+def measure_window(frames: list[np.ndarray], t_ns: list[int], exposure_us: list[float] | None, cal: Any,
+                   court: Any, method: str, detector: Any, t_press_ns: int, timings: dict[str, float]) -> Any:
+    """Measure a trigger's window with the call on the last bounce before the press.
+
+    The window runs on after the press (to see the ball leave), and a rally's next bounce often
+    falls in it; measured alone, the clip's last bounce would be that one, which the operator
+    cannot have meant. Then the window is measured again up to that later contact (the points
+    after it belong to another arc), reusing the detections."""
+    from appliance.analysis.measure import measure_detections
+
+    h, w = frames[0].shape[:2]
+    cal.check_image_size(w, h)
+    t0 = time.perf_counter()
+    detections = detector.detect(frames)
+    timings["detect"] = (time.perf_counter() - t0) * 1e3
+    m = measure_detections(detections, t_ns, cal, court, method, None, timings,
+                           frames=frames if exposure_us is not None else None, exposure_us=exposure_us)
+    later = [b for b in m.bounces if b.t_ns > t_press_ns]
+    if not later or (m.bounce is not None and m.bounce.t_ns <= t_press_ns):
+        return m
+    frame_ns = float(np.median(np.diff(t_ns))) if len(t_ns) > 1 else 20e6
+    cut = int(np.searchsorted(np.asarray(t_ns, np.int64), later[0].t_ns - 0.5 * frame_ns))
+    again: dict[str, float] = {}
+    m2 = measure_detections(detections[:cut], t_ns[:cut], cal, court, method, None, again,
+                            frames=frames[:cut] if exposure_us is not None else None,
+                            exposure_us=None if exposure_us is None else exposure_us[:cut])
+    timings["remeasure"] = sum(again.values())
+    if m2.bounce is None or m2.bounce.t_ns > t_press_ns:
+        return m
+    log_event(log, "call_on_bounce_before_press", frame=m2.bounce.frame, distance_mm=round(m2.bounce.distance_to_line_mm, 2),
+              later_frame=later[0].frame, later_distance_mm=round(later[0].distance_to_line_mm, 2))
+    m2.timings_ms = timings
+    return m2
 
 
 def _usable_exposures(exposure_us: list[float]) -> list[float] | None:

@@ -24,6 +24,16 @@ def _decoded(exposures: list[float]) -> list[DecodedFrame]:
             for k, e in enumerate(exposures)]
 
 
+class _Cal:
+    def check_image_size(self, w: int, h: int) -> None:
+        pass
+
+
+class _Detector:
+    def detect(self, frames):
+        return [[] for _ in frames]
+
+
 @pytest.mark.parametrize("exposures, want", [
     ([2000.0, 2000.0, 1000.0, 1000.0], [2000.0, 2000.0, 1000.0, 1000.0]),  # `shutter` applied mid-window
     ([2000.0, 0.0, 1000.0, 1000.0], [2000.0, 1000.0, 1000.0, 1000.0]),  # a repaired record: the median
@@ -32,19 +42,58 @@ def _decoded(exposures: list[float]) -> list[DecodedFrame]:
 def test_each_frame_is_measured_with_its_own_exposure(monkeypatch, tmp_path: Path, exposures, want) -> None:
     seen: dict[str, Any] = {}
 
-    def fake_measure_frames(frames, t_ns, cal, court, method, **kw):
-        seen.update(kw, t_ns=list(t_ns), n=len(frames))
-        return measure.Measurement(verdict="NO_BOUNCE", bounce=None, reason="no_ball", timings_ms=kw["timings"])
+    def fake_measure_detections(dets, t_ns, cal, court, method, params, timings, frames=None, exposure_us=None):
+        seen.update(exposure_us=exposure_us, t_ns=list(t_ns), n=len(dets), frames=frames)
+        return measure.Measurement(verdict="NO_BOUNCE", bounce=None, reason="no_ball", timings_ms=timings)
 
     monkeypatch.setattr(reader, "wait_until_recorded", lambda *a, **k: True)
     monkeypatch.setattr(reader, "extract", lambda *a, **k: _decoded(exposures))
-    monkeypatch.setattr(measure, "measure_frames", fake_measure_frames)
-    monkeypatch.setattr(pipeline, "_calibration", lambda cam: object())
+    monkeypatch.setattr(measure, "measure_detections", fake_measure_detections)
+    monkeypatch.setattr(pipeline, "_calibration", lambda cam: _Cal())
     cam = CameraConfig(name="a", driver="mock", calibration=str(tmp_path / "calib.json"))
     cfg = Config(cameras=[cam])
     cfg.recording.dir = str(tmp_path / "rec")
     job = AnalysisJob(1, 2 * 10**9, "cli", ["a"], 1.0, 0.2, str(tmp_path))
-    out = pipeline._measure_camera(cfg, cam, job, lambda: None)
+    out = pipeline._measure_camera(cfg, cam, job, lambda: _Detector())
     assert seen["n"] == 4 and seen["t_ns"] == [10**9 + k * 20_000_000 for k in range(4)]
     assert seen["exposure_us"] == want
+    assert (seen["frames"] is None) == (want is None)  # frames go along only when the refinement can run
     assert out["refined"] is False  # the fake measurement ran no refinement, and the record says so
+
+
+def _fit(t_ns: int, d_mm: float, sigma_mm: float = 5.0) -> Any:
+    from appliance.analysis.bounce import BounceFit
+
+    return BounceFit(t_ns, 0, 5000.0, d_mm, d_mm, sigma_mm, sigma_mm, 1.0, (d_mm - 2 * sigma_mm, d_mm + 2 * sigma_mm),
+                     np.zeros(3), np.zeros(3), 0.5, 10, 10)
+
+
+@pytest.mark.parametrize("second_finds_first", [True, False])
+def test_the_call_is_on_the_last_bounce_before_the_press(monkeypatch, second_finds_first: bool) -> None:
+    """A rally's next bounce inside the window after the press is not the operator's: the window
+    is measured again up to that contact, and the bounce before the press is called."""
+    from appliance.analysis.measure import CourtGeometry
+
+    t = [10**9 + k * 20_000_000 for k in range(40)]
+    press = t[25]
+    first, later = _fit(t[15], 60.0), _fit(t[32] + 3_000_000, -1500.0)
+    calls: list[int] = []
+
+    def fake(dets, t_ns, cal, court, method, params, timings, frames=None, exposure_us=None):
+        calls.append(len(dets))
+        assert len(t_ns) == len(dets) and (exposure_us is None or len(exposure_us) == len(dets))
+        if len(calls) == 1:  # the whole window: its last bounce is after the press
+            return measure.Measurement("IN", later, [first, later], timings_ms=timings)
+        if second_finds_first:
+            return measure.Measurement("OUT", first, [first], timings_ms=timings)
+        return measure.Measurement("NO_BOUNCE", None, [], reason="no_bounce", timings_ms=timings)
+
+    monkeypatch.setattr(measure, "measure_detections", fake)
+    frames = [np.zeros((36, 64), np.uint8)] * 40
+    timings: dict[str, float] = {}
+    m = pipeline.measure_window(frames, t, [2000.0] * 40, _Cal(), CourtGeometry(), "ballistic", _Detector(), press, timings)
+    assert calls == [40, 32]  # measured again on the frames before the later contact only
+    if second_finds_first:
+        assert m.bounce is first and m.verdict == "OUT" and "remeasure" in m.timings_ms and "detect" in m.timings_ms
+    else:
+        assert m.bounce is later  # nothing better before the press: the measurement's own call stands
