@@ -26,10 +26,12 @@ SHOTS = 3
 
 
 def _analysis_alone(cfg, t_trigger_ns: int) -> float:
-    """Seconds to extract and measure every camera's window of one trigger, in this process."""
+    """Seconds to extract and measure every camera's window of one trigger, in this process, as the
+    daemon does (per-frame exposure from the index, the call on the bounce before the press)."""
     from appliance.analysis.calibration import load_calibration
     from appliance.analysis.detector import BallDetector
-    from appliance.analysis.measure import CourtGeometry, measure_frames
+    from appliance.analysis.measure import CourtGeometry
+    from appliance.daemon.pipeline import _usable_exposures, measure_window
     from appliance.recording.reader import extract
 
     det = BallDetector(cfg.analysis.model or None, threads=cfg.analysis.threads)
@@ -37,9 +39,10 @@ def _analysis_alone(cfg, t_trigger_ns: int) -> float:
     for cam in cfg.cameras:
         frames = extract(cfg.recording.dir, cam.name, t_trigger_ns - int(cfg.trigger.before_s * 1e9),
                          t_trigger_ns + int(cfg.trigger.after_s * 1e9))
-        measure_frames([f.gray for f in frames], [int(f.record.t_ns) for f in frames],
+        measure_window([f.gray for f in frames], [int(f.record.t_ns) for f in frames],
+                       _usable_exposures([float(f.record.exposure_us) for f in frames]),
                        load_calibration(cam.calibration), CourtGeometry.from_config(cfg.court), cfg.analysis.method,
-                       detector=det)
+                       det, t_trigger_ns, {})
     return time.perf_counter() - t0
 
 
