@@ -25,7 +25,10 @@ from drivers.base import monotonic_ns
 SEED = 2  # a rally whose first shots are all seen by camera a, b or both (see sim.ball_seen)
 PRESS_AFTER_S = 0.25
 STARTUP_S = 5.0  # the daemon streams within this of the world's time 0; shots after it are used
-SIM_SIZE = (640, 360)  # the mock cameras' image (see the decision in docs: 720p does not run here in real time)
+# The mock cameras' image. Paper 001's set-up is 720p, but two mock cameras at 1280x720 with their
+# recorders and the analysis do not keep up in real time on the shared 2-core machine (tried: ~900
+# frames dropped by capture, ~1800 by each recorder queue, in one ten-rally run), so 640x360.
+SIM_SIZE = (640, 360)
 
 
 def until(cond: Callable[[], Any], timeout_s: float, what: str = "condition") -> Any:
