@@ -156,8 +156,9 @@ def oracle_points(world: Any, t_ns: list[int], noise_px: float, rng: np.random.G
     return pts
 
 
-def run_case(args: tuple[int, str, bool]) -> CaseResult:
-    seed, centres, encode = args
+def run_case(args: tuple[Any, ...]) -> CaseResult:
+    seed, centres, encode = args[:3]
+    refine = len(args) > 3 and bool(args[3])
     from appliance.analysis.measure import CourtGeometry, measure_detections, measure_track
     from appliance.analysis.verdict import decide
     from hw_mocks.presets import make_world
@@ -189,7 +190,9 @@ def run_case(args: tuple[int, str, bool]) -> CaseResult:
         points = oracle_points(world, t_ns, float(centres.split(":")[1]), rng)
     results: dict[str, dict[str, Any]] = {}
     for method in METHODS:
-        if detections is not None:
+        if detections is not None and refine:  # the tracked points refined on the frames
+            m = measure_detections(detections, t_ns, cal, court, method, frames=frames, exposure_us=cfg.exposure_us)
+        elif detections is not None:
             m = measure_detections(detections, t_ns, cal, court, method)
         else:
             m = measure_track(points, cal, court, method)
@@ -282,12 +285,13 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--seed", type=int, default=1000, help="first world seed")
     ap.add_argument("--centres", default="detector", help="detector (default) or oracle:NOISE_PX")
     ap.add_argument("--no-encode", action="store_true", help="skip the H.264 round trip")
+    ap.add_argument("--refine-track", action="store_true", help="detector: refine the tracked centres on the frames (refine.refine_track)")
     ap.add_argument("--out", help="also write the figures to this file")
     ap.add_argument("--no-doc", action="store_true", help="do not update docs/benchmarks.md")
     ap.add_argument("--cases", help="write one JSON line per bounce (truth, estimates, intervals) here")
     a = ap.parse_args(argv)
     n = 20 if a.quick else a.bounces
-    jobs = [(a.seed + i, a.centres, not a.no_encode) for i in range(n)]
+    jobs = [(a.seed + i, a.centres, not a.no_encode, a.refine_track) for i in range(n)]
     t0 = time.perf_counter()
     import logging
 
@@ -305,7 +309,7 @@ def main(argv: list[str] | None = None) -> int:
                 f.write(json.dumps({"seed": c.seed, "distance_from_camera_mm": round(c.distance_from_camera_mm), "truth_mm": c.truth_mm,
                                     "players": c.players, "results": c.results}) + "\n")
     text = report(cases)
-    text += (f"\ncentres: {a.centres}; H.264: {'no' if a.no_encode or a.centres != 'detector' else 'veryfast CRF 18 GOP 0.5 s'}; "
+    text += (f"\ncentres: {a.centres}{' + refine_track' if a.refine_track else ''}; H.264: {'no' if a.no_encode or a.centres != 'detector' else 'veryfast CRF 18 GOP 0.5 s'}; "
              f"seeds {a.seed}..{a.seed + n - 1}; {time.perf_counter() - t0:.0f} s wall, "
              f"{np.mean([c.seconds for c in cases]):.2f} s per bounce")
     print(text)
