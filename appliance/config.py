@@ -127,6 +127,7 @@ class AnalysisConfig:
     threads: int = _f(1, "onnxruntime threads", minimum=1, maximum=64)
     nice: int = _f(10, "CPU niceness of the analysis process (capture never waits for it)", minimum=0, maximum=19)
     max_queue: int = _f(16, "triggers waiting for analysis", minimum=1, maximum=1000)
+    refine_track: bool = _f(True, "refine the ball's track with a moving-sphere fit (needs each frame's exposure)")
 
 
 @dataclass

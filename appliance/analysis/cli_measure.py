@@ -28,7 +28,7 @@ log = logging.getLogger("courtside.analysis.cli_measure")
 
 @dataclass
 class ExposureSource:
-    """Where the frames' exposure comes from: `source` is index | option | config | none."""
+    """Where the frames' exposure comes from: `source` is index | option | config | none | off."""
 
     source: str
     exposure_us: float | None = None  # the one value (option, config) or the index's median
@@ -161,6 +161,8 @@ def run(args: argparse.Namespace) -> int:
     if args.camera and cfg is None:
         raise UsageError("--camera needs a configuration", hint="pass --config FILE, or --exposure-us")
     exposure = exposure_source(args.clip, args.exposure_us, cfg, args.camera)
+    if cfg is not None and not cfg.analysis.refine_track:
+        exposure = ExposureSource("off", None, notes=["track refinement off (analysis.refine_track = false)"])
     m, frames = measure_clip(args.clip, cal, court, method=method, model_path=model, threads=threads,
                              exposure_us=exposure.value)
     notes = list(exposure.notes)

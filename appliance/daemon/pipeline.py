@@ -115,8 +115,8 @@ def _measure_camera(cfg: Config, cam: CameraConfig, job: AnalysisJob, detector: 
         return out
     cal = _calibration(cam)
     court = CourtGeometry.from_config(cfg.court)
-    m = measure_window(frames, t_ns, _usable_exposures(exposure_us), cal, court, cfg.analysis.method, detector(),
-                       job.t_trigger_ns, timings)
+    exposures = _usable_exposures(exposure_us) if cfg.analysis.refine_track else None
+    m = measure_window(frames, t_ns, exposures, cal, court, cfg.analysis.method, detector(), job.t_trigger_ns, timings)
     out["refined"] = "refine" in timings
     timings["total"] = (time.perf_counter() - t0) * 1e3
     out.update(m.to_json())

@@ -172,6 +172,11 @@ def test_measure_takes_the_exposure_from_the_index_option_or_config_and_says_whe
     doc = _measure_json(setup, capsys, "--config", str(setup / "c.toml"))
     assert doc["exposure"]["source"] == "config" and doc["exposure"]["exposure_us"] == 1500.0
     assert doc["exposure"]["refined"] is True
+    # switched off in the configuration: not refined, and it says why
+    (setup / "off.toml").write_text('[[cameras]]\nname = "a"\ndriver = "mock"\n[analysis]\nrefine_track = false\n')
+    doc = _measure_json(setup, capsys, "--config", str(setup / "off.toml"), "--exposure-us", "2ms")
+    assert doc["exposure"]["refined"] is False and "refine" not in doc["timings_ms"]
+    assert any("refine_track = false" in n for n in doc["notes"])
     # the index beside the clip wins over both
     _write_idx(setup / "clip.idx", 24, [800.0] * 24, 90_000)
     doc = _measure_json(setup, capsys, "--exposure-us", "2ms", "--config", str(setup / "c.toml"))

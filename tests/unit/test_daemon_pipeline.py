@@ -59,6 +59,9 @@ def test_each_frame_is_measured_with_its_own_exposure(monkeypatch, tmp_path: Pat
     assert seen["exposure_us"] == want
     assert (seen["frames"] is None) == (want is None)  # frames go along only when the refinement can run
     assert out["refined"] is False  # the fake measurement ran no refinement, and the record says so
+    cfg.analysis.refine_track = False  # switched off in the config: no exposure, no refinement
+    pipeline._measure_camera(cfg, cam, job, lambda: _Detector())
+    assert seen["exposure_us"] is None and seen["frames"] is None
 
 
 def _fit(t_ns: int, d_mm: float, sigma_mm: float = 5.0) -> Any:
