@@ -55,7 +55,9 @@ class TrackerParams:
     min_length: int = 10  # measured frames (paper 000)
     max_pred_error_px: float = 5.0  # mean prediction error of an accepted trajectory (paper 000)
     max_gap_frames: int = 6  # frames bridged without a detection before a trajectory ends
-    max_step_px: float = 160.0  # farthest a ball moves between frames (fast serve close to camera)
+    max_step_px: float = 320.0  # farthest an unknown-speed seed pair may be apart per frame (a 30 m/s
+    # shot near the camera of the begira preset steps up to ~280 px at 50 fps)
+    step_margin: float = 1.5  # a known trajectory reaches this × its own predicted step, if farther
     gate_sigma: float = 4.0  # Mahalanobis gate on the innovation
     gate_floor_px: float = 4.0  # gate never smaller than this (detector noise, model error)
     jump_factor: float = 1.5  # bounce fork: candidate within jump_factor × step of the prediction
@@ -191,10 +193,12 @@ def _run(detections: list[list[Detection]], t_ns: Sequence[int], p: TrackerParam
                 last = h.points[-1]
                 step = math.hypot(kf.x[1], kf.x[4]) * dt
                 reach = max(p.jump_factor * step, 6.0 * p.gate_floor_px)
+                # speed-adaptive: a fast ball's step may exceed the fixed seed limit
+                max_step = max(p.max_step_px, p.step_margin * step)
                 for i, d in enumerate(dets):
                     if (
                         math.hypot(d.u - pred[0], d.v - pred[1]) < reach
-                        and math.hypot(d.u - last.u, d.v - last.v) < p.max_step_px * (f - h.last_frame)
+                        and math.hypot(d.u - last.u, d.v - last.v) < max_step * (f - h.last_frame)
                     ):
                         nxt.append(_fork(h, f, t, d, p))
                         used[i] = True

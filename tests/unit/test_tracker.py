@@ -114,3 +114,19 @@ def test_detector_and_tracker_on_a_rendered_bounce() -> None:
         assert np.hypot(p.u - t.center_px[0], p.v - t.center_px[1]) < max(3.0, 0.6 * t.radius_px)
     assert len(track.points) >= 0.85 * len(visible)
     assert {19, 20, 21} <= {p.frame for p in track.points}  # the contact lies between frames 19 and 21
+
+
+def test_a_ball_faster_than_160_px_per_frame_is_tracked() -> None:
+    """Begira preset: a 30 m/s shot near the camera steps up to ~280 px between frames."""
+    rng = np.random.default_rng(7)
+    n = 14
+    t = np.arange(n) / FPS
+    u = 50.0 + 12500.0 * t  # 250 px per frame
+    v = 100.0 + 4000.0 * t + 0.5 * 3000.0 * t**2
+    dets = [[Detection(k, u[k] + rng.normal(0, 0.3), v[k] + rng.normal(0, 0.3), 8.0, 0.9),
+             Detection(k, float(rng.uniform(0, 1280)), float(rng.uniform(0, 720)), 5.0, 0.5)] for k in range(n)]
+    t_ns = [int(round(x * 1e9)) + 10**12 for x in t]
+    track = track_ball(dets, t_ns)
+    assert track is not None
+    assert len(track.points) == n
+    assert all(abs(p.u - u[p.frame]) < 2.0 and abs(p.v - v[p.frame]) < 2.0 for p in track.points)
