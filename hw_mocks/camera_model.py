@@ -28,6 +28,7 @@ class PinholeCamera:
     width: int
     height: int
     _R: np.ndarray = field(init=False, repr=False, compare=False)
+    _r2_valid: float = field(init=False, repr=False, compare=False)
 
     def __post_init__(self) -> None:
         self.K = _f64(self.K, (3, 3))
@@ -41,6 +42,34 @@ class PinholeCamera:
         self.tvec = _f64(self.tvec, (3,))
         self.width, self.height = int(self.width), int(self.height)
         self._R = cv2.Rodrigues(self.rvec)[0]
+        self._r2_valid = self._valid_field_r2()
+
+    def _valid_field_r2(self) -> float:
+        """Largest normalized r² the lens model maps faithfully.
+
+        The radial polynomial r(1 + k1 r² + k2 r⁴ + k3 r⁶) turns back beyond some radius, which would
+        fold points far outside the view back into the image; real lenses never do. Take the first
+        radius where it stops growing, and no further than 1.5× the image corner's radius.
+        """
+        k1, k2, _, _, k3 = self.dist
+        corners = np.array([[0, 0], [self.width, 0], [0, self.height], [self.width, self.height]], float)
+        Kinv = np.linalg.inv(self.K)
+        hom = np.concatenate([corners, np.ones((4, 1))], axis=1) @ Kinv.T
+        r_corner = float(np.sqrt(((hom[:, :2] / hom[:, 2:3]) ** 2).sum(axis=1)).max())
+        r = np.linspace(1e-3, 3.0 * r_corner, 3000)
+        r2 = r * r
+        slope = 1.0 + 3 * k1 * r2 + 5 * k2 * r2**2 + 7 * k3 * r2**3  # d/dr of the distorted radius
+        bad = np.nonzero(slope <= 0.05)[0]
+        r_max = min(float(r[bad[0]]) if bad.size else np.inf, 1.5 * r_corner)
+        return r_max * r_max
+
+    def in_field(self, points_mm: np.ndarray) -> np.ndarray:
+        """(N,) bool: in front of the camera and inside the region the lens model is valid for."""
+        pc = self.to_camera(points_mm)
+        z = pc[:, 2]
+        with np.errstate(divide="ignore", invalid="ignore"):
+            r2 = (pc[:, 0] ** 2 + pc[:, 1] ** 2) / (z * z)
+        return (z > 0) & (r2 <= self._r2_valid)
 
     # ------------------------------------------------------------------ pose
     @property

@@ -520,8 +520,8 @@ class CourtWorld:
         cam = self.camera
         r = self.config.ball.radius_mm
         pc = cam.to_camera(centers_mm)
-        if np.any(pc[:, 2] <= r * 1.5):
-            return None
+        if np.any(pc[:, 2] <= r * 1.5) or not np.all(cam.in_field(centers_mm)):
+            return None  # outside the lens model's field the ball would fold back into the image
         px = cam.project(centers_mm)
         # off-axis the outline stretches radially by about 1 + tan²θ
         tan2 = ((pc[:, 0] ** 2 + pc[:, 1] ** 2) / pc[:, 2] ** 2).max()
@@ -759,7 +759,7 @@ class CourtWorld:
             return FrameTruth(int(t_ns), tuple(p), None, None, False, False, exposure_us, gain_db)
         uv = cam.project(p[None])[0]
         rad = float(cam.sphere_radius_px(p[None], cfg.ball.radius_mm)[0])
-        visible = bool(0 <= uv[0] <= cam.width - 1 and 0 <= uv[1] <= cam.height - 1)
+        visible = bool(0 <= uv[0] <= cam.width - 1 and 0 <= uv[1] <= cam.height - 1) and bool(cam.in_field(p[None])[0])
         occluded = visible and self._occluded(p, uv, rad, t_s)
         return FrameTruth(int(t_ns), (float(p[0]), float(p[1]), float(p[2])), (float(uv[0]), float(uv[1])), rad,
                           visible, occluded, exposure_us, gain_db)

@@ -64,3 +64,21 @@ def test_silhouette_centre_off_axis():
 def test_rejects_long_distortion():
     with pytest.raises(Exception):
         PinholeCamera(np.eye(3), np.zeros(8), np.zeros(3), np.zeros(3), 10, 10)
+
+
+def test_points_far_off_axis_do_not_fold_back_into_the_image() -> None:
+    # Strong barrel distortion: r(1 - 0.3 r²) turns back at r ≈ 1.05, just outside the view.
+    cam = PinholeCamera.look_at([0, -5000, 1500], [0, 0, 0], 700.0, 1280, 720, dist=[-0.3, 0, 0, 0, 0])
+    ahead = np.array([[0.0, 0.0, 0.0]])
+    assert cam.in_field(ahead)[0]
+    # March a point sideways: once the lens model stops being monotonic it must leave the field.
+    xs = np.linspace(0, 60000, 400)
+    pts = np.stack([xs, np.zeros_like(xs), np.zeros_like(xs)], axis=1)
+    ok = cam.in_field(pts)
+    assert ok[0] and not ok[-1]
+    u = cam.project(pts)[:, 0]
+    assert np.any(np.diff(u) < 0)  # the raw polynomial does fold back: the check matters
+    # Within the valid field the image coordinate keeps moving the same way (no fold-back).
+    assert np.all(np.diff(u[ok]) > 0)
+    behind = np.array([[0.0, -10000.0, 1500.0]])
+    assert not cam.in_field(behind)[0]
