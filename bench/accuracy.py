@@ -89,9 +89,12 @@ def _encode_decode(frames: list[np.ndarray], t_ns: list[int], fps: float) -> tup
     dec, times = [], []
     with av.open(buf, "r", format="mpegts") as inp:
         s = inp.streams.video[0]
+        first = None
         for fr in inp.decode(s):
+            # relative to the first frame's PTS: libx264's B-frame delay starts the PTS 2 frames in
+            first = fr.pts if first is None else first
             dec.append(fr.to_ndarray(format="gray"))
-            times.append(base + int(round(float(fr.pts * s.time_base) * 1e9)))
+            times.append(base + int(round(float((fr.pts - first) * s.time_base) * 1e9)))
     return dec, times
 
 

@@ -66,6 +66,8 @@ class BallisticParams:
     sigma_floor_px: float = 0.15  # residual scale never below this (detector bias, compression)
     ci_inflation: float = 1.0  # multiplies the standard deviation (set from the accuracy bench)
     max_rms_px: float = 3.0  # a fit worse than this is not a bounce
+    max_restitution: float = 1.2  # vertical speed out / in: a court returns less than it gets (margin for fit noise)
+    max_speedup: float = 1.3  # horizontal speed out / in: friction slows the ball, it never speeds it up
 
 
 @dataclass
@@ -370,6 +372,9 @@ def fit_bounce(
         raise BounceError("two arcs meeting on the court explain too few of the ball's positions", reason="no_bounce")
     r = _residuals(p, cam, uv, t_s, r_mm, params.drag_per_mm).reshape(-1, 2)[keep]
     rms = float(np.sqrt(np.mean(np.sum(r * r, axis=1))))
+    why = _unphysical(p, params)
+    if why:  # a few stray points at one end can bend an arc into a shape no bounce makes
+        raise BounceError(f"the fitted bounce is not physical ({why})", reason="no_bounce")
     if rms > params.max_rms_px:
         raise BounceError(f"no ballistic bounce fits the track (rms {rms:.1f} px)", reason="no_bounce")
 
@@ -387,6 +392,19 @@ def fit_bounce(
     )
     log_event(log, "bounce_fit", x_mm=round(fit.x_mm, 1), y_mm=round(y, 2), sigma_mm=round(sigma, 2), rms_px=round(rms, 3), n_in=n_in, n_out=n_out)
     return fit
+
+
+def _unphysical(p: np.ndarray, params: BallisticParams) -> str | None:
+    """Why the two arcs cannot be a ball bouncing on a court, or None."""
+    vz_in, vz_out = float(p[5]), float(p[8])
+    if vz_in >= 0 or vz_out <= 0:
+        return "the ball must come down and go up again"
+    if vz_out > params.max_restitution * -vz_in:
+        return f"it leaves {vz_out / -vz_in:.1f}x faster upwards than it came down"
+    h_in, h_out = math.hypot(p[3], p[4]), math.hypot(p[6], p[7])
+    if h_out > params.max_speedup * max(h_in, 1.0):
+        return f"it leaves {h_out / max(h_in, 1.0):.1f}x faster along the court than it came"
+    return None
 
 
 def _refine(p0: np.ndarray, cam: _Camera, uv: np.ndarray, t_s: np.ndarray, keep: np.ndarray, params: BallisticParams):

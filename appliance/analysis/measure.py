@@ -140,6 +140,16 @@ def _implausible(fit: BounceFit, obs: Observations, calibration: Calibration, fr
     return None
 
 
+def one_per_bounce(fits: Sequence[BounceFit], min_gap_ns: float) -> list[BounceFit]:
+    """Fits in time order, one per bounce: two splits whose contacts lie closer than min_gap_ns
+    are one bounce seen twice (no ball bounces twice within a frame or so); the surer one stays."""
+    out: list[BounceFit] = []
+    for f in sorted(fits, key=lambda f: f.sigma_mm):
+        if all(abs(f.t_ns - g.t_ns) >= min_gap_ns for g in out):
+            out.append(f)
+    return sorted(out, key=lambda f: f.t_ns)
+
+
 def measure_track(
     points: Sequence[Any],
     calibration: Calibration,
@@ -180,7 +190,7 @@ def measure_track(
         if last_error is not None and last_error.reason == "ball_not_seen_at_bounce" or np.any(gaps):
             return _no_bounce("ball_not_seen_at_bounce", timings, **extra)
         return _no_bounce(last_error.reason if last_error else "no_bounce", timings, **extra)
-    fits.sort(key=lambda f: f.t_ns)
+    fits = one_per_bounce(fits, 1.5 * frame_dt)
     # The call is on the last bounce. A vague fit late in the track (a split where the ball leaves
     # the view, its contact outside the view or the calibrated area) must not hide the real bounce
     # before it; a confident one is the operator's bounce, seen where it cannot be called.

@@ -133,3 +133,15 @@ def test_a_stray_detection_and_a_gap_do_not_hide_the_bounce(cal):
     assert int(obs.frame[13]) in fit.outliers
     assert abs(fit.distance_to_line_mm - 25.0) < 6.0
     assert abs(fit.t_ns - 5_000_000_000) < 2_000_000
+
+
+def test_a_ball_leaving_faster_than_it_came_is_no_bounce(cal):
+    """Stray points at a window's end can bend the second arc into a launch no court gives."""
+    rng = np.random.default_rng(21)
+    v_in = np.array([9000.0, -1500.0, -2000.0])
+    fine = fit_bounce(observe(Shot(5000.0, 40.0, v_in, np.array([7200.0, -1200.0, 1600.0])), rng), cal, PARAMS)
+    assert abs(fine.distance_to_line_mm - 40.0) < 10.0
+    for v_out in ([7200.0, -1200.0, 7000.0], [20000.0, -3000.0, 1600.0]):  # 3.5x up; 2.2x along
+        with pytest.raises(BounceError) as exc:
+            fit_bounce(observe(Shot(5000.0, 40.0, v_in, np.array(v_out)), rng), cal, PARAMS)
+        assert "not physical" in str(exc.value)

@@ -117,3 +117,19 @@ def test_the_call_is_on_the_bounce_not_on_the_ball_leaving_the_view(cal):
     assert m.verdict == "IN"
     assert abs(m.bounce.t_ns - 5_000_000_000) < 3_000_000  # contact at t0_ns
     assert abs(m.bounce.distance_to_line_mm + 40.0) < 8.0
+
+
+def test_two_splits_of_one_bounce_are_one_bounce():
+    import dataclasses
+
+    from appliance.analysis.bounce import BounceFit
+    from appliance.analysis.measure import one_per_bounce
+
+    base = BounceFit(t_ns=1_000_000_000, frame=10, x_mm=0.0, y_mm=0.0, distance_to_line_mm=-15.0, sigma_mm=8.0,
+                     sigma_fit_mm=8.0, sigma_calib_mm=0.0, ci95_mm=(-31.0, 1.0), v_in_mm_s=np.zeros(3),
+                     v_out_mm_s=np.zeros(3), rms_px=0.8, n_in=18, n_out=6, outliers=[])
+    twin = dataclasses.replace(base, t_ns=base.t_ns - 15_000_000, distance_to_line_mm=-345.0, sigma_mm=21.0)
+    later = dataclasses.replace(base, t_ns=base.t_ns + 400_000_000, sigma_mm=30.0)
+    kept = one_per_bounce([later, twin, base], 1.5 * 20e6)
+    assert [f.distance_to_line_mm for f in kept] == [-15.0, -15.0]
+    assert [f.t_ns for f in kept] == [base.t_ns, later.t_ns]
