@@ -159,10 +159,21 @@ def oracle_points(world: Any, t_ns: list[int], noise_px: float, rng: np.random.G
     return pts
 
 
+class _Detected:
+    """A detector that hands back detections already made (the two methods share them)."""
+
+    def __init__(self, detections: list[Any]) -> None:
+        self.detections = detections
+
+    def detect(self, frames: Any) -> list[Any]:
+        return self.detections
+
+
 def run_case(args: tuple[Any, ...]) -> CaseResult:
     seed, centres, encode = args[:3]
-    refine = len(args) > 3 and bool(args[3])
-    from appliance.analysis.measure import CourtGeometry, measure_detections, measure_track
+    refine = len(args) <= 3 or bool(args[3])
+    half_window = args[4] if len(args) > 4 else None
+    from appliance.analysis.measure import CourtGeometry, measure_frames, measure_track
     from appliance.analysis.verdict import decide
     from hw_mocks.presets import make_world
 
@@ -188,15 +199,14 @@ def run_case(args: tuple[Any, ...]) -> CaseResult:
         frames, _ = render_frames(world, t_ns)
         if encode:
             frames, t_ns = _encode_decode(frames, t_ns, cfg.fps)
-        detections = BallDetector().detect(frames)
+        detections = BallDetector().detect(frames)  # once: both methods measure the same detections
     else:
         points = oracle_points(world, t_ns, float(centres.split(":")[1]), rng)
     results: dict[str, dict[str, Any]] = {}
     for method in METHODS:
-        if detections is not None and refine:  # the tracked points refined on the frames
-            m = measure_detections(detections, t_ns, cal, court, method, frames=frames, exposure_us=cfg.exposure_us)
-        elif detections is not None:
-            m = measure_detections(detections, t_ns, cal, court, method)
+        if detections is not None:  # the daemon's path: measure_frames with the frames' exposure
+            m = measure_frames(frames, t_ns, cal, court, method, detector=_Detected(detections),
+                               exposure_us=cfg.exposure_us if refine else None, refine_half_window=half_window)
         else:
             m = measure_track(points, cal, court, method)
         # the bounce the operator triggered on: the one nearest the true contact time
@@ -206,7 +216,8 @@ def run_case(args: tuple[Any, ...]) -> CaseResult:
             continue
         b = min(near, key=lambda q: abs(q.t_ns - truth.t_ns))
         v = decide(b.distance_to_line_mm, b.ci95_mm, court.line_width_mm, court.contact_radius_mm, court.line_touch)
-        results[method] = {"estimate": b.distance_to_line_mm, "lo": b.ci95_mm[0], "hi": b.ci95_mm[1], "verdict": v.call, "reason": None}
+        results[method] = {"estimate": b.distance_to_line_mm, "lo": b.ci95_mm[0], "hi": b.ci95_mm[1], "verdict": v.call, "reason": None,
+                           "analysis_ms": sum(m.timings_ms.get(k, 0.0) for k in ("track", "refine", "fit", "verdict"))}
     d = float(np.hypot(truth.x_mm - cam.center_mm[0], truth.y_mm - cam.center_mm[1]))
     return CaseResult(seed, d, truth.distance_to_line_mm, players, results, time.perf_counter() - t_start)
 
@@ -275,6 +286,10 @@ def report(cases: list[CaseResult]) -> str:
                 reasons[f"{m}:{r}"] = reasons.get(f"{m}:{r}", 0) + 1
     if reasons:
         p("not measured: " + ", ".join(f"{k} {v}" for k, v in sorted(reasons.items())))
+    ms = [c.results["ballistic"].get("analysis_ms") for c in cases]
+    ms = [x for x in ms if x is not None]
+    if ms:
+        p(f"ballistic after the detector (track + refine + fit + verdict): median {np.median(ms):.0f} ms, max {np.max(ms):.0f} ms")
     p("goals: mean <= 2 mm, >= 95 % under 5 mm, 100 % under 10 mm, CI95 coverage 90-98 %, "
       "WRONG (a wrong call not flagged TOO_CLOSE_TO_CALL) = 0")
     return "\n".join(lines)
@@ -288,13 +303,16 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--seed", type=int, default=1000, help="first world seed")
     ap.add_argument("--centres", default="detector", help="detector (default) or oracle:NOISE_PX")
     ap.add_argument("--no-encode", action="store_true", help="skip the H.264 round trip")
-    ap.add_argument("--refine-track", action="store_true", help="detector: refine the tracked centres on the frames (refine.refine_track)")
+    ap.add_argument("--no-refine-track", action="store_true", help="detector: leave the detector's centres (the daemon refines them, refine.refine_track)")
+    ap.add_argument("--refine-half-window", type=int, default=None, help="refine only the points within N frames of the bounce (default: all, as the daemon)")
+    ap.add_argument("--seeds", help="comma-separated world seeds to run instead of --seed/--bounces")
     ap.add_argument("--out", help="also write the figures to this file")
     ap.add_argument("--no-doc", action="store_true", help="do not update docs/benchmarks.md")
     ap.add_argument("--cases", help="write one JSON line per bounce (truth, estimates, intervals) here")
     a = ap.parse_args(argv)
     n = 20 if a.quick else a.bounces
-    jobs = [(a.seed + i, a.centres, not a.no_encode, a.refine_track) for i in range(n)]
+    seeds = [int(x) for x in a.seeds.split(",")] if a.seeds else [a.seed + i for i in range(n)]
+    jobs = [(s, a.centres, not a.no_encode, not a.no_refine_track, a.refine_half_window) for s in seeds]
     t0 = time.perf_counter()
     import logging
 
@@ -312,14 +330,16 @@ def main(argv: list[str] | None = None) -> int:
                 f.write(json.dumps({"seed": c.seed, "distance_from_camera_mm": round(c.distance_from_camera_mm), "truth_mm": c.truth_mm,
                                     "players": c.players, "results": c.results}) + "\n")
     text = report(cases)
-    text += (f"\ncentres: {a.centres}{' + refine_track' if a.refine_track else ''}; H.264: {'no' if a.no_encode or a.centres != 'detector' else 'veryfast CRF 18 GOP 0.5 s'}; "
-             f"seeds {a.seed}..{a.seed + n - 1}; {time.perf_counter() - t0:.0f} s wall, "
+    refined = "" if a.no_refine_track or a.centres != "detector" else (
+        " + refine_track" + (f" ±{a.refine_half_window} frames" if a.refine_half_window is not None else ""))
+    text += (f"\ncentres: {a.centres}{refined}; H.264: {'no' if a.no_encode or a.centres != 'detector' else 'veryfast CRF 18 GOP 0.5 s'}; "
+             f"seeds {seeds[0]}..{seeds[-1]}; {time.perf_counter() - t0:.0f} s wall, "
              f"{np.mean([c.seconds for c in cases]):.2f} s per bounce")
     print(text)
     if a.out:
         with open(a.out, "w") as f:
             f.write(text + "\n")
-    if not a.no_doc and n >= 200:  # only full runs are kept in the docs
+    if not a.no_doc and len(seeds) >= 200:  # only full runs are kept in the docs
         from bench.run_all import update_doc
 
         update_doc("accuracy" if a.centres == "detector" else "accuracy_oracle", text)

@@ -221,10 +221,12 @@ def measure_frames(
     threads: int = 1,
     timings: dict[str, float] | None = None,
     exposure_us: float | Sequence[float] | None = None,
+    refine_half_window: int | None = None,
 ) -> Measurement:
     """Gray frames (h, w) uint8 with their sensor times → Measurement. `exposure_us` (one value, or
     one per frame as the recording index has it) turns on the sub-pixel refinement of the ball's
-    track (refine.refine_track); None leaves the detector's centres."""
+    track (refine.refine_track); None leaves the detector's centres. `refine_half_window` refines
+    only the points within that many frames of the bounce (None: every point)."""
     timings = {} if timings is None else timings
     if len(frames) == 0:
         return _no_bounce("no_frames", timings)
@@ -238,7 +240,8 @@ def measure_frames(
     detections = detector.detect(frames)
     timings["detect"] = (time.perf_counter() - t0) * 1e3
     return measure_detections(detections, t_ns, calibration, court, method, params, timings,
-                              frames=frames if exposure_us is not None else None, exposure_us=exposure_us)
+                              frames=frames if exposure_us is not None else None, exposure_us=exposure_us,
+                              refine_half_window=refine_half_window)
 
 
 def measure_detections(
@@ -251,12 +254,14 @@ def measure_detections(
     timings: dict[str, float] | None = None,
     frames: Sequence[np.ndarray] | None = None,
     exposure_us: float | Sequence[float] | None = None,
+    refine_half_window: int | None = None,
 ) -> Measurement:
-    from appliance.analysis.tracker import candidate_tracks
+    from appliance.analysis.tracker import TrackerParams, candidate_tracks
 
     timings = {} if timings is None else timings
     t0 = time.perf_counter()
-    tracks = candidate_tracks(detections, list(t_ns))
+    w, h = calibration.image_size
+    tracks = candidate_tracks(detections, list(t_ns), TrackerParams(image_size=(int(w), int(h))))
     timings["track"] = (time.perf_counter() - t0) * 1e3
     if not tracks:
         return _no_bounce("no_ball", timings)
@@ -269,7 +274,8 @@ def measure_detections(
 
         t1 = time.perf_counter()
         K = np.asarray(calibration.K, float)
-        ball = refine_track(frames, ball, exposure_us, float(K[0, 0]), (float(K[0, 2]), float(K[1, 2])))
+        ball = refine_track(frames, ball, exposure_us, float(K[0, 0]), (float(K[0, 2]), float(K[1, 2])),
+                            half_window=refine_half_window)
         timings["refine"] = (time.perf_counter() - t1) * 1e3
     return measure_track(ball.points, calibration, court, method, params, timings)
 

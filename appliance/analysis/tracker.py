@@ -67,6 +67,8 @@ class TrackerParams:
     jerk_px_s3: float = 4.0e5  # process noise spectral density of the constant-acceleration model
     accel_std_px_s2: float = 4000.0  # prior on the image acceleration of a new trajectory
     max_hypotheses: int = 64
+    image_size: tuple[int, int] | None = None  # (w, h): a trajectory predicted out of the view ends there
+    exit_margin_px: float = 8.0  # how far beyond the border the prediction may go (a ball half out)
 
 
 @dataclass
@@ -169,6 +171,10 @@ def _run(detections: list[list[Detection]], t_ns: Sequence[int], p: TrackerParam
             kf.Q = _process_noise(dt, p)
             kf.predict()
             pred = kf.x[[0, 3]]
+            if _left_view(pred, p):  # the ball flew out: whatever is seen next is something else
+                h.alive = False
+                ended.append(h)
+                continue
             S = kf.H @ kf.P @ kf.H.T + kf.R
             S_inv = np.linalg.inv(S)
             best, best_d2 = -1, math.inf
@@ -228,6 +234,13 @@ def _run(detections: list[list[Detection]], t_ns: Sequence[int], p: TrackerParam
         singles = still + [(f, d) for i, d in enumerate(dets) if not used[i]]
         active = _prune(nxt, p, ended)
     return ended + active
+
+
+def _left_view(pred: np.ndarray, p: TrackerParams) -> bool:
+    if p.image_size is None:
+        return False
+    m = p.exit_margin_px
+    return not (-m <= pred[0] <= p.image_size[0] - 1 + m and -m <= pred[1] <= p.image_size[1] - 1 + m)
 
 
 def _prune(hyps: list[_Hyp], p: TrackerParams, ended: list[_Hyp]) -> list[_Hyp]:

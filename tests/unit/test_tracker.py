@@ -130,3 +130,29 @@ def test_a_ball_faster_than_160_px_per_frame_is_tracked() -> None:
     assert track is not None
     assert len(track.points) == n
     assert all(abs(p.u - u[p.frame]) < 2.0 and abs(p.v - v[p.frame]) < 2.0 for p in track.points)
+
+
+def test_a_track_ends_where_the_ball_leaves_the_view() -> None:
+    """Past the image border the fork would restart the motion on whatever is seen next."""
+    rng = np.random.default_rng(8)
+    n = 24
+    t = np.arange(n) / FPS
+    u = 900.0 + 6000.0 * t  # 120 px per frame: out of a 1280 px view after frame 3..4
+    v = 300.0 + 800.0 * t
+    dets: list[list[Detection]] = []
+    for k in range(n):
+        row = [Detection(k, u[k] + rng.normal(0, 0.3), v[k] + rng.normal(0, 0.3), 8.0, 0.9)] if u[k] < 1279 else []
+        if k >= 4:  # a player's shoe at the border once the ball is gone
+            row.append(Detection(k, 1272.0 - 2.0 * k, 380.0 + 1.5 * k + rng.normal(0, 0.3), 8.0, 0.9))
+        dets.append(row)
+    t_ns = [int(round(x * 1e9)) + 10**12 for x in t]
+    free = [tr for tr in candidate_tracks(dets, t_ns, TrackerParams(min_length=3))]
+    bound = candidate_tracks(dets, t_ns, TrackerParams(min_length=3, image_size=(1280, 720)))
+    ball_frames = {k for k in range(n) if u[k] < 1279}
+
+    def mixes(tr: Track) -> bool:
+        fr = {p.frame for p in tr.points}
+        return bool(fr & ball_frames) and bool(fr - ball_frames)
+
+    assert any(mixes(tr) for tr in free), "without the view's size the ball's track runs on into the shoe"
+    assert bound and not any(mixes(tr) for tr in bound)
