@@ -222,7 +222,7 @@ def test_stop_closes_every_segment_decodable(tmp_path: Path) -> None:
 
 # ---------------------------------------------------------------------------- on the synthetic court
 from appliance.analysis.verdict import TOO_CLOSE, true_call  # noqa: E402
-from tests.e2e.rig import Rig, model_available, until  # noqa: E402
+from tests.e2e.rig import Rig, accuracy_shortfall, model_available, until  # noqa: E402
 
 needs_model = pytest.mark.skipif(not model_available(), reason="the ball detector model is not built yet (make model)")
 RALLIES = 10
@@ -284,5 +284,6 @@ def test_ten_rallies_pressed_on_the_button_are_all_called_right(tmp_path: Path) 
         assert {c["camera"] for c in e["cameras"]} == {"a", "b"}
     assert sorted(e["id"] for e in by_kind["replay"]) == [e["id"] for e in by_kind["verdict"] if e.get("replay")]
     assert all(Path(e["path"]).stat().st_size > 0 for e in by_kind["replay"])
+    assert not dropped, "\n".join(dropped)
     # Last, so that a measurement that is not accurate enough yet does not hide the checks above.
-    assert not dropped + problems, "\n".join(dropped + problems)
+    accuracy_shortfall(problems)

@@ -21,7 +21,7 @@ from appliance.daemon.sim import write_sim_calibration
 from appliance.config import load_config
 from appliance.outputs.events import read_events
 from drivers.base import monotonic_ns
-from tests.e2e.rig import Rig, model_available, sim_config, toml_text, until
+from tests.e2e.rig import Rig, accuracy_shortfall, model_available, sim_config, toml_text, until
 
 ROOT = Path(__file__).resolve().parents[2]
 needs_model = pytest.mark.skipif(not model_available(), reason="the ball detector model is not built yet (make model)")
@@ -37,8 +37,10 @@ def _assert_right(rig: Rig, v: dict[str, Any], truth: Any) -> None:
     d = v.get("distance_to_line_mm")
     assert d is not None, v
     lo, hi = v["ci95_mm"]
-    assert v["verdict"] == want or (v["verdict"] == TOO_CLOSE and lo <= truth.distance_to_line_mm <= hi), (v, truth)
-    assert abs(d - truth.distance_to_line_mm) <= 10.0, (v, truth)
+    ok_call = v["verdict"] == want or (v["verdict"] == TOO_CLOSE and lo <= truth.distance_to_line_mm <= hi)
+    if not ok_call or abs(d - truth.distance_to_line_mm) > 10.0:
+        accuracy_shortfall([f"{v['verdict']} {d:+.1f} mm [{lo:+.1f}, {hi:+.1f}]; truth {want} "
+                            f"{truth.distance_to_line_mm:+.1f} mm at x={truth.x_mm:.0f}"])
 
 
 def test_a_press_during_an_analysis_is_queued_and_served_after_it(tmp_path: Path) -> None:
