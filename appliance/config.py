@@ -253,6 +253,10 @@ def _check_whole(cfg: Config, problems: list[str]) -> None:
             problems.append(f"cameras[{i}].name: {cam.name!r} must be letters, digits, '-' or '_'")
         if cam.driver in ("v4l2", "aravis") and not cam.address:
             problems.append(f"cameras[{i}].address: empty; a {cam.driver} camera needs a device path or address")
+    levels = ("debug", "info", "warning", "error")
+    for module, level in cfg.logging.modules.items():
+        if level not in levels:
+            problems.append(f"logging.modules.{module}: {level!r} is not allowed; allowed: " + ", ".join(map(repr, levels)))
     if cfg.court.contact_radius_mm > cfg.court.ball_diameter_mm / 2:
         problems.append(
             f"court.contact_radius_mm: {cfg.court.contact_radius_mm:g} is larger than the ball's radius "

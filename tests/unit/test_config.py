@@ -131,3 +131,10 @@ def test_cli_exit_codes(tmp_path: Path) -> None:
     assert "Traceback" not in res.stderr
     usage = subprocess.run(exe + ["config", "frobnicate"], capture_output=True, text=True)
     assert usage.returncode == 2
+
+
+def test_per_module_log_levels_are_checked() -> None:
+    cfg = parse_config({"logging": {"modules": {"appliance.recording": "debug"}}})
+    assert cfg.logging.modules == {"appliance.recording": "debug"}
+    (p,) = _problems({"logging": {"modules": {"appliance.recording": "loud"}}})
+    assert p.startswith("logging.modules.appliance.recording: 'loud' is not allowed")
