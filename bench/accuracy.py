@@ -204,9 +204,11 @@ def run_case(args: tuple[Any, ...]) -> CaseResult:
         points = oracle_points(world, t_ns, float(centres.split(":")[1]), rng)
     results: dict[str, dict[str, Any]] = {}
     for method in METHODS:
-        if detections is not None:  # the daemon's path: measure_frames with the frames' exposure
+        if detections is not None:  # the daemon's path: measure_frames with the frames' exposure;
+            # paper 001's method keeps the detector's centres (its own, not our sphere fit)
+            exp = cfg.exposure_us if refine and method == "ballistic" else None
             m = measure_frames(frames, t_ns, cal, court, method, detector=_Detected(detections),
-                               exposure_us=cfg.exposure_us if refine else None, refine_half_window=half_window)
+                               exposure_us=exp, refine_half_window=half_window)
         else:
             m = measure_track(points, cal, court, method)
         # the bounce the operator triggered on: the one nearest the true contact time
@@ -331,7 +333,7 @@ def main(argv: list[str] | None = None) -> int:
                                     "players": c.players, "results": c.results}) + "\n")
     text = report(cases)
     refined = "" if a.no_refine_track or a.centres != "detector" else (
-        " + refine_track" + (f" ±{a.refine_half_window} frames" if a.refine_half_window is not None else ""))
+        " + refine_track" + (f" ±{a.refine_half_window} frames" if a.refine_half_window is not None else "") + " (ballistic)")
     text += (f"\ncentres: {a.centres}{refined}; H.264: {'no' if a.no_encode or a.centres != 'detector' else 'veryfast CRF 18 GOP 0.5 s'}; "
              f"seeds {seeds[0]}..{seeds[-1]}; {time.perf_counter() - t0:.0f} s wall, "
              f"{np.mean([c.seconds for c in cases]):.2f} s per bounce")
