@@ -336,7 +336,7 @@ def main(argv: list[str] | None = None) -> int:
         reader_mod.DECODE_THREADS = args.decode_threads
     print(f"settings: preset {cfg.preset}, tune {cfg.tune or 'none'}, crf {cfg.crf}, bitrate_kbps {cfg.bitrate_kbps}, "
           f"gop {cfg.gop_s} s, load average {os.getloadavg()[0]:.1f}, "
-          f"profile ceiling High (ultrafast streams are Constrained Baseline), yuv420p; {os.cpu_count()} CPUs; ffmpeg CLI is Debian's (its own libx264 build)")
+          f"High profile (CABAC and 8x8 transform on), yuv420p; {os.cpu_count()} CPUs; ffmpeg CLI is Debian's (its own libx264 build)")
     tmp = Path(tempfile.mkdtemp(prefix="bench_rec_"))
     try:
         sections = [
