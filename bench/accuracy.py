@@ -10,7 +10,7 @@ Calibration as an installer does it: the court's line corners plus a chessboard 
 at a few places along the line (paper 001, Fig. 4), every point clicked with 0.5 px noise;
 intrinsics as a board calibration leaves them (focal length within ~0.3 %, k1 within 0.003), then
 refined on the marks. Frames are rendered for a window around the bounce, H.264-encoded at the
-recorder's defaults (veryfast, CRF 18, GOP 0.5 s) into MPEG-TS, decoded, and measured by the
+recorder's defaults (appliance.recording.writer.EncoderSettings) into MPEG-TS, decoded, and measured by the
 product's pipeline (detector → tracker → bounce fit → verdict).
 
     python -m bench.accuracy [--bounces 200] [--workers 2] [--centres detector|oracle:0.3]
@@ -68,14 +68,17 @@ def _encode_decode(frames: list[np.ndarray], t_ns: list[int], fps: float) -> tup
     """H.264 at the recorder's defaults into an in-memory MPEG-TS, then decoded back (PTS times)."""
     import av
 
+    from appliance.config import RecordingConfig
+    from appliance.recording.writer import EncoderSettings
+
     buf = io.BytesIO()
     h, w = frames[0].shape
     tb = Fraction(1, 90000)
     with av.open(buf, "w", format="mpegts") as out:
         st = out.add_stream("libx264", rate=int(round(fps)))
         st.width, st.height, st.pix_fmt = w, h, "yuv420p"
-        st.codec_context.gop_size = max(1, int(round(0.5 * fps)))
-        st.codec_context.options = {"preset": "veryfast", "crf": "18", "profile": "high"}
+        # exactly the recorder's encoder (preset, tune, CRF, GOP, x264 params) from its default config
+        st.codec_context.options = EncoderSettings.from_config(RecordingConfig()).x264_options(fps)
         base = t_ns[0]
         for img, t in zip(frames, t_ns):
             f = av.VideoFrame.from_ndarray(img, format="gray").reformat(format="yuv420p")
@@ -91,7 +94,7 @@ def _encode_decode(frames: list[np.ndarray], t_ns: list[int], fps: float) -> tup
         s = inp.streams.video[0]
         first = None
         for fr in inp.decode(s):
-            # relative to the first frame's PTS: libx264's B-frame delay starts the PTS 2 frames in
+            # relative to the first frame's PTS (with B-frames libx264 would start the PTS frames in)
             first = fr.pts if first is None else first
             dec.append(fr.to_ndarray(format="gray"))
             times.append(base + int(round(float((fr.pts - first) * s.time_base) * 1e9)))
@@ -334,7 +337,7 @@ def main(argv: list[str] | None = None) -> int:
     text = report(cases)
     refined = "" if a.no_refine_track or a.centres != "detector" else (
         " + refine_track" + (f" ±{a.refine_half_window} frames" if a.refine_half_window is not None else "") + " (ballistic)")
-    text += (f"\ncentres: {a.centres}{refined}; H.264: {'no' if a.no_encode or a.centres != 'detector' else 'veryfast CRF 18 GOP 0.5 s'}; "
+    text += (f"\ncentres: {a.centres}{refined}; H.264: {'no' if a.no_encode or a.centres != 'detector' else 'the recorder defaults'}; "
              f"seeds {seeds[0]}..{seeds[-1]}; {time.perf_counter() - t0:.0f} s wall, "
              f"{np.mean([c.seconds for c in cases]):.2f} s per bounce")
     print(text)
