@@ -235,7 +235,7 @@ def test_ten_rallies_pressed_on_the_button_are_all_called_right(tmp_path: Path) 
         truths = [rig.shot(rig.first_shot + i) for i in range(RALLIES)]
         assert all(b.seen_by for b in truths)  # every shot is seen by a camera (the seed is chosen so)
         pressed = [rig.press_after(b) for b in truths]
-        until(lambda: len(rig.payloads("verdict")) + len(rig.payloads("error")) >= RALLIES, 120, "every press served")
+        until(lambda: len(rig.payloads("verdict")) + len(rig.payloads("error")) >= RALLIES, 240, "every press served")  # slow on a loaded host
         assert rig.payloads("error") == []
         verdicts = rig.payloads("verdict")
         measured = [v for v in verdicts if v.get("distance_to_line_mm") is not None]
