@@ -15,22 +15,23 @@ import numpy as np
 REPEATS = 5
 
 
-def _write_clip(path: Path) -> tuple[object, object]:
-    from bench.accuracy import _encode_decode  # noqa: F401  (same encoder settings)
+def _write_clip(path: Path, seed: int) -> tuple[object, object]:
+    """A 3 s begira window with its bounce 1.5 s in, H.264 exactly as the recorder writes it."""
     import av
     from fractions import Fraction
 
     from appliance.analysis.calibration import calibrate_from_marks, marks_from_json
+    from appliance.config import RecordingConfig
+    from appliance.recording.writer import EncoderSettings
     from hw_mocks.presets import make_world
 
-    world = make_world("begira", 7, players=1, t_contact_s=2.5)
-    cal = calibrate_from_marks(marks_from_json(world.marks(0.5, np.random.default_rng(7), include_intrinsics=True)))
+    world = make_world("begira", seed, players=1, t_contact_s=2.5)
+    cal = calibrate_from_marks(marks_from_json(world.marks(0.5, np.random.default_rng(seed), include_intrinsics=True)))
     t_ns = [int(1.0e9) + i * 20_000_000 for i in range(150)]
     with av.open(str(path), "w", format="mpegts") as out:
         st = out.add_stream("libx264", rate=50)
         st.width, st.height, st.pix_fmt = 1280, 720, "yuv420p"
-        st.codec_context.gop_size = 25
-        st.codec_context.options = {"preset": "veryfast", "crf": "18"}
+        st.codec_context.options = EncoderSettings.from_config(RecordingConfig()).x264_options(50.0)
         for t in t_ns:
             f = av.VideoFrame.from_ndarray(world.render(t), format="gray").reformat(format="yuv420p")
             f.pts, f.time_base = (t - t_ns[0]) * 9 // 100_000, Fraction(1, 90000)
@@ -53,21 +54,31 @@ def main() -> int:
     except CourtsideError as exc:
         print(f"bench_measure: skipped: {exc}")
         return 1
+    court = CourtGeometry(line_width_mm=50.0, ball_diameter_mm=63.0)
     with tempfile.TemporaryDirectory() as d:
         clip = Path(d) / "window.ts"
-        world, cal = _write_clip(clip)
-        court = CourtGeometry(line_width_mm=50.0, ball_diameter_mm=63.0)
+        # Time a window the pipeline really measures (bounce found, track refined, fit run): a window
+        # it gives up on early would time less work than a trigger costs. Seeds tried are printed.
+        for seed in range(7, 17):
+            world, cal = _write_clip(clip, seed)
+            exposure_us = float(world.config.exposure_us)
+            m, _ = measure_clip(clip, cal, court, method="ballistic", detector=detector, exposure_us=exposure_us)
+            if m.bounce is not None:
+                break
+            print(f"seed {seed}: {m.verdict} ({m.reason}); next seed")
+        truth = world.bounces()[0].distance_to_line_mm
         rows = {}
         for method in ("ballistic", "begira2d"):
             runs = []
             for _ in range(REPEATS):
                 t0 = time.perf_counter()
-                m, _ = measure_clip(clip, cal, court, method=method, detector=detector)
+                m, _ = measure_clip(clip, cal, court, method=method, detector=detector, exposure_us=exposure_us)
                 runs.append(((time.perf_counter() - t0) * 1e3, m))
             rows[method] = runs
+    print(f"window: begira seed {seed}, 150 frames 1280x720, truth {truth:+.1f} mm from the line")
     for method, runs in rows.items():
         total = np.array([r[0] for r in runs])
-        stages = {k: np.median([r[1].timings_ms.get(k, 0.0) for r in runs]) for k in ("decode", "detect", "track", "fit", "verdict")}
+        stages = {k: np.median([r[1].timings_ms.get(k, 0.0) for r in runs]) for k in ("decode", "detect", "track", "refine", "fit", "verdict")}
         m = runs[-1][1]
         print(f"{method:10s} trigger-to-verdict 150 frames 720p50: p95 {np.percentile(total, 95):.0f} ms, median {np.median(total):.0f} ms "
               f"({', '.join(f'{k} {v:.0f}' for k, v in stages.items())} ms) -> {m.verdict}"
