@@ -377,12 +377,7 @@ class Console:
         self._stop.set()
         if self._thread:
             self._thread.join(timeout=2.0)
-        if self._ser is not None:
-            try:
-                self._ser.close()
-            except (serial.SerialException, OSError):
-                pass
-            self._ser = None
+        self._drop_port()
 
     def is_alive(self) -> bool:
         return bool(self._thread and self._thread.is_alive())

@@ -204,25 +204,26 @@ def calibration_from_json(data: dict[str, Any]) -> Calibration:
         ) from exc
 
 
-def load_calibration(path: str | Path) -> Calibration:
+def _read_json(path: str | Path, what: str, missing_hint: str, bad_hint: str) -> Any:
+    """The parsed JSON of a user-given file; a missing or unreadable one is a CalibrationError."""
     try:
-        data = json.loads(Path(path).read_text())
+        return json.loads(Path(path).read_text())
     except FileNotFoundError as exc:
-        raise CalibrationError(f"no calibration file at {path}", hint="run courtside calibrate --marks marks.json --out calib.json") from exc
+        raise CalibrationError(f"no {what} file at {path}", hint=missing_hint) from exc
     except (OSError, json.JSONDecodeError) as exc:
-        raise CalibrationError(f"cannot read calibration {path}: {exc}", hint="recreate it with courtside calibrate") from exc
+        raise CalibrationError(f"cannot read {what} {path}: {exc}", hint=bad_hint) from exc
+
+
+def load_calibration(path: str | Path) -> Calibration:
+    data = _read_json(path, "calibration", "run courtside calibrate --marks marks.json --out calib.json",
+                      "recreate it with courtside calibrate")
     if not isinstance(data, dict):
         raise CalibrationError(f"calibration {path} is not a JSON object", hint="recreate it with courtside calibrate")
     return calibration_from_json(data)
 
 
 def load_marks(path: str | Path) -> Marks:
-    try:
-        data = json.loads(Path(path).read_text())
-    except FileNotFoundError as exc:
-        raise CalibrationError(f"no marks file at {path}", hint="give the marks JSON clicked on the camera image") from exc
-    except (OSError, json.JSONDecodeError) as exc:
-        raise CalibrationError(f"cannot read marks {path}: {exc}", hint="check the JSON syntax") from exc
+    data = _read_json(path, "marks", "give the marks JSON clicked on the camera image", "check the JSON syntax")
     return marks_from_json(data)
 
 
