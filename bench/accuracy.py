@@ -69,7 +69,8 @@ def _encode_decode(frames: list[np.ndarray], t_ns: list[int], fps: float) -> tup
     import av
 
     from appliance.config import RecordingConfig
-    from appliance.recording.writer import EncoderSettings
+    from appliance.recording.reader import luma
+    from appliance.recording.writer import EncoderSettings, GrayFrame
 
     buf = io.BytesIO()
     h, w = frames[0].shape
@@ -80,8 +81,9 @@ def _encode_decode(frames: list[np.ndarray], t_ns: list[int], fps: float) -> tup
         # exactly the recorder's encoder (preset, tune, CRF, GOP, x264 params) from its default config
         st.codec_context.options = EncoderSettings.from_config(RecordingConfig()).x264_options(fps)
         base = t_ns[0]
+        gray = GrayFrame(w, h)  # the gray image goes into the Y plane as the recorder puts it
         for img, t in zip(frames, t_ns):
-            f = av.VideoFrame.from_ndarray(img, format="gray").reformat(format="yuv420p")
+            f = gray.load(img)
             f.pts = ((t - base) * 9 + 50_000) // 100_000
             f.time_base = tb
             for p in st.encode(f):
@@ -96,7 +98,7 @@ def _encode_decode(frames: list[np.ndarray], t_ns: list[int], fps: float) -> tup
         for fr in inp.decode(s):
             # relative to the first frame's PTS (with B-frames libx264 would start the PTS frames in)
             first = fr.pts if first is None else first
-            dec.append(fr.to_ndarray(format="gray"))
+            dec.append(luma(fr))  # and the reader takes it out
             times.append(base + int(round(float((fr.pts - first) * s.time_base) * 1e9)))
     return dec, times
 
@@ -111,7 +113,7 @@ def board_marks(world: Any, rng: np.random.Generator, placements_x_mm: tuple[flo
     for x in placements_x_mm:
         corners = Board((x - 450.0, -350.0), square_mm=100.0, cols=9, rows=7).inner_corners()
         xyz = np.column_stack([corners, np.zeros(len(corners))])
-        in_front = cam.to_camera(xyz)[:, 2] > 0
+        in_front = cam.in_field(xyz)  # in front, and where the lens model holds
         uv = cam.project(xyz)
         ok = in_front & (uv[:, 0] >= 2) & (uv[:, 0] <= cam.width - 3) & (uv[:, 1] >= 2) & (uv[:, 1] <= cam.height - 3)
         for c, p in zip(corners[ok], uv[ok]):

@@ -22,7 +22,7 @@ def _write_clip(path: Path, seed: int) -> tuple[object, object]:
 
     from appliance.analysis.calibration import calibrate_from_marks, marks_from_json
     from appliance.config import RecordingConfig
-    from appliance.recording.writer import EncoderSettings
+    from appliance.recording.writer import EncoderSettings, GrayFrame
     from hw_mocks.presets import make_world
 
     world = make_world("begira", seed, players=1, t_contact_s=2.5)
@@ -32,8 +32,9 @@ def _write_clip(path: Path, seed: int) -> tuple[object, object]:
         st = out.add_stream("libx264", rate=50)
         st.width, st.height, st.pix_fmt = 1280, 720, "yuv420p"
         st.codec_context.options = EncoderSettings.from_config(RecordingConfig()).x264_options(50.0)
+        gray = GrayFrame(1280, 720)  # into the Y plane, as the recorder does
         for t in t_ns:
-            f = av.VideoFrame.from_ndarray(world.render(t), format="gray").reformat(format="yuv420p")
+            f = gray.load(world.render(t))
             f.pts, f.time_base = (t - t_ns[0]) * 9 // 100_000, Fraction(1, 90000)
             for p in st.encode(f):
                 out.mux(p)

@@ -147,7 +147,7 @@ def _bounce_seen(camera: PinholeCamera, flight: Flight, seen_s: float, fps: floa
     t_c = flight.bounces[0].t_s
     k = np.arange(1, int(np.ceil(seen_s * fps)) + 1) / fps
     pts = flight.position(np.concatenate([t_c - k, t_c + k]))
-    if not np.all(np.isfinite(pts)) or np.any(camera.to_camera(pts)[:, 2] <= 0):
+    if not np.all(np.isfinite(pts)) or not np.all(camera.in_field(pts)):
         return False
     uv = camera.project(pts)
     return bool(np.all((uv[:, 0] >= 0) & (uv[:, 0] <= camera.width - 1) & (uv[:, 1] >= 0) & (uv[:, 1] <= camera.height - 1)))

@@ -210,7 +210,17 @@ def _value_noise(rng: np.random.Generator, u: np.ndarray, v: np.ndarray, size: i
     lat /= lat.std() + 1e-9
     mu = np.mod(u, size).astype(np.float32)
     mv = np.mod(v, size).astype(np.float32)
-    return cv2.remap(lat, mu, mv, cv2.INTER_LINEAR, borderMode=cv2.BORDER_WRAP)
+    if max(mu.shape) < 32767:
+        return cv2.remap(lat, mu, mv, cv2.INTER_LINEAR, borderMode=cv2.BORDER_WRAP)
+    # cv2.remap takes maps below 32767 on a side (a wall filling most of a wide view, flattened
+    # to one row, is longer): sample the flattened coordinates in rows of 4096
+    flat_u, flat_v = mu.ravel(), mv.ravel()
+    n = flat_u.size
+    pad = (-n) % 4096
+    fu = np.concatenate([flat_u, np.zeros(pad, np.float32)]).reshape(-1, 4096)
+    fv = np.concatenate([flat_v, np.zeros(pad, np.float32)]).reshape(-1, 4096)
+    out = cv2.remap(lat, fu, fv, cv2.INTER_LINEAR, borderMode=cv2.BORDER_WRAP).ravel()[:n]
+    return out.reshape(mu.shape)
 
 
 def _v3(xy: np.ndarray, z: float) -> np.ndarray:
@@ -837,10 +847,12 @@ class CourtWorld:
         out: list[dict[str, Any]] = []
         if pts:
             xyz = np.array([[x, y, 0.0] for x, y, _ in pts])
-            pc = cam.to_camera(xyz)
+            # in_field: far off axis the lens polynomial folds points back into the image; a real
+            # lens never shows them, and an installer could not click them
+            valid = cam.in_field(xyz)
             uv = cam.project(xyz)
-            for (x, y, kind), z, (u, v) in zip(pts, pc[:, 2], uv):
-                if z <= 0 or not (2 <= u <= cam.width - 3 and 2 <= v <= cam.height - 3):
+            for (x, y, kind), ok, (u, v) in zip(pts, valid, uv):
+                if not ok or not (2 <= u <= cam.width - 3 and 2 <= v <= cam.height - 3):
                     continue
                 if self._surface[int(round(v)), int(round(u))] != 0:
                     continue  # hidden behind a wall

@@ -290,16 +290,20 @@ def decode_clip(path: str | Path) -> tuple[list[np.ndarray], np.ndarray]:
         raise ClipError(f"no clip at {p}", hint="give the path of a .ts clip (courtside clip cuts one)")
     frames: list[np.ndarray] = []
     times: list[int] = []
+    from appliance.recording.reader import DECODE_THREADS, luma
+
     try:
         with av.open(str(p)) as container:
             if not container.streams.video:
                 raise ClipError(f"{p} has no video stream", hint="give a clip recorded by courtside")
             stream = container.streams.video[0]
+            stream.thread_type = DECODE_THREADS  # as the recorder's reader: no frames held back
             tb = stream.time_base
             for frame in container.decode(stream):
                 if frame.pts is None:
                     continue
-                frames.append(frame.to_ndarray(format="gray"))
+                # the Y plane is the gray image: no colour conversion (half the decode time)
+                frames.append(luma(frame) if frame.format.name in ("yuv420p", "yuvj420p", "gray") else frame.to_ndarray(format="gray"))
                 times.append(int(round(float(frame.pts * tb) * 1e9)))
     except ClipError:
         raise

@@ -63,7 +63,7 @@ def ball_seen(world: Any, flight: Any, t_contact_s: float, seen_s: float = SEEN_
     k = np.arange(1, int(np.ceil(seen_s * fps)) + 1) / fps
     pts = flight.position(np.concatenate([t_contact_s - k, [t_contact_s], t_contact_s + k]))
     cam = world.camera
-    if not np.all(np.isfinite(pts)) or np.any(cam.to_camera(pts)[:, 2] <= 0):
+    if not np.all(np.isfinite(pts)) or not np.all(cam.in_field(pts)):
         return False
     uv = cam.project(pts)
     return bool(np.all((uv[:, 0] >= 0) & (uv[:, 0] <= cam.width - 1) & (uv[:, 1] >= 0) & (uv[:, 1] <= cam.height - 1)))

@@ -257,12 +257,12 @@ def _decode_part(part: WindowPart, fd: int) -> Iterator[DecodedFrame]:
             i = by_pts.get(frame.pts)
             if i is None or i < part.wanted:
                 continue
-            yield DecodedFrame(_luma(frame), part.index.record(i))
+            yield DecodedFrame(luma(frame), part.index.record(i))
             if i >= part.stop - 1:
                 return
 
 
-def _luma(frame: av.VideoFrame) -> np.ndarray:
+def luma(frame: av.VideoFrame) -> np.ndarray:
     """The Y plane copied into a (h, w) C-contiguous uint8 array.
 
     A copy, not a view: a view keeps the whole decoded frame (chroma and padding) alive, so the

@@ -190,6 +190,31 @@ def test_marks_are_true_projections():
     assert kinds == {"line_corner", "board_corner"}
 
 
+def test_marks_never_include_points_the_lens_folds_back_into_the_image():
+    # begira seed 2028: court corners behind the camera's side, far off axis, land inside the
+    # 1280x720 image through the distortion polynomial; an installer could never click them
+    w = make_world("begira", 2028, players=0, seen_s=0.08)
+    marks = w.marks()["marks"]
+    court = np.array([[*mk["court_mm"], 0.0] for mk in marks])
+    assert len(marks) >= 8 and w.camera.in_field(court).all()
+    from appliance.analysis.calibration import calibrate_from_marks, marks_from_json
+
+    cal = calibrate_from_marks(marks_from_json(w.marks(0.5, np.random.default_rng(0), include_intrinsics=True)))
+    assert cal.rms_px < 1.0
+
+
+def test_value_noise_samples_maps_longer_than_opencv_remap_takes():
+    from hw_mocks.scene import _value_noise
+
+    rng_u = np.random.default_rng(0)
+    u = (rng_u.random((1, 40_000)) * 300).astype(np.float32)
+    v = (rng_u.random((1, 40_000)) * 300).astype(np.float32)
+    long = _value_noise(np.random.default_rng(1), u, v)
+    short = _value_noise(np.random.default_rng(1), u[:, :20_000], v[:, :20_000])
+    assert long.shape == u.shape
+    np.testing.assert_array_equal(long[:, :20_000], short)
+
+
 def test_rally_is_endless_and_shared_by_both_viewpoints():
     a = make_world("rally", 3, width=W, height=H, period_s=3.0)
     b = make_world("rally", 3, width=W, height=H, period_s=3.0, camera="b")
