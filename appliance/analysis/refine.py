@@ -145,8 +145,11 @@ class SphereFitParams:
     min_radius_px: float = 0.8
     free_blur_ratio: float = 0.35  # velocities before/after differing by this share: the blur is fitted too
     robust_sigma: float = 3.0  # pixels whose residual exceeds this many σ are down-weighted (a limb, a shadow)
-    min_explained: float = 60.0  # noise variances of signal a fit must remove (pure noise gives ~12 with 12 parameters)
+    min_explained: float = 100.0  # noise variances of signal a fit must remove (pure noise gives ~12 with 12
+    # parameters, a textured empty court up to ~60; real balls of the accuracy bench 380 and more)
     shading_order: int = 2  # 1: brightness linear in the normal; 2: quadratic (Lambertian under any light)
+    shadow_frames: int = 2  # points within this many frames of the bounce fit the ball's shadow too ...
+    shadow_gain: float = 0.05  # ... kept when it removes this share of the residual left without it
 
 
 @dataclass(frozen=True)
@@ -225,6 +228,7 @@ def fit_sphere(
     fix_radius: bool = False,
     params: SphereFitParams | None = None,
     geom: OutlineGeometry = OutlineGeometry(),
+    shadow: bool = False,
 ) -> SphereFit:
     """Least-squares fit of a lit sphere moving linearly over the exposure to frames[index].
 
@@ -252,24 +256,38 @@ def fit_sphere(
     d = cur - bg
     weights = np.ones_like(d)
 
+    # The search runs on offsets from the start (du, dv): scipy's steps and tolerances are relative
+    # to the parameters, and on absolute pixel coordinates (u ≈ 600) its finite-difference step
+    # (1e-3 × 600 = 0.6 px) and stopping rule (steps below ~0.06 px) would swamp a 3 px ball.
     def unpack(q: np.ndarray) -> tuple[float, float, float, float, float]:
         r = r0 if fix_radius else q[2]
         k = 2 if fix_radius else 3
         b = (q[k], q[k + 1]) if fit_blur else (bu, bv)
-        return q[0], q[1], max(r, p.min_radius_px), b[0], b[1]
+        return u0 + q[0], v0 + q[1], max(r, p.min_radius_px), b[0], b[1]
+
+    n_base = (2 if fix_radius else 3) + (2 if fit_blur else 0)
 
     def solve(q: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         u, v, r, b0, b1 = unpack(q)
         A = _sphere_basis(xs, ys, u, v, r, b0, b1, p.time_step_px, p.shading_order, geom)
         target = d + A[0] * bg  # I − B(1 − C)
+        if shadow:
+            # The ball's shadow on the court, which meets the ball at the contact: the background
+            # darkened (by an unknown share) over a soft ellipse below the ball, hidden behind it.
+            su, sv, sq = q[n_base : n_base + 3]
+            a_s, b_s = 1.05 * r, max(sq, 0.1) * r
+            rho = np.hypot((xs - u - su) / a_s, (ys - v - sv) / b_s)
+            edge = max(0.15 * r, 0.7) / b_s  # a penumbra about a pixel wide
+            S = np.clip((1.0 - rho) / edge + 0.5, 0.0, 1.0)
+            A = np.vstack([A, -bg * (1.0 - A[0]) * S])
         Aw = A * weights
         G = Aw @ A.T + 1e-6 * np.eye(len(A))
         coef = np.linalg.solve(G, Aw @ target)
         return (target - coef @ A) * np.sqrt(weights), coef
 
     s = 2 * p.max_shift_px
-    q0 = [u0, v0]
-    lo, hi = [u0 - s, v0 - s], [u0 + s, v0 + s]
+    q0 = [0.0, 0.0]
+    lo, hi = [-s, -s], [s, s]
     if not fix_radius:
         q0.append(max(r0, p.min_radius_px))
         lo.append(p.min_radius_px)
@@ -278,11 +296,15 @@ def fit_sphere(
         q0 += [bu, bv]
         lo += [-np.inf, -np.inf]
         hi += [np.inf, np.inf]
+    if shadow:  # offset of the shadow's centre from the ball's, and its height over width
+        rr = max(r0, p.min_radius_px)
+        q0 += [0.0, 0.7 * rr, 0.6]
+        lo += [-1.5 * rr, 0.0, 0.2]
+        hi += [1.5 * rr, 2.0 * rr, 1.2]
     q = np.array(q0, float)
     try:
         for _ in range(2):
-            # a thousandth of a pixel is plenty: loose tolerances halve the evaluations
-            q = least_squares(lambda q: solve(q)[0], q, bounds=(lo, hi), diff_step=1e-3, xtol=1e-4, ftol=1e-5, max_nfev=40).x
+            q = least_squares(lambda q: solve(q)[0], q, bounds=(lo, hi), diff_step=1e-3, xtol=1e-4, ftol=1e-5, max_nfev=100).x
             # Reweight once: pixels the sphere cannot explain (a limb, a shadow, a code block) count less.
             res, _ = solve(q)
             sigma = max(1.4826 * float(np.median(np.abs(res))), 0.5)
@@ -368,8 +390,8 @@ def refine_track(
     """
     p = params or SphereFitParams()
     pts = sorted(track.points, key=lambda q: q.t_ns)
+    centre = (bounce_frame(track) if around_frame is None else int(around_frame)) if pts else 0
     if half_window is not None and pts:
-        centre = bounce_frame(track) if around_frame is None else int(around_frame)
         inside = [abs(q.frame - centre) <= half_window for q in pts]
     else:
         inside = [True] * len(pts)
@@ -385,10 +407,19 @@ def refine_track(
     sel = [k for k, keep in enumerate(inside) if keep]
     geoms = [OutlineGeometry.at(pts[k].u, pts[k].v, focal_px, principal_px) for k in sel]
     first = []
+    low = {k: abs(pts[k].frame - centre) <= p.shadow_frames for k in sel}  # the shadow may meet the ball
     for k, g in zip(sel, geoms):
         q, (bu, bv, free) = pts[k], blurs[k]
-        first.append(fit_sphere(frames, q.frame, q.u, q.v, max(q.radius_px, 1.0) * p.radius_gain, (bu, bv),
-                                fit_blur=free, params=p, geom=g))
+        f = fit_sphere(frames, q.frame, q.u, q.v, max(q.radius_px, 1.0) * p.radius_gain, (bu, bv),
+                       fit_blur=free, params=p, geom=g)
+        if low[k]:
+            fs = fit_sphere(frames, q.frame, q.u, q.v, max(q.radius_px, 1.0) * p.radius_gain, (bu, bv),
+                            fit_blur=free, params=p, geom=g, shadow=True)
+            # the shadow's 3 parameters must earn their place (or a shaded underside, a textured
+            # court pass for one): a clear share of the residual, not a sliver of a large sum
+            low[k] = f.ok and fs.ok and fs.rms**2 < (1.0 - p.shadow_gain) * f.rms**2
+            f = fs if low[k] else f
+        first.append(f)
     ok = np.array([f.ok for f in first], bool)
     t_s = np.array([pts[k].t_ns for k in sel], float) * 1e-9
     radius = _smooth_radius(t_s, np.array([f.radius_px for f in first], float), ok)
@@ -398,7 +429,8 @@ def refine_track(
         q = pts[k]
         if not f.ok:
             continue
-        s = fit_sphere(frames, q.frame, f.u, f.v, float(r), (f.blur_u_px, f.blur_v_px), fix_radius=True, params=p, geom=g)
+        s = fit_sphere(frames, q.frame, f.u, f.v, float(r), (f.blur_u_px, f.blur_v_px), fix_radius=True, params=p, geom=g,
+                       shadow=low[k])
         if s.ok and math.hypot(s.u - q.u, s.v - q.v) <= p.max_shift_px:
             refined += 1
             out[k] = dataclasses.replace(q, u=s.u, v=s.v, radius_px=float(r))

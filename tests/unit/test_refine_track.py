@@ -13,7 +13,7 @@ FRAME_DT_NS = 20_000_000
 
 
 def shaded_clip(r: float = 4.0, vel_px: tuple[float, float] = (30.0, 3.0), blur_share: float = 0.2, n: int = 11,
-                seed: int = 0, size: tuple[int, int] = (72, 400)) -> tuple[list[np.ndarray], list[tuple[float, float]]]:
+                seed: int = 0, size: tuple[int, int] = (72, 400), shadow_at: int | None = None) -> tuple[list[np.ndarray], list[tuple[float, float]]]:
     """A Lambertian sphere lit from the upper left, its underside darker than the court, moving
     `vel_px` per frame and smeared over blur_share of it; 6× supersampled, 12 exposure steps."""
     rng = np.random.default_rng(seed)
@@ -28,6 +28,9 @@ def shaded_clip(r: float = 4.0, vel_px: tuple[float, float] = (30.0, 3.0), blur_
     for k in range(n):
         c = np.array([30.0 + vel_px[0] * k, 30.0 + vel_px[1] * k - 0.5 * k * k * 0.3])
         img = court.copy()
+        if k == shadow_at:  # the ball touching the court: its shadow just below it, off to one side
+            ell = ((xx - c[0] - 2.0) / (1.05 * r)) ** 2 + ((yy - c[1] - 1.0 * r) / (0.6 * r)) ** 2
+            img *= 1.0 - 0.6 * np.clip((1.0 - np.sqrt(ell)) * 4.0 + 0.5, 0.0, 1.0)
         acc_a = np.zeros((h, w))
         acc_l = np.zeros((h, w))
         x0, y0 = int(c[0] - vel_px[0] * blur_share) - 8, int(c[1] - 10)
@@ -75,6 +78,20 @@ def test_refined_centres_of_a_blurred_shaded_ball_are_sub_pixel() -> None:
     # the same points with the exposure ignored (no blur in the model) are measurably worse
     unblurred = refine_track(frames, before, 0.0)
     assert _rmse(unblurred, truth, inner) > _rmse(after, truth, inner)
+
+
+def test_the_shadow_that_meets_the_ball_at_the_contact_does_not_pull_its_centre() -> None:
+    frames, truth = shaded_clip(seed=6, shadow_at=5, blur_share=0.0)
+    u, v = truth[5]
+    plain = fit_sphere(frames, 5, u + 0.6, v - 0.5, 4.0, (0.0, 0.0))
+    shadowed = fit_sphere(frames, 5, u + 0.6, v - 0.5, 4.0, (0.0, 0.0), shadow=True)
+    e_plain = np.hypot(plain.u - u, plain.v - v)
+    e_shadow = np.hypot(shadowed.u - u, shadowed.v - v)
+    assert shadowed.ok and e_shadow < 0.25 < e_plain
+    assert shadowed.rms**2 < 0.95 * plain.rms**2  # what refine_track asks before it keeps it
+    # a point with no shadow near it gains almost nothing from the shadow's parameters
+    u6, v6 = truth[6]
+    assert fit_sphere(frames, 6, u6, v6, 4.0, (0.0, 0.0), shadow=True).rms**2 > 0.95 * fit_sphere(frames, 6, u6, v6, 4.0, (0.0, 0.0)).rms**2
 
 
 def test_a_fit_on_empty_court_keeps_the_detector_point() -> None:
