@@ -53,7 +53,8 @@ class Track:
 @dataclass(frozen=True)
 class TrackerParams:
     min_length: int = 10  # measured frames (paper 000)
-    max_pred_error_px: float = 5.0  # mean prediction error of an accepted trajectory (paper 000)
+    max_pred_error_px: float = 5.0  # mean prediction error of an accepted trajectory (paper 000) ...
+    error_step_px: float = 30.0  # ... in px while the step is shorter than this, in its share of the step beyond
     max_gap_frames: int = 6  # frames bridged without a detection before a trajectory ends
     max_step_px: float = 320.0  # farthest an unknown-speed seed pair may be apart per frame (a 30 m/s
     # shot near the camera of the begira preset steps up to ~280 px at 50 fps)
@@ -65,7 +66,8 @@ class TrackerParams:
     min_motion_px: float = 12.0  # a trajectory spanning less than this never moved: not the ball
     measurement_px: float = 0.5  # detector centre noise (1 σ)
     jerk_px_s3: float = 4.0e5  # process noise spectral density of the constant-acceleration model
-    accel_std_px_s2: float = 4000.0  # prior on the image acceleration of a new trajectory
+    accel_std_px_s2: float = 20000.0  # prior on the image acceleration of a new trajectory (near the camera
+    # a receding ball decelerates by ~10 px per frame² in the image)
     max_hypotheses: int = 64
     image_size: tuple[int, int] | None = None  # (w, h): a trajectory predicted out of the view ends there
     exit_margin_px: float = 8.0  # how far beyond the border the prediction may go (a ball half out)
@@ -186,7 +188,11 @@ def _run(detections: list[list[Detection]], t_ns: Sequence[int], p: TrackerParam
             if best >= 0:
                 d = dets[best]
                 if h.settled:
-                    h.errors.append(float(math.hypot(d.u - pred[0], d.v - pred[1])))
+                    # in units of the step once it is long: near the camera a ball steps 150 px a
+                    # frame and its image acceleration changes as fast (perspective), so a constant-
+                    # acceleration prediction misses by tens of px on a clean track
+                    step = math.hypot(d.u - h.points[-1].u, d.v - h.points[-1].v)
+                    h.errors.append(float(math.hypot(d.u - pred[0], d.v - pred[1])) / max(1.0, step / p.error_step_px))
                 h.settled = True
                 kf.update(np.array([d.u, d.v]))
                 h.points.append(_point(f, t, d))
