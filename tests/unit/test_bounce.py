@@ -5,7 +5,9 @@ from appliance.analysis.begira2d import begira_fit, split_by_velocity_angle
 from appliance.analysis.bounce import BallisticParams, BounceError, Observations, find_bounce_candidates, fit_bounce
 from synth_bounce import BALL_R, Shot, calibrated, observe, random_shot, true_camera
 
-PARAMS = BallisticParams(ball_radius_mm=BALL_R)
+# ci_inflation 1: with white centre noise the linearised interval itself must be honest (the
+# product's inflation covers the correlated errors of real detections)
+PARAMS = BallisticParams(ball_radius_mm=BALL_R, ci_inflation=1.0)
 
 
 @pytest.fixture(scope="module")
