@@ -148,6 +148,11 @@ class SphereFitParams:
     min_explained: float = 100.0  # noise variances of signal a fit must remove (pure noise gives ~12 with 12
     # parameters, a textured empty court up to ~60; real balls of the accuracy bench 380 and more)
     shading_order: int = 2  # 1: brightness linear in the normal; 2: quadratic (Lambertian under any light)
+    xtol: float = 1e-3  # scipy's stopping rules on the offsets (≈ px) ...
+    ftol: float = 1e-4
+    max_nfev: int = 100  # ... and its evaluation budget (the reweighted round: reweighted_nfev)
+    reweighted_nfev: int = 12
+    radius_every: int = 3  # the free-radius fit on every this many points (the radius changes smoothly)
     shadow_frames: int = 2  # points within this many frames of the bounce fit the ball's shadow too ...
     shadow_gain: float = 0.05  # ... kept when it removes this share of the residual left without it
 
@@ -303,8 +308,9 @@ def fit_sphere(
         hi += [1.5 * rr, 2.0 * rr, 1.2]
     q = np.array(q0, float)
     try:
-        for _ in range(2):
-            q = least_squares(lambda q: solve(q)[0], q, bounds=(lo, hi), diff_step=1e-3, xtol=1e-4, ftol=1e-5, max_nfev=100).x
+        for rnd in range(2):  # the reweighted round starts where the first stopped: a few steps do
+            q = least_squares(lambda q: solve(q)[0], q, bounds=(lo, hi), diff_step=1e-3, xtol=p.xtol, ftol=p.ftol,
+                              max_nfev=p.max_nfev if rnd == 0 else p.reweighted_nfev).x
             # Reweight once: pixels the sphere cannot explain (a limb, a shadow, a code block) count less.
             res, _ = solve(q)
             sigma = max(1.4826 * float(np.median(np.abs(res))), 0.5)
@@ -406,10 +412,13 @@ def refine_track(
     blurs = _blur_vectors(pts, exp_s)  # from all points: a window's end still has both neighbours
     sel = [k for k, keep in enumerate(inside) if keep]
     geoms = [OutlineGeometry.at(pts[k].u, pts[k].v, focal_px, principal_px) for k in sel]
-    first = []
+    first: list[SphereFit | None] = []
     low = {k: abs(pts[k].frame - centre) <= p.shadow_frames for k in sel}  # the shadow may meet the ball
-    for k, g in zip(sel, geoms):
+    for j, (k, g) in enumerate(zip(sel, geoms)):
         q, (bu, bv, free) = pts[k], blurs[k]
+        if not (low[k] or j % p.radius_every == 0 or j == len(sel) - 1):
+            first.append(None)  # its radius comes from the smoothed neighbours
+            continue
         f = fit_sphere(frames, q.frame, q.u, q.v, max(q.radius_px, 1.0) * p.radius_gain, (bu, bv),
                        fit_blur=free, params=p, geom=g)
         if low[k]:
@@ -420,17 +429,24 @@ def refine_track(
             low[k] = f.ok and fs.ok and fs.rms**2 < (1.0 - p.shadow_gain) * f.rms**2
             f = fs if low[k] else f
         first.append(f)
-    ok = np.array([f.ok for f in first], bool)
+    ok = np.array([f is not None and f.ok for f in first], bool)
     t_s = np.array([pts[k].t_ns for k in sel], float) * 1e-9
-    radius = _smooth_radius(t_s, np.array([f.radius_px for f in first], float), ok)
+    r_first = np.array([f.radius_px if f is not None else np.nan for f in first], float)
+    radius = _smooth_radius(t_s, r_first, ok) if ok.sum() >= 3 else np.where(ok, r_first, np.nan)
     out = list(pts)
     refined = 0
     for k, f, r, g in zip(sel, first, radius, geoms):
         q = pts[k]
-        if not f.ok:
+        if f is None:  # no free-radius fit: start from the detection with the track's radius
+            if not np.isfinite(r):
+                continue
+            bu, bv, free = blurs[k]
+            s = fit_sphere(frames, q.frame, q.u, q.v, float(r), (bu, bv), fit_blur=free, fix_radius=True, params=p, geom=g)
+        elif not f.ok:
             continue
-        s = fit_sphere(frames, q.frame, f.u, f.v, float(r), (f.blur_u_px, f.blur_v_px), fix_radius=True, params=p, geom=g,
-                       shadow=low[k])
+        else:
+            s = fit_sphere(frames, q.frame, f.u, f.v, float(r), (f.blur_u_px, f.blur_v_px), fix_radius=True, params=p, geom=g,
+                           shadow=low[k])
         if s.ok and math.hypot(s.u - q.u, s.v - q.v) <= p.max_shift_px:
             refined += 1
             out[k] = dataclasses.replace(q, u=s.u, v=s.v, radius_px=float(r))
