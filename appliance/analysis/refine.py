@@ -153,6 +153,8 @@ class SphereFitParams:
     max_nfev: int = 100  # ... and its evaluation budget (the reweighted round: reweighted_nfev)
     reweighted_nfev: int = 12
     radius_every: int = 3  # the free-radius fit on every this many points (the radius changes smoothly)
+    light: bool = True  # shade with the clip's own light (estimate_light) in the final fits
+    light_min_radius_px: float = 3.5  # balls this large show their shading (the light is judged on them)
     shadow_frames: int = 2  # points within this many frames of the bounce fit the ball's shadow too ...
     shadow_gain: float = 0.05  # ... kept when it removes this share of the residual left without it
 
@@ -180,6 +182,7 @@ class OutlineGeometry:
     ey: float = 0.0
     sec: float = 1.0  # secθ of the ray through the ball
     tan_over_f: float = 0.0  # tanθ / f, 1/px
+    ray: tuple[float, float, float] = (0.0, 0.0, 1.0)  # unit ray to the ball, camera axes (x right, y down)
 
     @classmethod
     def at(cls, u: float, v: float, focal_px: float | None, principal_px: tuple[float, float] | None) -> "OutlineGeometry":
@@ -190,11 +193,22 @@ class OutlineGeometry:
         if rho < 1e-6:
             return cls()
         tan = rho / focal_px
-        return cls(dx / rho, dy / rho, math.sqrt(1.0 + tan * tan), tan / focal_px)
+        n = math.sqrt(1.0 + tan * tan)
+        return cls(dx / rho, dy / rho, n, tan / focal_px, (dx / focal_px / n, dy / focal_px / n, 1.0 / n))
+
+    def normal_frame(self) -> np.ndarray:
+        """(3, 3) rows: the camera-axes directions of the image-normal components (nx, ny, nz),
+        nz pointing back along the ray towards the camera."""
+        c = np.asarray(self.ray, float)
+        ex = np.array([1.0, 0.0, 0.0]) - c[0] * c
+        ex /= np.linalg.norm(ex)
+        ey = np.cross(c, ex)  # completes a right-handed frame with y down, as the image
+        return np.stack([ex, ey, -c])
 
 
 def _sphere_basis(xs: np.ndarray, ys: np.ndarray, u: float, v: float, r: float, bu: float, bv: float,
-                  step_px: float, order: int = 2, geom: OutlineGeometry = OutlineGeometry()) -> np.ndarray:
+                  step_px: float, order: int = 2, geom: OutlineGeometry = OutlineGeometry(),
+                  light: np.ndarray | None = None) -> np.ndarray:
     """Exposure-averaged coverage × shading terms of a sphere's image whose centre moves from
     (u, v) − b/2 to (u, v) + b/2: (4, P) for order 1 (1, nx, ny, nz), (9, P) for order 2 (the
     quadratic terms too: a Lambertian sphere under a distant light is close to second order in
@@ -217,9 +231,76 @@ def _sphere_basis(xs: np.ndarray, ys: np.ndarray, u: float, v: float, r: float, 
     ny = pr * ey + pt * ex
     nz = np.sqrt(np.clip(1.0 - rho * rho, 0.0, None))
     terms = [cov, cov * nx, cov * ny, cov * nz]
-    if order >= 2:
+    if light is not None:
+        # Lambertian under a known distant light: the clamped cosine (the terminator), which a
+        # low-order polynomial in the normal can only approximate; the linear terms carry the
+        # sky's and the court's diffuse light
+        F = geom.normal_frame() @ np.asarray(light, float)  # the light in (nx, ny, nz) components
+        terms.append(cov * np.maximum(nx * F[0] + ny * F[1] + nz * F[2], 0.0))
+    elif order >= 2:
         terms += [cov * nx * ny, cov * nx * nz, cov * ny * nz, cov * nx * nx, cov * ny * ny]
     return np.stack(terms).mean(axis=1)
+
+
+def _patch_data(frames: Sequence[np.ndarray], index: int, u0: float, v0: float, r0: float, blur_uv: tuple[float, float],
+                margin_px: int, geom: OutlineGeometry) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray] | None:
+    """Pixel coordinates, frame − background and background (flat float64) of the patch around a ball."""
+    bu, bv = blur_uv
+    half = int(math.ceil(r0 * 1.3 * geom.sec**2 + 0.5 * max(abs(bu), abs(bv)) + margin_px))
+    size = 2 * half + 1
+    x0, y0 = int(round(u0)) - half, int(round(v0)) - half
+    nb = background_indices(index, len(frames))
+    if not nb:
+        return None
+    cur = _patch(frames[index], x0, y0, size).ravel().astype(np.float64)
+    bg = np.median(np.stack([_patch(frames[j], x0, y0, size) for j in nb]), axis=0).ravel().astype(np.float64)
+    gy, gx = np.mgrid[y0 : y0 + size, x0 : x0 + size]
+    return gx.ravel().astype(np.float64), gy.ravel().astype(np.float64), cur - bg, bg
+
+
+def _sphere_directions(n: int) -> np.ndarray:
+    """(n, 3) unit vectors spread evenly over the sphere (Fibonacci lattice)."""
+    k = np.arange(n) + 0.5
+    z = 1.0 - 2.0 * k / n
+    phi = k * math.pi * (3.0 - math.sqrt(5.0))
+    rr = np.sqrt(1.0 - z * z)
+    return np.column_stack([rr * np.cos(phi), rr * np.sin(phi), z])
+
+
+def estimate_light(frames: Sequence[np.ndarray], fits: Sequence[tuple[int, "SphereFit", OutlineGeometry]],
+                   params: "SphereFitParams", n_points: int = 6) -> np.ndarray | None:
+    """The light's direction (camera axes, towards the light) that best explains the shading of
+    the largest well-fitted balls of a track (one light for the whole clip: the camera and the
+    floodlights do not move). A coarse lattice, then a finer one around its best; None when too few
+    balls are large enough to show their shading."""
+    good = sorted([f for f in fits if f[1].ok and f[1].radius_px >= params.light_min_radius_px], key=lambda f: -f[1].radius_px)[:n_points]
+    if len(good) < 3:
+        return None
+    data = []
+    for index, f, g in good:
+        pd = _patch_data(frames, index, f.u, f.v, f.radius_px, (f.blur_u_px, f.blur_v_px), params.margin_px, g)
+        if pd is not None:
+            data.append((pd, f, g))
+    if len(data) < 3:
+        return None
+
+    def cost(L: np.ndarray) -> float:
+        total = 0.0
+        for (xs, ys, d, bg), f, g in data:
+            A = _sphere_basis(xs, ys, f.u, f.v, f.radius_px, f.blur_u_px, f.blur_v_px, params.time_step_px, 1, g, L)
+            target = d + A[0] * bg
+            coef = np.linalg.lstsq(A.T, target, rcond=None)[0]
+            r = target - coef @ A
+            total += float(r @ r) / max(float(np.median(np.abs(r))) ** 2, 0.25)  # each ball in its own noise units
+        return total
+
+    coarse = _sphere_directions(96)
+    best = coarse[int(np.argmin([cost(L) for L in coarse]))]
+    # a finer lattice within ~15° of the coarse best
+    fine = _sphere_directions(600)
+    fine = fine[fine @ best > math.cos(math.radians(15.0))]
+    cands = np.vstack([best[None], fine])
+    return cands[int(np.argmin([cost(L) for L in cands]))]
 
 
 def fit_sphere(
@@ -234,6 +315,7 @@ def fit_sphere(
     params: SphereFitParams | None = None,
     geom: OutlineGeometry = OutlineGeometry(),
     shadow: bool = False,
+    light: np.ndarray | None = None,
 ) -> SphereFit:
     """Least-squares fit of a lit sphere moving linearly over the exposure to frames[index].
 
@@ -242,23 +324,20 @@ def fit_sphere(
     brightness linear in the sphere's normal is a smooth shading term (lit top, dark underside)
     with an unknown contrast. The shading coefficients are linear and solved exactly for each
     (u, v, r[, blur]) (variable projection), so scipy only searches 3 (or 5) parameters.
+    `light` (camera axes, from estimate_light) replaces the quadratic shading terms by the clamped
+    cosine of a Lambertian ball under that light: the terminator a polynomial cannot follow pulled
+    centres by up to ~1 px on balls lit from above and seen from above. `shadow` adds the ball's
+    shadow on the court (near the bounce).
     """
     from scipy.optimize import least_squares
 
     p = params or SphereFitParams()
     bu, bv = float(blur_uv[0]), float(blur_uv[1])
-    half = int(math.ceil(r0 * 1.3 * geom.sec**2 + 0.5 * max(abs(bu), abs(bv)) + p.margin_px))
-    size = 2 * half + 1
-    x0, y0 = int(round(u0)) - half, int(round(v0)) - half
-    nb = background_indices(index, len(frames))
     fail = SphereFit(u0, v0, r0, bu, bv, float("inf"), 0.0, False)
-    if not nb:
+    data = _patch_data(frames, index, u0, v0, r0, (bu, bv), p.margin_px, geom)
+    if data is None:
         return fail
-    cur = _patch(frames[index], x0, y0, size).ravel().astype(np.float64)
-    bg = np.median(np.stack([_patch(frames[j], x0, y0, size) for j in nb]), axis=0).ravel().astype(np.float64)
-    gy, gx = np.mgrid[y0 : y0 + size, x0 : x0 + size]
-    xs, ys = gx.ravel().astype(np.float64), gy.ravel().astype(np.float64)
-    d = cur - bg
+    xs, ys, d, bg = data
     weights = np.ones_like(d)
 
     # The search runs on offsets from the start (du, dv): scipy's steps and tolerances are relative
@@ -274,7 +353,7 @@ def fit_sphere(
 
     def solve(q: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         u, v, r, b0, b1 = unpack(q)
-        A = _sphere_basis(xs, ys, u, v, r, b0, b1, p.time_step_px, p.shading_order, geom)
+        A = _sphere_basis(xs, ys, u, v, r, b0, b1, p.time_step_px, p.shading_order, geom, light)
         target = d + A[0] * bg  # I − B(1 − C)
         if shadow:
             # The ball's shadow on the court, which meets the ball at the contact: the background
@@ -429,6 +508,9 @@ def refine_track(
             low[k] = f.ok and fs.ok and fs.rms**2 < (1.0 - p.shadow_gain) * f.rms**2
             f = fs if low[k] else f
         first.append(f)
+    light = None
+    if p.light:
+        light = estimate_light(frames, [(pts[k].frame, f, g) for k, f, g in zip(sel, first, geoms) if f is not None], p)
     ok = np.array([f is not None and f.ok for f in first], bool)
     t_s = np.array([pts[k].t_ns for k in sel], float) * 1e-9
     r_first = np.array([f.radius_px if f is not None else np.nan for f in first], float)
@@ -441,12 +523,13 @@ def refine_track(
             if not np.isfinite(r):
                 continue
             bu, bv, free = blurs[k]
-            s = fit_sphere(frames, q.frame, q.u, q.v, float(r), (bu, bv), fit_blur=free, fix_radius=True, params=p, geom=g)
+            s = fit_sphere(frames, q.frame, q.u, q.v, float(r), (bu, bv), fit_blur=free, fix_radius=True, params=p, geom=g,
+                           light=light)
         elif not f.ok:
             continue
         else:
             s = fit_sphere(frames, q.frame, f.u, f.v, float(r), (f.blur_u_px, f.blur_v_px), fix_radius=True, params=p, geom=g,
-                           shadow=low[k])
+                           shadow=low[k], light=light)
         if s.ok and math.hypot(s.u - q.u, s.v - q.v) <= p.max_shift_px:
             refined += 1
             out[k] = dataclasses.replace(q, u=s.u, v=s.v, radius_px=float(r))

@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from appliance.analysis.refine import bounce_frame, fit_sphere, refine_track
+from appliance.analysis.refine import OutlineGeometry, SphereFitParams, bounce_frame, estimate_light, fit_sphere, refine_track
 from appliance.analysis.tracker import Track, TrackPoint
 from appliance.errors import UsageError
 
@@ -92,6 +92,19 @@ def test_the_shadow_that_meets_the_ball_at_the_contact_does_not_pull_its_centre(
     # a point with no shadow near it gains almost nothing from the shadow's parameters
     u6, v6 = truth[6]
     assert fit_sphere(frames, 6, u6, v6, 4.0, (0.0, 0.0), shadow=True).rms**2 > 0.95 * fit_sphere(frames, 6, u6, v6, 4.0, (0.0, 0.0)).rms**2
+
+
+def test_the_clips_light_is_found_from_the_shading_of_its_balls() -> None:
+    frames, truth = shaded_clip(seed=7, blur_share=0.0)
+    fits = [(k, fit_sphere(frames, k, u, v, 4.0, (0.0, 0.0)), OutlineGeometry()) for k, (u, v) in enumerate(truth)][1:-1]
+    light = estimate_light(frames, fits, SphereFitParams())
+    # shaded_clip lights from the upper left and towards the viewer: in camera axes (x right,
+    # y down, z away from the camera) that is (-0.5, -0.8, -0.6)
+    want = np.array([-0.5, -0.8, -0.6]) / np.linalg.norm([-0.5, -0.8, -0.6])
+    assert light is not None and float(light @ want) > np.cos(np.radians(12.0))
+    # too few balls large enough to show their shading: no guess
+    small = [(k, f.__class__(**{**f.__dict__, "radius_px": 2.0}), g) for k, f, g in fits]
+    assert estimate_light(frames, small, SphereFitParams()) is None
 
 
 def test_a_fit_on_empty_court_keeps_the_detector_point() -> None:
