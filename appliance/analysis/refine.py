@@ -206,14 +206,12 @@ class OutlineGeometry:
         return np.stack([ex, ey, -c])
 
 
-def _sphere_basis(xs: np.ndarray, ys: np.ndarray, u: float, v: float, r: float, bu: float, bv: float,
-                  step_px: float, order: int = 2, geom: OutlineGeometry = OutlineGeometry(),
-                  light: np.ndarray | None = None) -> np.ndarray:
-    """Exposure-averaged coverage × shading terms of a sphere's image whose centre moves from
-    (u, v) − b/2 to (u, v) + b/2: (4, P) for order 1 (1, nx, ny, nz), (9, P) for order 2 (the
-    quadratic terms too: a Lambertian sphere under a distant light is close to second order in
-    its normal, Ramamoorthi & Hanrahan 2001). Anti-aliased by each pixel's signed distance to the
-    outline (area coverage to first order), so the model is smooth in u, v, r."""
+def _sphere_samples(xs: np.ndarray, ys: np.ndarray, u: float, v: float, r: float, bu: float, bv: float,
+                    step_px: float, geom: OutlineGeometry) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """Coverage and image-axes normal (nx, ny, nz), each (k, P), of a sphere's image at the k
+    sample times of the exposure, its centre moving from (u, v) − b/2 to (u, v) + b/2.
+    Anti-aliased by each pixel's signed distance to the outline (area coverage to first order),
+    so the model is smooth in u, v, r."""
     k = max(1, int(math.ceil(math.hypot(bu, bv) / step_px)))
     s = (np.arange(k) + 0.5) / k - 0.5
     a_t = r * geom.sec
@@ -230,6 +228,15 @@ def _sphere_basis(xs: np.ndarray, ys: np.ndarray, u: float, v: float, r: float, 
     nx = pr * ex - pt * ey  # the sphere's normal seen in the image axes
     ny = pr * ey + pt * ex
     nz = np.sqrt(np.clip(1.0 - rho * rho, 0.0, None))
+    return cov, nx, ny, nz
+
+
+def _shading_terms(samples: tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray], order: int, geom: OutlineGeometry,
+                   light: np.ndarray | None) -> np.ndarray:
+    """Exposure-averaged coverage × shading terms, (4, P) for order 1 (1, nx, ny, nz), (9, P) for
+    order 2 (the quadratic terms too: a Lambertian sphere under a distant light is close to second
+    order in its normal, Ramamoorthi & Hanrahan 2001), (5, P) with a known light."""
+    cov, nx, ny, nz = samples
     terms = [cov, cov * nx, cov * ny, cov * nz]
     if light is not None:
         # Lambertian under a known distant light: the clamped cosine (the terminator), which a
@@ -240,6 +247,13 @@ def _sphere_basis(xs: np.ndarray, ys: np.ndarray, u: float, v: float, r: float, 
     elif order >= 2:
         terms += [cov * nx * ny, cov * nx * nz, cov * ny * nz, cov * nx * nx, cov * ny * ny]
     return np.stack(terms).mean(axis=1)
+
+
+def _sphere_basis(xs: np.ndarray, ys: np.ndarray, u: float, v: float, r: float, bu: float, bv: float,
+                  step_px: float, order: int = 2, geom: OutlineGeometry = OutlineGeometry(),
+                  light: np.ndarray | None = None) -> np.ndarray:
+    """The model's basis at (u, v, r, blur): _shading_terms of _sphere_samples."""
+    return _shading_terms(_sphere_samples(xs, ys, u, v, r, bu, bv, step_px, geom), order, geom, light)
 
 
 def _patch_data(frames: Sequence[np.ndarray], index: int, u0: float, v0: float, r0: float, blur_uv: tuple[float, float],
@@ -276,18 +290,20 @@ def estimate_light(frames: Sequence[np.ndarray], fits: Sequence[tuple[int, "Sphe
     good = sorted([f for f in fits if f[1].ok and f[1].radius_px >= params.light_min_radius_px], key=lambda f: -f[1].radius_px)[:n_points]
     if len(good) < 3:
         return None
-    data = []
+    data = []  # each ball's patch and its geometry, which no light direction changes
     for index, f, g in good:
         pd = _patch_data(frames, index, f.u, f.v, f.radius_px, (f.blur_u_px, f.blur_v_px), params.margin_px, g)
         if pd is not None:
-            data.append((pd, f, g))
+            xs, ys, d, bg = pd
+            samples = _sphere_samples(xs, ys, f.u, f.v, f.radius_px, f.blur_u_px, f.blur_v_px, params.time_step_px, g)
+            data.append((d, bg, samples, g))
     if len(data) < 3:
         return None
 
     def cost(L: np.ndarray) -> float:
         total = 0.0
-        for (xs, ys, d, bg), f, g in data:
-            A = _sphere_basis(xs, ys, f.u, f.v, f.radius_px, f.blur_u_px, f.blur_v_px, params.time_step_px, 1, g, L)
+        for d, bg, samples, g in data:
+            A = _shading_terms(samples, 1, g, L)
             target = d + A[0] * bg
             coef = np.linalg.lstsq(A.T, target, rcond=None)[0]
             r = target - coef @ A
@@ -514,7 +530,7 @@ def refine_track(
     ok = np.array([f is not None and f.ok for f in first], bool)
     t_s = np.array([pts[k].t_ns for k in sel], float) * 1e-9
     r_first = np.array([f.radius_px if f is not None else np.nan for f in first], float)
-    radius = _smooth_radius(t_s, r_first, ok) if ok.sum() >= 3 else np.where(ok, r_first, np.nan)
+    radius = _smooth_radius(t_s, r_first, ok)  # NaN for a point without its own fit when too few fits to smooth
     out = list(pts)
     refined = 0
     for k, f, r, g in zip(sel, first, radius, geoms):
