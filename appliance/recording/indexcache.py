@@ -13,8 +13,10 @@ import os
 import struct
 import threading
 import zlib
+from contextlib import contextmanager
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Any, Iterator
 
 import numpy as np
 
@@ -63,11 +65,7 @@ class IndexCache:
     def get(self, path: str | os.PathLike[str]) -> SegmentIndex:
         """The index as it is on disk now; raises OSError, IndexCorrupt."""
         path = Path(path)
-        fd = os.open(path, os.O_RDONLY)
-        try:
-            st = os.fstat(fd)
-            with self._lock:
-                e = self._entries.get(path)
+        with self._opened(path, self._entries) as (fd, st, e):
             if e is None or e.ino != st.st_ino or st.st_size < e.size:
                 e = self._load(fd, st.st_ino, st.st_size)
             elif st.st_size >= e.size + RECORD_SIZE:
@@ -78,17 +76,11 @@ class IndexCache:
                 while len(self._entries) > self._max:
                     self._entries.pop(next(iter(self._entries)))
             return e.index
-        finally:
-            os.close(fd)
 
     def summary(self, path: str | os.PathLike[str]) -> SegmentSummary | None:
         """Header, count, first and last valid record; None for an index without records."""
         path = Path(path)
-        fd = os.open(path, os.O_RDONLY)
-        try:
-            st = os.fstat(fd)
-            with self._lock:
-                hit = self._summaries.get(path)
+        with self._opened(path, self._summaries) as (fd, st, hit):
             if hit is not None and hit[0] == st.st_ino and hit[1] == st.st_size:
                 return hit[2]
             header = IndexHeader.unpack(os.pread(fd, HEADER_SIZE, 0))
@@ -110,6 +102,17 @@ class IndexCache:
                 if len(self._summaries) > MAX_SUMMARIES:
                     self._summaries.clear()  # simple bound; rebuilding costs three reads a segment
             return summary
+
+    @contextmanager
+    def _opened(self, path: Path, cache: dict[Path, Any]) -> Iterator[tuple[int, os.stat_result, Any]]:
+        """The index file open for reading, its stat, and what `cache` holds for it (or None);
+        the file is checked against the cached entry by the caller (inode and size)."""
+        fd = os.open(path, os.O_RDONLY)
+        try:
+            st = os.fstat(fd)
+            with self._lock:
+                cached = cache.get(path)
+            yield fd, st, cached
         finally:
             os.close(fd)
 
