@@ -76,3 +76,18 @@ def record_frames(recorder: object, source: SyntheticSource, seqs: "list[int] | 
         while recorder.stats().queue_depth >= recorder.stats().queue_capacity - queue_room:
             time.sleep(0.002)
         recorder.submit(source.frame(s))
+
+
+def record_synthetic(rec_dir: str, seed: int, n_frames: int = 300, *, camera: str = "cam0", width: int = 320,
+                     height: int = 180, fps: float = 50.0, t0_ns: int = 0) -> SyntheticSource:
+    """Record frames 0..n_frames-1 of a SyntheticSource with make_config's test settings (2 s
+    segments: 100 frames at 50 fps) and close the recorder; returns the source, which knows every
+    frame."""
+    from appliance.recording.recorder import Recorder
+
+    src = SyntheticSource(width, height, fps, seed=seed, t0_ns=t0_ns)
+    rec = Recorder(camera, make_config(rec_dir), width, height, fps)
+    rec.start()
+    record_frames(rec, src, range(n_frames))
+    rec.close()
+    return src

@@ -17,7 +17,7 @@ from appliance.recording.indexcache import IndexCache
 from appliance.recording.reader import extract, latest_record, plan_window
 from appliance.recording.recorder import Recorder
 from appliance.recording.segments import list_segments
-from appliance.recording.synthetic import SyntheticSource, make_config, record_frames
+from appliance.recording.synthetic import SyntheticSource, make_config, record_frames, record_synthetic
 from appliance.recording.tsdemux import access_units
 
 T0 = 5 * 10**12
@@ -27,12 +27,7 @@ FPS = 50.0
 @pytest.fixture(scope="module")
 def recorded(tmp_path_factory):
     d = tmp_path_factory.mktemp("rec")
-    src = SyntheticSource(320, 180, FPS, seed=21, t0_ns=T0)
-    rec = Recorder("cam0", make_config(d), 320, 180, FPS)
-    rec.start()
-    record_frames(rec, src, range(300))  # three segments of 100 frames
-    rec.close()
-    return d, src
+    return d, record_synthetic(d, seed=21, n_frames=300, fps=FPS, t0_ns=T0)  # three segments of 100 frames
 
 
 def _wait_written(rec: Recorder, n: int, timeout_s: float = 20.0) -> None:

@@ -18,7 +18,7 @@ from appliance.recording.index import read_index
 from appliance.recording.reader import extract, latest_record, wait_until_recorded
 from appliance.recording.recorder import Recorder
 from appliance.recording.segments import list_segments
-from appliance.recording.synthetic import SyntheticSource, make_config, record_frames
+from appliance.recording.synthetic import SyntheticSource, make_config, record_frames, record_synthetic
 
 T0 = 2 * 10**12
 FPS = 50.0
@@ -32,12 +32,7 @@ def t(seq: float) -> int:
 @pytest.fixture(scope="module")
 def recorded(tmp_path_factory):
     d = tmp_path_factory.mktemp("rec")
-    src = SyntheticSource(320, 180, FPS, seed=3, t0_ns=T0)
-    rec = Recorder("cam0", make_config(d), 320, 180, FPS)
-    rec.start()
-    record_frames(rec, src, range(300))  # segments of 100 frames
-    rec.close()
-    return d, src
+    return d, record_synthetic(d, seed=3, n_frames=300, fps=FPS, t0_ns=T0)  # segments of 100 frames
 
 
 def _assert_content(frames, src):
