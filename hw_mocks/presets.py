@@ -142,15 +142,20 @@ def _away_from(rng: np.random.Generator, avoid_xy: list[tuple[float, float]], mi
     return p
 
 
-def _bounce_seen(camera: PinholeCamera, flight: Flight, seen_s: float, fps: float) -> bool:
-    """Whether the ball's centre is in the image at every frame time within seen_s of the contact."""
-    t_c = flight.bounces[0].t_s
-    k = np.arange(1, int(np.ceil(seen_s * fps)) + 1) / fps
-    pts = flight.position(np.concatenate([t_c - k, t_c + k]))
+def ball_in_view(camera: PinholeCamera, flight: Flight, times_s: np.ndarray) -> bool:
+    """Whether the ball's centre is in the image (and in the lens's field) at every one of times_s."""
+    pts = flight.position(np.asarray(times_s, float))
     if not np.all(np.isfinite(pts)) or not np.all(camera.in_field(pts)):
         return False
     uv = camera.project(pts)
     return bool(np.all((uv[:, 0] >= 0) & (uv[:, 0] <= camera.width - 1) & (uv[:, 1] >= 0) & (uv[:, 1] <= camera.height - 1)))
+
+
+def _bounce_seen(camera: PinholeCamera, flight: Flight, seen_s: float, fps: float) -> bool:
+    """Whether the ball's centre is in the image at every frame time within seen_s of the contact."""
+    t_c = flight.bounces[0].t_s
+    k = np.arange(1, int(np.ceil(seen_s * fps)) + 1) / fps
+    return ball_in_view(camera, flight, np.concatenate([t_c - k, t_c + k]))
 
 
 def make_world(preset: str = "begira", seed: int = 0, **overrides: Any) -> CourtWorld:

@@ -60,13 +60,10 @@ SEEN_S = 0.1  # the ball's centre must be in the image this long before and afte
 
 def ball_seen(world: Any, flight: Any, t_contact_s: float, seen_s: float = SEEN_S, fps: float = 50.0) -> bool:
     """Whether `world`'s camera sees the ball's centre at every frame within seen_s of the contact."""
+    from hw_mocks.presets import ball_in_view
+
     k = np.arange(1, int(np.ceil(seen_s * fps)) + 1) / fps
-    pts = flight.position(np.concatenate([t_contact_s - k, [t_contact_s], t_contact_s + k]))
-    cam = world.camera
-    if not np.all(np.isfinite(pts)) or not np.all(cam.in_field(pts)):
-        return False
-    uv = cam.project(pts)
-    return bool(np.all((uv[:, 0] >= 0) & (uv[:, 0] <= cam.width - 1) & (uv[:, 1] >= 0) & (uv[:, 1] <= cam.height - 1)))
+    return ball_in_view(world.camera, flight, np.concatenate([t_contact_s - k, [t_contact_s], t_contact_s + k]))
 
 
 class SimCameras:
