@@ -174,10 +174,19 @@ class _Detected:
         return self.detections
 
 
-def run_case(args: tuple[Any, ...]) -> CaseResult:
-    seed, centres, encode = args[:3]
-    refine = len(args) <= 3 or bool(args[3])
-    half_window = args[4] if len(args) > 4 else None
+@dataclass(frozen=True)
+class CaseJob:
+    """One bounce to measure: the world seed and how its centres are found."""
+
+    seed: int
+    centres: str = "detector"  # or "oracle:NOISE_PX"
+    encode: bool = True  # the H.264 round trip
+    refine: bool = True  # refine_track on the ballistic method's track
+    half_window: int | None = None  # refine only this many frames around the bounce
+
+
+def run_case(job: CaseJob) -> CaseResult:
+    seed, centres, encode, refine, half_window = job.seed, job.centres, job.encode, job.refine, job.half_window
     from appliance.analysis.measure import CourtGeometry, measure_frames, measure_track
     from appliance.analysis.verdict import decide
     from hw_mocks.presets import make_world
@@ -319,7 +328,7 @@ def main(argv: list[str] | None = None) -> int:
     a = ap.parse_args(argv)
     n = 20 if a.quick else a.bounces
     seeds = [int(x) for x in a.seeds.split(",")] if a.seeds else [a.seed + i for i in range(n)]
-    jobs = [(s, a.centres, not a.no_encode, not a.no_refine_track, a.refine_half_window) for s in seeds]
+    jobs = [CaseJob(s, a.centres, not a.no_encode, not a.no_refine_track, a.refine_half_window) for s in seeds]
     t0 = time.perf_counter()
     import logging
 
