@@ -96,6 +96,14 @@ class ScriptedButton:
             self.press_starts.append(at_ms)
         return at_ms
 
+    def glitch(self, at_ms: int, width_ms: int = 1) -> None:
+        """A spike induced on the cable: the pin reads pressed for `width_ms`, then released."""
+        with self.lock:
+            if at_ms <= self._times[-1]:
+                raise ValueError("glitches must be scheduled after the previous event")
+            self._times += [at_ms, at_ms + width_ms]
+            self._levels += [0, 1]
+
 
 class Led:
     def __init__(self) -> None:

@@ -20,6 +20,7 @@ except ImportError:  # on the board protocol.py sits beside this file
 FW_VERSION = "courtside-box 1.0.0"
 
 DEBOUNCE_MS = 20  # a state must be stable this long before the next change counts
+CONFIRM_MS = 3  # pressed this long (in all) within DEBOUNCE_MS of the first edge, or it was a glitch
 LONG_PRESS_MS = 1500  # held this long = "cancel last"
 HEARTBEAT_MS = 1000
 RESEND_MS = 100  # unacknowledged TRIGGER resent (same seq) this often while the host talks
@@ -68,6 +69,10 @@ class ButtonBox:
         self._raw_since = 0
         self.press_start_ms = 0
         self._long_sent = False
+        self._candidate_ms = None  # first edge of a press not yet confirmed
+        self._held_ms = 0  # time pressed since that edge
+        self._last_poll_ms = 0
+        self.glitches = 0  # first edges that were never held: interference on the cable, not a press
         # protocol state
         self.seq = 0
         self.pending = []  # [seq, frame bytes, last sent ms]
@@ -106,15 +111,28 @@ class ButtonBox:
             stable_before = now - self._raw_since >= DEBOUNCE_MS
             self._raw = raw
             self._raw_since = now
-            # The press is reported at its first edge (lowest latency, true press time) provided
-            # the released state before it was stable; chatter after it is absorbed below.
-            if raw and not self.pressed and stable_before:
+            # A first edge after a stable release starts a candidate press, dated at that edge (the
+            # true press time); chatter after it is absorbed below.
+            if raw and not self.pressed and self._candidate_ms is None and stable_before:
+                self._candidate_ms = now
+                self._held_ms = 0
+        if self._candidate_ms is not None:
+            # Confirmed once the pin has been pressed CONFIRM_MS in all (contact chatter included):
+            # a spike induced on a long button cable is one sample and never counts.
+            if raw:
+                self._held_ms += max(1, now - self._last_poll_ms)
+            if self._held_ms >= CONFIRM_MS:
                 self.pressed = True
-                self.press_start_ms = now
+                self.press_start_ms = self._candidate_ms
+                self._candidate_ms = None
                 self._long_sent = False
                 self._on_press(now)
+            elif now - self._candidate_ms >= DEBOUNCE_MS:
+                self._candidate_ms = None
+                self.glitches += 1
         elif self.pressed and not raw and now - self._raw_since >= DEBOUNCE_MS:
             self.pressed = False  # released and stable: the next edge is a new press
+        self._last_poll_ms = now
         if self.pressed and raw and not self._long_sent and now - self.press_start_ms >= LONG_PRESS_MS:
             self._long_sent = True
             self._on_long_press()

@@ -54,6 +54,29 @@ def test_chatter_is_one_press_reported_at_the_first_edge(chatter_ms: int) -> Non
     assert box.fw.presses == 5
 
 
+@pytest.mark.parametrize("width_ms", [1, 2])
+def test_a_spike_on_the_cable_is_not_a_press(width_ms: int) -> None:
+    box = SimBox()
+    for i in range(5):
+        box.button.glitch(100 + i * 100, width_ms)
+    real = box.button.press(700, hold_ms=60, chatter_ms=8, rng=random.Random(3))
+    box.button.glitch(900, width_ms)
+    box.run_ms(box.button.end_ms + 100)
+    firsts = {m["seq"]: m for m in reversed(triggers(box.uart.take_messages()))}
+    assert [m["t_ms"] for m in firsts.values()] == [real]
+    assert box.fw.presses == 1 and box.fw.glitches == 6
+
+
+def test_a_press_is_reported_a_few_ms_after_its_first_edge() -> None:
+    box = SimBox()
+    box.button.press(100, hold_ms=60)
+    box.run_ms(100 + app.CONFIRM_MS - 2)
+    assert triggers(box.uart.take_messages()) == []
+    box.run_ms(2)
+    (m,) = triggers(box.uart.take_messages())
+    assert m["t_ms"] == 100
+
+
 def test_long_press_sends_cancel_with_the_press_it_belongs_to() -> None:
     box = SimBox()
     box.button.press(50, hold_ms=app.LONG_PRESS_MS + 100, chatter_ms=6)
@@ -127,7 +150,7 @@ def test_press_flashes_white_and_chirps_then_unknown_led_is_refused() -> None:
     box = SimBox()
     box.send({"type": P.LED, "pattern": 1})
     box.button.press(30, hold_ms=60)
-    box.run_ms(31)
+    box.run_ms(30 + app.CONFIRM_MS)  # the press is confirmed CONFIRM_MS - 1 ms after its edge
     assert box.rgb() == (1, 1, 1) and box.buzzer.level == 1
     box.run_ms(app.FLASH_MS)
     assert box.rgb() == (0, 1, 0) and box.buzzer.level == 0
