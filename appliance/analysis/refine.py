@@ -252,8 +252,26 @@ def _shading_terms(samples: tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray
 def _sphere_basis(xs: np.ndarray, ys: np.ndarray, u: float, v: float, r: float, bu: float, bv: float,
                   step_px: float, order: int = 2, geom: OutlineGeometry = OutlineGeometry(),
                   light: np.ndarray | None = None) -> np.ndarray:
-    """The model's basis at (u, v, r, blur): _shading_terms of _sphere_samples."""
-    return _shading_terms(_sphere_samples(xs, ys, u, v, r, bu, bv, step_px, geom), order, geom, light)
+    """The model's basis at (u, v, r, blur): _shading_terms of _sphere_samples.
+
+    Only the pixels the swept ball can cover are evaluated (the rest of the square patch is zero
+    in every term): a third to a half of them, and the same basis, at a fraction of the cost."""
+    a = r * geom.sec * geom.sec  # the outline's long semi-axis
+    off = geom.tan_over_f * (r * geom.sec) ** 2
+    cu, cv = u + off * geom.ex, v + off * geom.ey
+    # distance of each pixel to the centre's path over the exposure (a segment)
+    blen2 = bu * bu + bv * bv
+    px, py = xs - cu, ys - cv
+    if blen2 > 1e-12:
+        t = np.clip((px * bu + py * bv) / blen2, -0.5, 0.5)
+        px, py = px - t * bu, py - t * bv
+    near = px * px + py * py <= (a + 2.0) ** 2  # coverage is zero beyond ~0.5 px outside the outline
+    if near.all():
+        return _shading_terms(_sphere_samples(xs, ys, u, v, r, bu, bv, step_px, geom), order, geom, light)
+    inner = _shading_terms(_sphere_samples(xs[near], ys[near], u, v, r, bu, bv, step_px, geom), order, geom, light)
+    out = np.zeros((inner.shape[0], len(xs)))
+    out[:, near] = inner
+    return out
 
 
 def _patch_data(frames: Sequence[np.ndarray], index: int, u0: float, v0: float, r0: float, blur_uv: tuple[float, float],
