@@ -318,23 +318,30 @@ def estimate_light(frames: Sequence[np.ndarray], fits: Sequence[tuple[int, "Sphe
     if len(data) < 3:
         return None
 
-    def cost(L: np.ndarray) -> float:
-        total = 0.0
-        for d, bg, samples, g in data:
-            A = _shading_terms(samples, 1, g, L)
-            target = d + A[0] * bg
-            coef = np.linalg.lstsq(A.T, target, rcond=None)[0]
-            r = target - coef @ A
-            total += float(r @ r) / max(float(np.median(np.abs(r))) ** 2, 0.25)  # each ball in its own noise units
+    def costs(Ls: np.ndarray) -> np.ndarray:
+        """The cost of each candidate light (m, 3) at once: per ball, the four light-free terms and
+        the clamped cosine of every candidate, solved by batched normal equations."""
+        total = np.zeros(len(Ls))
+        for d, bg, (cov, nx, ny, nz), g in data:
+            base = np.stack([cov, cov * nx, cov * ny, cov * nz]).mean(axis=1)  # (4, P)
+            F = Ls @ g.normal_frame().T  # each light in (nx, ny, nz) components, (m, 3)
+            lit = (cov[None] * np.maximum(F[:, 0, None, None] * nx + F[:, 1, None, None] * ny
+                                          + F[:, 2, None, None] * nz, 0.0)).mean(axis=1)  # (m, P)
+            A = np.concatenate([np.broadcast_to(base, (len(Ls),) + base.shape), lit[:, None]], axis=1)  # (m, 5, P)
+            target = d + base[0] * bg
+            G = A @ A.transpose(0, 2, 1) + 1e-9 * np.eye(5)
+            coef = np.linalg.solve(G, (A @ target)[..., None])[..., 0]  # (m, 5)
+            r = target - np.einsum("mk,mkp->mp", coef, A)
+            total += np.einsum("mp,mp->m", r, r) / np.maximum(np.median(np.abs(r), axis=1) ** 2, 0.25)  # each ball in its own noise units
         return total
 
     coarse = _sphere_directions(96)
-    best = coarse[int(np.argmin([cost(L) for L in coarse]))]
+    best = coarse[int(np.argmin(costs(coarse)))]
     # a finer lattice within ~15° of the coarse best
     fine = _sphere_directions(600)
     fine = fine[fine @ best > math.cos(math.radians(15.0))]
     cands = np.vstack([best[None], fine])
-    return cands[int(np.argmin([cost(L) for L in cands]))]
+    return cands[int(np.argmin(costs(cands)))]
 
 
 def fit_sphere(
