@@ -300,14 +300,18 @@ def rss_drift(rec_dir: Path, cfg: RecordingConfig, seconds: float) -> str:
     feed.stop.set()
     feed.thread.join()
     rec.close()
-    # Skip the start (x264, numpy and the allocator settle over the first segment rotations).
-    warm = min(max(10, len(samples) // 6), len(samples) // 2)
+    # Skip only the first 10 s: imports, the first encoder and the queue filling. The heap is
+    # trimmed at every rotation, so no longer warm-up is needed (it was ~6 rotations without).
+    warm = min(10, len(samples) // 2)
     base = np.mean(samples[warm : warm + 3])
     end = np.mean(samples[-3:])
-    slope = np.polyfit(np.arange(len(samples) - warm), samples[warm:], 1)[0] * 60  # MB a minute
-    return (f"RSS over a {seconds:.0f} s paced 720p50 recording (segments rotating), after {warm} s: start "
-            f"{base:.1f} MB, end {end:.1f} MB, drift {end - base:+.1f} MB, trend {slope:+.2f} MB/min "
-            f"(target < 5 MB over 10 min; the full figure: --rss-seconds 600)")
+    tail = samples[warm:]
+    slope = np.polyfit(np.arange(len(tail)), tail, 1)[0] * 60  # MB a minute
+    return (f"RSS over a {seconds:.0f} s paced 720p50 recording ({len(list_segments(rec_dir / 'rss'))} segments), "
+            f"after {warm} s: start {base:.1f} MB, end {end:.1f} MB, drift {end - base:+.1f} MB, "
+            f"range {min(tail):.1f}-{max(tail):.1f} MB, trend {slope:+.2f} MB/min "
+            f"(target < 5 MB over 10 min; the full figure: --rss-seconds 600)\n"
+            f"  highest RSS per minute (MB): {' '.join(f'{max(tail[i:i + 60]):.1f}' for i in range(0, len(tail), 60))}")
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -18,6 +18,7 @@ from pathlib import Path
 
 from appliance.log import log_event
 from appliance.recording.errors import CameraBusy, DiskFull, RecordingDirError
+from appliance.recording.heap import release_free_heap
 from appliance.recording.index import IndexRecord
 from appliance.recording.repair import repair_camera_dir
 from appliance.recording.ring import RingPolicy, free_bytes, prune
@@ -266,8 +267,9 @@ class Recorder:
             self._closed_bytes += seg.bytes_written
             self._closed_frames += seg.frames_written
             self._seg = None
+        trim_ms = release_free_heap()  # the torn-down encoder's arenas, or RSS creeps up over the first rotations
         log_event(log, "segment_closed", camera=self.camera_name, path=str(seg.files.ts), frames=seg.frames_written,
-                  bytes=seg.bytes_written)
+                  bytes=seg.bytes_written, heap_trim_ms=round(trim_ms, 1))
 
     def _abandon_segment(self) -> None:
         seg = self._seg
@@ -295,6 +297,7 @@ class Recorder:
         now = time.monotonic()
         if now - self._last_prune >= PRUNE_EVERY_S:
             self._prune()
+            release_free_heap()
 
     def _prune(self, need_free_bytes: int = 0) -> int:
         self._last_prune = time.monotonic()
