@@ -88,7 +88,7 @@ class RecordingConfig:
         choices=("ultrafast", "superfast", "veryfast", "faster", "fast", "medium", "slow"),
     )
     tune: str = _f("zerolatency", "x264 tune ('' = none)", choices=("", "zerolatency", "film", "grain", "fastdecode"))
-    crf: int = _f(23, "x264 constant rate factor (lower = better)", minimum=0, maximum=51)
+    crf: int = _f(20, "x264 constant rate factor (lower = better)", minimum=0, maximum=51)
     bitrate_kbps: int = _f(0, "target bitrate instead of CRF (0 = use crf)", minimum=0, maximum=200_000)
     max_bytes: int = _f(200 * 1024**3, "disk ring: total bytes of recordings kept", minimum=10 * 1024**2)
     max_age_h: float = _f(72.0, "disk ring: delete closed segments older than this", minimum=0.01)

@@ -42,9 +42,7 @@ TIME_BASE = fractions.Fraction(1, 90_000)
 @dataclass(frozen=True)
 class EncoderSettings:
     preset: str = "ultrafast"
-    # 23, not 20: on a noisy sensor CRF 20 spends half its bits on the noise (48 against 25 Mbit/s
-    # at 720p50 in the begira world), twice the disk and decode time, for the same measured bounces
-    crf: int = 23
+    crf: int = 20
     bitrate_kbps: int = 0  # 0: constant quality (crf)
     gop_s: float = 0.5
     tune: str = "zerolatency"  # "" for none
