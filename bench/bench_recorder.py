@@ -294,9 +294,11 @@ def rss_drift(rec_dir: Path, cfg: RecordingConfig, seconds: float) -> str:
     feed.thread.start()
     samples = []
     t_end = time.monotonic() + seconds
+    depth = []  # queued frames are RSS too (0.9 MB each at 720p): a busy machine shows as a climb
     while time.monotonic() < t_end:
         time.sleep(1.0)
         samples.append(_rss_mb())
+        depth.append(rec.stats().queue_depth)
     feed.stop.set()
     feed.thread.join()
     rec.close()
@@ -311,7 +313,8 @@ def rss_drift(rec_dir: Path, cfg: RecordingConfig, seconds: float) -> str:
             f"after {warm} s: start {base:.1f} MB, end {end:.1f} MB, drift {end - base:+.1f} MB, "
             f"range {min(tail):.1f}-{max(tail):.1f} MB, trend {slope:+.2f} MB/min "
             f"(target < 5 MB over 10 min; the full figure: --rss-seconds 600)\n"
-            f"  highest RSS per minute (MB): {' '.join(f'{max(tail[i:i + 60]):.1f}' for i in range(0, len(tail), 60))}")
+            f"  highest RSS per minute (MB): {' '.join(f'{max(tail[i:i + 60]):.1f}' for i in range(0, len(tail), 60))}; "
+            f"deepest queue {max(depth)} frames, load average {os.getloadavg()[0]:.1f}")
 
 
 def main(argv: list[str] | None = None) -> int:
