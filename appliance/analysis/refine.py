@@ -156,9 +156,7 @@ class SphereFitParams:
     light: bool = True  # shade with the clip's own light (estimate_light) in the final fits
     light_min_radius_px: float = 3.5  # balls this large show their shading (the light is judged on them)
     shadow_frames: int = 2  # points within this many frames of the bounce fit the ball's shadow too ...
-    shadow_gain: float = 0.08  # ... kept when it removes this share of the residual left without it (searched
-    # over 4 radii, a dark ellipse explains ~5 % of a shadowless patch: its noise, the ball's own underside)
-    shadow_reach_r: float = 4.0  # the shadow's centre is searched this many ball radii around the ball's
+    shadow_gain: float = 0.05  # ... kept when it removes this share of the residual left without it
 
 
 @dataclass(frozen=True)
@@ -425,17 +423,9 @@ def fit_sphere(
         hi += [np.inf, np.inf]
     if shadow:  # offset of the shadow's centre from the ball's, and its height over width
         rr = max(r0, p.min_radius_px)
-        su0, sv0 = 0.0, 0.7 * rr
-        # away from the contact the shadow lies off the ball: start at the dark blob beside it
-        off_ball = np.hypot(xs - u0, ys - v0) > rr * geom.sec**2 + 1.0
-        sig = 1.4826 * float(np.median(np.abs(d))) + 1e-6
-        dark = off_ball & (d < -3.0 * sig)
-        if np.count_nonzero(dark) >= 6:
-            su0, sv0 = float(np.mean(xs[dark]) - u0), float(np.mean(ys[dark]) - v0)
-        reach = p.shadow_reach_r * rr
-        q0 += [float(np.clip(su0, -reach, reach)), float(np.clip(sv0, -0.5 * rr, reach)), 0.6]
-        lo += [-reach, -0.5 * rr - 1e-6, 0.2]
-        hi += [reach, reach, 1.2]
+        q0 += [0.0, 0.7 * rr, 0.6]
+        lo += [-1.5 * rr, 0.0, 0.2]
+        hi += [1.5 * rr, 2.0 * rr, 1.2]
     q = np.array(q0, float)
     try:
         for rnd in range(2):  # the reweighted round starts where the first stopped: a few steps do

@@ -13,8 +13,7 @@ FRAME_DT_NS = 20_000_000
 
 
 def shaded_clip(r: float = 4.0, vel_px: tuple[float, float] = (30.0, 3.0), blur_share: float = 0.2, n: int = 11,
-                seed: int = 0, size: tuple[int, int] = (72, 400), shadow_at: int | None = None,
-                shadow_offset_r: tuple[float, float] = (0.5, 1.0)) -> tuple[list[np.ndarray], list[tuple[float, float]]]:
+                seed: int = 0, size: tuple[int, int] = (72, 400), shadow_at: int | None = None) -> tuple[list[np.ndarray], list[tuple[float, float]]]:
     """A Lambertian sphere lit from the upper left, its underside darker than the court, moving
     `vel_px` per frame and smeared over blur_share of it; 6× supersampled, 12 exposure steps."""
     rng = np.random.default_rng(seed)
@@ -30,8 +29,7 @@ def shaded_clip(r: float = 4.0, vel_px: tuple[float, float] = (30.0, 3.0), blur_
         c = np.array([30.0 + vel_px[0] * k, 30.0 + vel_px[1] * k - 0.5 * k * k * 0.3])
         img = court.copy()
         if k == shadow_at:  # the ball touching the court: its shadow just below it, off to one side
-            ell = (((xx - c[0] - shadow_offset_r[0] * r) / (1.05 * r)) ** 2
-                   + ((yy - c[1] - shadow_offset_r[1] * r) / (0.6 * r)) ** 2)
+            ell = ((xx - c[0] - 2.0) / (1.05 * r)) ** 2 + ((yy - c[1] - 1.0 * r) / (0.6 * r)) ** 2
             img *= 1.0 - 0.6 * np.clip((1.0 - np.sqrt(ell)) * 4.0 + 0.5, 0.0, 1.0)
         acc_a = np.zeros((h, w))
         acc_l = np.zeros((h, w))
@@ -90,11 +88,10 @@ def test_the_shadow_that_meets_the_ball_at_the_contact_does_not_pull_its_centre(
     e_plain = np.hypot(plain.u - u, plain.v - v)
     e_shadow = np.hypot(shadowed.u - u, shadowed.v - v)
     assert shadowed.ok and e_shadow < 0.25 < e_plain
-    keep = 1.0 - SphereFitParams().shadow_gain
-    assert shadowed.rms**2 < keep * plain.rms**2  # what refine_track asks before it keeps it
+    assert shadowed.rms**2 < 0.95 * plain.rms**2  # what refine_track asks before it keeps it
     # a point with no shadow near it gains almost nothing from the shadow's parameters
     u6, v6 = truth[6]
-    assert fit_sphere(frames, 6, u6, v6, 4.0, (0.0, 0.0), shadow=True).rms**2 > keep * fit_sphere(frames, 6, u6, v6, 4.0, (0.0, 0.0)).rms**2
+    assert fit_sphere(frames, 6, u6, v6, 4.0, (0.0, 0.0), shadow=True).rms**2 > 0.95 * fit_sphere(frames, 6, u6, v6, 4.0, (0.0, 0.0)).rms**2
 
 
 def test_the_clips_light_is_found_from_the_shading_of_its_balls() -> None:
@@ -154,14 +151,3 @@ def test_bounce_frame_is_where_the_motion_breaks() -> None:
     frames, truth = shaded_clip(seed=1, n=5)
     short = Track(points=_track(truth, 4.0, seed=2).points[:2], score=0.9)
     assert bounce_frame(short) in (0, 1)
-
-
-def test_a_shadow_beside_the_ball_before_the_contact_is_found_and_does_not_pull_it() -> None:
-    # a few frames before the contact the shadow lies a couple of radii off the ball, inside its patch
-    frames, truth = shaded_clip(seed=7, shadow_at=5, blur_share=0.0, shadow_offset_r=(1.4, 1.6))
-    u, v = truth[5]
-    plain = fit_sphere(frames, 5, u + 0.6, v - 0.5, 4.0, (0.0, 0.0))
-    shadowed = fit_sphere(frames, 5, u + 0.6, v - 0.5, 4.0, (0.0, 0.0), shadow=True)
-    e_plain, e_shadow = np.hypot(plain.u - u, plain.v - v), np.hypot(shadowed.u - u, shadowed.v - v)
-    assert shadowed.ok and e_shadow < 0.25 and e_plain < 0.5  # found, and kept (the rule below)
-    assert shadowed.rms**2 < (1.0 - SphereFitParams().shadow_gain) * plain.rms**2
