@@ -308,13 +308,16 @@ def estimate_light(frames: Sequence[np.ndarray], fits: Sequence[tuple[int, "Sphe
     good = sorted([f for f in fits if f[1].ok and f[1].radius_px >= params.light_min_radius_px], key=lambda f: -f[1].radius_px)[:n_points]
     if len(good) < 3:
         return None
-    data = []  # each ball's patch and its geometry, which no light direction changes
+    # What no light direction changes, per ball: its samples, the normal frame, the four light-free
+    # terms and the fit's target.
+    data = []
     for index, f, g in good:
         pd = _patch_data(frames, index, f.u, f.v, f.radius_px, (f.blur_u_px, f.blur_v_px), params.margin_px, g)
         if pd is not None:
             xs, ys, d, bg = pd
             samples = _sphere_samples(xs, ys, f.u, f.v, f.radius_px, f.blur_u_px, f.blur_v_px, params.time_step_px, g)
-            data.append((d, bg, samples, g))
+            base = _shading_terms(samples, 1, g, None)  # (4, P)
+            data.append((samples, g.normal_frame(), base, d + base[0] * bg))
     if len(data) < 3:
         return None
 
@@ -322,13 +325,11 @@ def estimate_light(frames: Sequence[np.ndarray], fits: Sequence[tuple[int, "Sphe
         """The cost of each candidate light (m, 3) at once: per ball, the four light-free terms and
         the clamped cosine of every candidate, solved by batched normal equations."""
         total = np.zeros(len(Ls))
-        for d, bg, (cov, nx, ny, nz), g in data:
-            base = np.stack([cov, cov * nx, cov * ny, cov * nz]).mean(axis=1)  # (4, P)
-            F = Ls @ g.normal_frame().T  # each light in (nx, ny, nz) components, (m, 3)
+        for (cov, nx, ny, nz), frame, base, target in data:
+            F = Ls @ frame.T  # each light in (nx, ny, nz) components, (m, 3)
             lit = (cov[None] * np.maximum(F[:, 0, None, None] * nx + F[:, 1, None, None] * ny
                                           + F[:, 2, None, None] * nz, 0.0)).mean(axis=1)  # (m, P)
             A = np.concatenate([np.broadcast_to(base, (len(Ls),) + base.shape), lit[:, None]], axis=1)  # (m, 5, P)
-            target = d + base[0] * bg
             G = A @ A.transpose(0, 2, 1) + 1e-9 * np.eye(5)
             coef = np.linalg.solve(G, (A @ target)[..., None])[..., 0]  # (m, 5)
             r = target - np.einsum("mk,mkp->mp", coef, A)
