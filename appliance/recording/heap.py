@@ -3,7 +3,8 @@
 Each segment gets a fresh libx264 encoder, whose threads allocate tens of MB from glibc's
 per-thread arenas. glibc keeps freed arena pages mapped, and a new encoder's threads land on other
 arenas, so RSS climbed ~15 MB over the first rotations before it levelled off. `malloc_trim`
-returns those free pages; called once per rotation it keeps RSS flat from the first segment.
+returns those free pages. The recorder calls it right after each rotation (before the next
+encoder allocates) and every 5 s; a 10-minute recording then drifts by ~2 MB.
 """
 
 from __future__ import annotations
