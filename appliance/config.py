@@ -89,6 +89,12 @@ class RecordingConfig:
     )
     tune: str = _f("zerolatency", "x264 tune ('' = none)", choices=("", "zerolatency", "film", "grain", "fastdecode"))
     crf: int = _f(20, "x264 constant rate factor (lower = better)", minimum=0, maximum=51)
+    # CAVLC: at the bitrates a noisy sensor needs at CRF 20 (~50 Mbit/s at 720p50) the entropy
+    # coder is most of the work; CABAC saves ~18 % of the bytes but costs ~1.7x the encode CPU and
+    # ~2.2x the decode CPU, and the decode is the first stage of every measurement. The decoded
+    # pictures are the same bit for bit (ultrafast's mode decision does not use the coder's costs).
+    entropy: str = _f("cavlc", "H.264 entropy coder (cavlc: faster to write and read; cabac: ~18 % smaller)",
+                      choices=("cavlc", "cabac"))
     bitrate_kbps: int = _f(0, "target bitrate instead of CRF (0 = use crf)", minimum=0, maximum=200_000)
     max_bytes: int = _f(200 * 1024**3, "disk ring: total bytes of recordings kept", minimum=10 * 1024**2)
     max_age_h: float = _f(72.0, "disk ring: delete closed segments older than this", minimum=0.01)

@@ -46,6 +46,7 @@ class EncoderSettings:
     bitrate_kbps: int = 0  # 0: constant quality (crf)
     gop_s: float = 0.5
     tune: str = "zerolatency"  # "" for none
+    entropy: str = "cavlc"  # or "cabac"
     threads: int = 0  # x264 threads; 0: x264's choice from the CPU count
 
     @classmethod
@@ -56,6 +57,7 @@ class EncoderSettings:
             bitrate_kbps=int(getattr(rec_cfg, "bitrate_kbps", cls.bitrate_kbps)),
             gop_s=float(getattr(rec_cfg, "gop_s", cls.gop_s)),
             tune=str(getattr(rec_cfg, "tune", cls.tune)),
+            entropy=str(getattr(rec_cfg, "entropy", cls.entropy)),
             threads=int(getattr(rec_cfg, "threads", cls.threads)),
         )
 
@@ -64,9 +66,11 @@ class EncoderSettings:
 
     def x264_params(self, fps: float) -> str:
         k = self.keyint(fps)
-        # cabac + 8x8dct keep the stream High profile even with ultrafast (which drops both): half
-        # the bytes of Constrained Baseline for ~5 % more CPU, measured at 1080p.
-        params = f"keyint={k}:min-keyint={k}:scenecut=0:bframes=0:repeat-headers=1:cabac=1:8x8dct=1"
+        # 8x8dct keeps the stream High profile even with ultrafast (which drops it). The entropy
+        # coder is set either way, so a slower preset does not switch it behind the config's back:
+        # CAVLC by default (RecordingConfig.entropy says why).
+        cabac = 1 if self.entropy == "cabac" else 0
+        params = f"keyint={k}:min-keyint={k}:scenecut=0:bframes=0:repeat-headers=1:cabac={cabac}:8x8dct=1"
         return params + (f":threads={self.threads}" if self.threads > 0 else "")
 
     def x264_options(self, fps: float) -> dict[str, str]:

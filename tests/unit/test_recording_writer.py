@@ -96,10 +96,49 @@ def test_every_keyframe_is_a_standalone_cut_point(recorded, tmp_path):
     profile = subprocess.run(
         ["ffprobe", "-v", "error", "-show_entries", "stream=profile,pix_fmt,width,height", "-of", "csv=p=0",
          str(seg.ts)], capture_output=True, text=True, check=True).stdout.strip()
-    # High profile as the issue asks: the writer turns CABAC and 8x8 transforms back on for ultrafast.
+    # High profile as the issue asks: the writer turns the 8x8 transform back on for ultrafast.
     fields = profile.splitlines()[0].split(",")  # ffprobe prints the stream section twice
     assert fields[0] == "High", profile
     assert fields[1:] == ["320", "180", "yuv420p"], profile
+
+
+def _pps_entropy_flags(ts) -> list[int]:
+    """entropy_coding_mode_flag of every PPS in the file (0: CAVLC, 1: CABAC), read by ffmpeg."""
+    r = subprocess.run(["ffmpeg", "-hide_banner", "-v", "info", "-i", str(ts), "-c:v", "copy", "-bsf:v", "trace_headers",
+                        "-f", "null", "-"], capture_output=True, text=True, check=True)
+    return [int(line.rsplit("=", 1)[1]) for line in r.stderr.splitlines() if "entropy_coding_mode_flag" in line]
+
+
+def _record(d, entropy: str, n: int = 60):
+    src = SyntheticSource(320, 180, 50.0, seed=4, t0_ns=T0)
+    rec = Recorder("cam0", make_config(d, entropy=entropy), 320, 180, 50.0)
+    rec.start()
+    try:
+        record_frames(rec, src, range(n))
+    finally:
+        rec.close()
+    return list_segments(d / "cam0")[0]
+
+
+def test_the_configured_entropy_coder_is_in_the_stream_and_the_pictures_do_not_depend_on_it(tmp_path):
+    segs = {e: _record(tmp_path / e, e) for e in ("cavlc", "cabac")}
+    for entropy, seg in segs.items():
+        flags = _pps_entropy_flags(seg.ts)
+        assert len(flags) >= 2 and set(flags) == {1 if entropy == "cabac" else 0}, (entropy, flags)  # a PPS per IDR
+    # ultrafast decides its modes without the entropy coder's costs: the same decoded pictures,
+    # so the coder trades only bytes against CPU, never accuracy
+    pics = {e: extract(tmp_path / e, "cam0", 0, 2**62) for e in segs}
+    assert len(pics["cavlc"]) == len(pics["cabac"]) == 60
+    assert all(np.array_equal(a.gray, b.gray) for a, b in zip(pics["cavlc"], pics["cabac"]))
+    assert segs["cabac"].ts.stat().st_size < segs["cavlc"].ts.stat().st_size
+
+
+def test_the_default_entropy_coder_is_cavlc():
+    from appliance.config import RecordingConfig
+    from appliance.recording.writer import EncoderSettings
+
+    assert RecordingConfig().entropy == "cavlc"
+    assert ":cabac=0:" in EncoderSettings.from_config(RecordingConfig()).x264_params(50.0)
 
 
 def test_segment_being_written_decodes_up_to_its_last_index_record(tmp_path):
