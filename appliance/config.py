@@ -134,6 +134,8 @@ class AnalysisConfig:
     nice: int = _f(10, "CPU niceness of the analysis process (capture never waits for it)", minimum=0, maximum=19)
     max_queue: int = _f(16, "triggers waiting for analysis", minimum=1, maximum=1000)
     refine_track: bool = _f(True, "refine the ball's track with a moving-sphere fit (needs each frame's exposure)")
+    fit_processes: int = _f(0, "processes for the refinement's per-point fits (0: one per CPU core; 1: in the analysis process)",
+                            minimum=0, maximum=64)
 
 
 @dataclass

@@ -163,8 +163,21 @@ def run(args: argparse.Namespace) -> int:
     exposure = exposure_source(args.clip, args.exposure_us, cfg, args.camera)
     if cfg is not None and not cfg.analysis.refine_track:
         exposure = ExposureSource("off", None, notes=["track refinement off (analysis.refine_track = false)"])
-    m, frames = measure_clip(args.clip, cal, court, method=method, model_path=model, threads=threads,
-                             exposure_us=exposure.value)
+    fit_processes = cfg.analysis.fit_processes if cfg else 0
+    pool = None
+    if fit_processes != 1 and exposure.value is not None:
+        import threading
+
+        from appliance.analysis.fitpool import FitPool
+
+        pool = FitPool(fit_processes)
+        threading.Thread(target=pool.warm_up, name="fit-pool-start", daemon=True).start()  # while the clip decodes
+    try:
+        m, frames = measure_clip(args.clip, cal, court, method=method, model_path=model, threads=threads,
+                                 exposure_us=exposure.value, pool=pool)
+    finally:
+        if pool is not None:
+            pool.close()
     notes = list(exposure.notes)
     if args.report:
         from appliance.outputs.report import render_report

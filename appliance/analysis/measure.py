@@ -222,11 +222,13 @@ def measure_frames(
     timings: dict[str, float] | None = None,
     exposure_us: float | Sequence[float] | None = None,
     refine_half_window: int | None = None,
+    pool: Any = None,
 ) -> Measurement:
     """Gray frames (h, w) uint8 with their sensor times → Measurement. `exposure_us` (one value, or
     one per frame as the recording index has it) turns on the sub-pixel refinement of the ball's
     track (refine.refine_track); None leaves the detector's centres. `refine_half_window` refines
-    only the points within that many frames of the bounce (None: every point)."""
+    only the points within that many frames of the bounce (None: every point). `pool`
+    (fitpool.FitPool) runs the refinement's fits on several cores (None: in this process)."""
     timings = {} if timings is None else timings
     if len(frames) == 0:
         return _no_bounce("no_frames", timings)
@@ -241,7 +243,7 @@ def measure_frames(
     timings["detect"] = (time.perf_counter() - t0) * 1e3
     return measure_detections(detections, t_ns, calibration, court, method, params, timings,
                               frames=frames if exposure_us is not None else None, exposure_us=exposure_us,
-                              refine_half_window=refine_half_window)
+                              refine_half_window=refine_half_window, pool=pool)
 
 
 def measure_detections(
@@ -255,6 +257,7 @@ def measure_detections(
     frames: Sequence[np.ndarray] | None = None,
     exposure_us: float | Sequence[float] | None = None,
     refine_half_window: int | None = None,
+    pool: Any = None,
 ) -> Measurement:
     from appliance.analysis.tracker import TrackerParams, candidate_tracks
 
@@ -275,7 +278,7 @@ def measure_detections(
         t1 = time.perf_counter()
         K = np.asarray(calibration.K, float)
         ball = refine_track(frames, ball, exposure_us, float(K[0, 0]), (float(K[0, 2]), float(K[1, 2])),
-                            half_window=refine_half_window)
+                            half_window=refine_half_window, pool=pool)
         timings["refine"] = (time.perf_counter() - t1) * 1e3
     return measure_track(ball.points, calibration, court, method, params, timings)
 
@@ -327,10 +330,11 @@ def measure_clip(
     model_path: str | None = None,
     threads: int = 1,
     exposure_us: float | Sequence[float] | Callable[[np.ndarray], float | Sequence[float] | None] | None = None,
+    pool: Any = None,
 ) -> tuple[Measurement, list[np.ndarray]]:
     """Decode and measure a clip; returns the measurement and the frames (for the report).
     `exposure_us` as measure_frames', or a function of the decoded frame times (ns) that gives
-    them (the clip's index knows each frame's shutter, matched by time)."""
+    them (the clip's index knows each frame's shutter, matched by time); `pool` as measure_frames'."""
     timings: dict[str, float] = {}
     t0 = time.perf_counter()
     frames, t_ns = decode_clip(path)
@@ -338,6 +342,6 @@ def measure_clip(
     if callable(exposure_us):
         exposure_us = exposure_us(t_ns)
     m = measure_frames(frames, t_ns, calibration, court, method, detector, params, model_path, threads, timings,
-                       exposure_us=exposure_us)
+                       exposure_us=exposure_us, pool=pool)
     m.timings_ms["total"] = (time.perf_counter() - t0) * 1e3
     return m, frames

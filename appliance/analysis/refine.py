@@ -23,6 +23,7 @@ from appliance.errors import UsageError
 from appliance.log import log_event
 
 if TYPE_CHECKING:  # the tracker imports the detector, which imports this module
+    from appliance.analysis.fitpool import FitPool
     from appliance.analysis.tracker import Track, TrackPoint
 
 log = logging.getLogger("courtside.analysis.refine")
@@ -371,12 +372,37 @@ def fit_sphere(
     centres by up to ~1 px on balls lit from above and seen from above. `shadow` adds the ball's
     shadow on the court (near the bounce).
     """
+    p = params or SphereFitParams()
+    data = _patch_data(frames, index, u0, v0, r0, (float(blur_uv[0]), float(blur_uv[1])), p.margin_px, geom)
+    return fit_patch(FitJob(data, u0, v0, r0, (float(blur_uv[0]), float(blur_uv[1])), fit_blur, fix_radius, p, geom,
+                            shadow, light))
+
+
+@dataclass(frozen=True)
+class FitJob:
+    """One fit_sphere call with its pixels cut out (_patch_data): what a worker process needs."""
+
+    data: tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray] | None
+    u0: float
+    v0: float
+    r0: float
+    blur_uv: tuple[float, float]
+    fit_blur: bool
+    fix_radius: bool
+    params: SphereFitParams
+    geom: OutlineGeometry
+    shadow: bool
+    light: np.ndarray | None
+
+
+def fit_patch(job: FitJob) -> SphereFit:
+    """fit_sphere on pixels already cut out of the frames."""
     from scipy.optimize import least_squares
 
-    p = params or SphereFitParams()
-    bu, bv = float(blur_uv[0]), float(blur_uv[1])
+    data, u0, v0, r0, p, geom = job.data, job.u0, job.v0, job.r0, job.params, job.geom
+    fit_blur, fix_radius, shadow, light = job.fit_blur, job.fix_radius, job.shadow, job.light
+    bu, bv = job.blur_uv
     fail = SphereFit(u0, v0, r0, bu, bv, float("inf"), 0.0, False)
-    data = _patch_data(frames, index, u0, v0, r0, (bu, bv), p.margin_px, geom)
     if data is None:
         return fail
     xs, ys, d, bg = data
@@ -499,6 +525,7 @@ def refine_track(
     params: SphereFitParams | None = None,
     half_window: int | None = None,
     around_frame: int | None = None,
+    pool: "FitPool | None" = None,
 ) -> "Track":
     """The track with each point's centre and radius from a moving-sphere fit (fit_sphere).
 
@@ -514,6 +541,9 @@ def refine_track(
     `around_frame` (default: bounce_frame(track), where the motion breaks): the centres there
     decide the contact, and a point costs ~25 ms (two fits), so a ball seen for the whole 3 s window would
     otherwise take seconds. None refines every point.
+
+    `pool` (fitpool.FitPool) runs the independent per-point fits on several processes; the result
+    is the same as without it.
     """
     p = params or SphereFitParams()
     pts = sorted(track.points, key=lambda q: q.t_ns)
@@ -533,18 +563,32 @@ def refine_track(
     blurs = _blur_vectors(pts, exp_s)  # from all points: a window's end still has both neighbours
     sel = [k for k, keep in enumerate(inside) if keep]
     geoms = [OutlineGeometry.at(pts[k].u, pts[k].v, focal_px, principal_px) for k in sel]
-    first: list[SphereFit | None] = []
+    run = map if pool is None else pool.map
+
+    def job(k: int, g: OutlineGeometry, u: float, v: float, r: float, blur: tuple[float, float], **kw: object) -> FitJob:
+        data = _patch_data(frames, pts[k].frame, u, v, r, blur, p.margin_px, g)
+        return FitJob(data, u, v, r, blur, kw.get("fit_blur", False), kw.get("fix_radius", False), p, g,  # type: ignore[arg-type]
+                      kw.get("shadow", False), kw.get("light"))  # type: ignore[arg-type]
+
     low = {k: abs(pts[k].frame - centre) <= p.shadow_frames for k in sel}  # the shadow may meet the ball
+    # First pass: centre and free radius on every radius_every-th point and near the bounce (there
+    # also with the shadow). The fits are independent: `pool` may run them on other cores.
+    todo: list[tuple[int, bool]] = []  # (j, with shadow)
+    jobs: list[FitJob] = []
     for j, (k, g) in enumerate(zip(sel, geoms)):
-        q, (bu, bv, free) = pts[k], blurs[k]
         if not (low[k] or j % p.radius_every == 0 or j == len(sel) - 1):
-            first.append(None)  # its radius comes from the smoothed neighbours
-            continue
-        f = fit_sphere(frames, q.frame, q.u, q.v, max(q.radius_px, 1.0) * p.radius_gain, (bu, bv),
-                       fit_blur=free, params=p, geom=g)
-        if low[k]:
-            fs = fit_sphere(frames, q.frame, q.u, q.v, max(q.radius_px, 1.0) * p.radius_gain, (bu, bv),
-                            fit_blur=free, params=p, geom=g, shadow=True)
+            continue  # its radius comes from the smoothed neighbours
+        q, (bu, bv, free) = pts[k], blurs[k]
+        for with_shadow in ((False, True) if low[k] else (False,)):
+            todo.append((j, with_shadow))
+            jobs.append(job(k, g, q.u, q.v, max(q.radius_px, 1.0) * p.radius_gain, (bu, bv), fit_blur=free,
+                            shadow=with_shadow))
+    done = dict(zip(todo, run(fit_patch, jobs)))
+    first: list[SphereFit | None] = []
+    for j, k in enumerate(sel):
+        f = done.get((j, False))
+        if f is not None and low[k]:
+            fs = done[(j, True)]
             # the shadow's 3 parameters must earn their place (or a shaded underside, a textured
             # court pass for one): a clear share of the residual, not a sliver of a large sum
             low[k] = f.ok and fs.ok and fs.rms**2 < (1.0 - p.shadow_gain) * f.rms**2
@@ -557,24 +601,30 @@ def refine_track(
     t_s = np.array([pts[k].t_ns for k in sel], float) * 1e-9
     r_first = np.array([f.radius_px if f is not None else np.nan for f in first], float)
     radius = _smooth_radius(t_s, r_first, ok)  # NaN for a point without its own fit when too few fits to smooth
-    out = list(pts)
-    refined = 0
+    # Second pass: the centre again with the smoothed radius (and the clip's light).
+    todo2: list[int] = []
+    jobs = []
     for k, f, r, g in zip(sel, first, radius, geoms):
         q = pts[k]
         if f is None:  # no free-radius fit: start from the detection with the track's radius
             if not np.isfinite(r):
                 continue
             bu, bv, free = blurs[k]
-            s = fit_sphere(frames, q.frame, q.u, q.v, float(r), (bu, bv), fit_blur=free, fix_radius=True, params=p, geom=g,
-                           light=light)
+            jobs.append(job(k, g, q.u, q.v, float(r), (bu, bv), fit_blur=free, fix_radius=True, light=light))
         elif not f.ok:
             continue
         else:
-            s = fit_sphere(frames, q.frame, f.u, f.v, float(r), (f.blur_u_px, f.blur_v_px), fix_radius=True, params=p, geom=g,
-                           shadow=low[k], light=light)
+            jobs.append(job(k, g, f.u, f.v, float(r), (f.blur_u_px, f.blur_v_px), fix_radius=True, shadow=low[k],
+                            light=light))
+        todo2.append(k)
+    out = list(pts)
+    refined = 0
+    r_of = dict(zip(sel, radius))
+    for k, s in zip(todo2, run(fit_patch, jobs)):
+        q = pts[k]
         if s.ok and math.hypot(s.u - q.u, s.v - q.v) <= p.max_shift_px:
             refined += 1
-            out[k] = dataclasses.replace(q, u=s.u, v=s.v, radius_px=float(r))
+            out[k] = dataclasses.replace(q, u=s.u, v=s.v, radius_px=float(r_of[k]))
     log_event(log, "refine_track", level=logging.DEBUG, points=len(pts), fitted=len(sel), refined=refined)
     return dataclasses.replace(track, points=out)
 

@@ -9,6 +9,7 @@ in the supervisor, where it can be reported and a job cancelled); results come b
 
 from __future__ import annotations
 
+import atexit
 import logging
 import multiprocessing as mp
 import os
@@ -37,6 +38,9 @@ class AnalysisJob:
 
 
 def _child_main(cfg: Config, jobs: "mp.Queue[Any]", results: "mp.Queue[Any]", nice: int) -> None:
+    from appliance.analysis.fitpool import die_with_parent
+
+    die_with_parent()  # not a daemonic process (it starts the fit workers): it must not outlive us
     try:
         os.nice(nice)
     except OSError:
@@ -107,7 +111,9 @@ class AnalysisWorker:
         try:
             self._proc = self._ctx.Process(
                 target=_child_main, args=(self.cfg, self._jobs, self._results, self.cfg.analysis.nice),
-                name="courtside-analysis", daemon=True,
+                # Not daemonic: a daemonic process may not start the refinement's worker processes.
+                # stop() ends it (registered at exit too), and it dies with us (die_with_parent).
+                name="courtside-analysis", daemon=False,
             )
             self._proc.start()
         finally:
@@ -116,6 +122,7 @@ class AnalysisWorker:
         if self._reader is None:
             self._reader = threading.Thread(target=self._read, name="analysis-results", daemon=True)
             self._reader.start()
+            atexit.register(self.stop)  # before multiprocessing's exit hook joins the child
         log_event(log, "analysis_worker_started", pid=self._proc.pid, nice=self.cfg.analysis.nice)
 
     def submit(self, job: AnalysisJob) -> None:

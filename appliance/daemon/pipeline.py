@@ -42,6 +42,15 @@ def _calibration(cam: CameraConfig) -> Any:
     return _calibrations[cam.calibration][1]
 
 
+def _get_pool(cfg: Config) -> Any:
+    """The worker processes of the track refinement (analysis.fit_processes), shared by triggers."""
+    if not cfg.analysis.refine_track or cfg.analysis.fit_processes == 1:
+        return None
+    from appliance.analysis.fitpool import shared_pool
+
+    return shared_pool(cfg.analysis.fit_processes)
+
+
 def _get_detector(cfg: Config) -> Any:
     global _detector
     if _detector is None:
@@ -59,6 +68,9 @@ def warm_up(cfg: Config) -> None:
     from appliance.recording import reader  # noqa: F401
 
     t0 = time.perf_counter()
+    pool = _get_pool(cfg)
+    if pool is not None:
+        pool.warm_up()
     try:
         _get_detector(cfg)
     except ModelError as exc:
@@ -116,7 +128,8 @@ def _measure_camera(cfg: Config, cam: CameraConfig, job: AnalysisJob, detector: 
     cal = _calibration(cam)
     court = CourtGeometry.from_config(cfg.court)
     exposures = _usable_exposures(exposure_us) if cfg.analysis.refine_track else None
-    m = measure_window(frames, t_ns, exposures, cal, court, cfg.analysis.method, detector(), job.t_trigger_ns, timings)
+    m = measure_window(frames, t_ns, exposures, cal, court, cfg.analysis.method, detector(), job.t_trigger_ns, timings,
+                       pool=_get_pool(cfg))
     out["refined"] = "refine" in timings
     timings["total"] = (time.perf_counter() - t0) * 1e3
     out.update(m.to_json())
@@ -128,7 +141,8 @@ def _measure_camera(cfg: Config, cam: CameraConfig, job: AnalysisJob, detector: 
 
 
 def measure_window(frames: list[np.ndarray], t_ns: list[int], exposure_us: list[float] | None, cal: Any,
-                   court: Any, method: str, detector: Any, t_press_ns: int, timings: dict[str, float]) -> Any:
+                   court: Any, method: str, detector: Any, t_press_ns: int, timings: dict[str, float],
+                   pool: Any = None) -> Any:
     """Measure a trigger's window with the call on the last bounce before the press.
 
     The window runs on after the press (to see the ball leave), and a rally's next bounce often
@@ -143,7 +157,7 @@ def measure_window(frames: list[np.ndarray], t_ns: list[int], exposure_us: list[
     detections = detector.detect(frames)
     timings["detect"] = (time.perf_counter() - t0) * 1e3
     m = measure_detections(detections, t_ns, cal, court, method, None, timings,
-                           frames=frames if exposure_us is not None else None, exposure_us=exposure_us)
+                           frames=frames if exposure_us is not None else None, exposure_us=exposure_us, pool=pool)
     later = [b for b in m.bounces if b.t_ns > t_press_ns]
     if not later or (m.bounce is not None and m.bounce.t_ns <= t_press_ns):
         return m
@@ -152,7 +166,7 @@ def measure_window(frames: list[np.ndarray], t_ns: list[int], exposure_us: list[
     again: dict[str, float] = {}
     m2 = measure_detections(detections[:cut], t_ns[:cut], cal, court, method, None, again,
                             frames=frames[:cut] if exposure_us is not None else None,
-                            exposure_us=None if exposure_us is None else exposure_us[:cut])
+                            exposure_us=None if exposure_us is None else exposure_us[:cut], pool=pool)
     timings["remeasure"] = sum(again.values())
     if m2.bounce is None or m2.bounce.t_ns > t_press_ns:
         return m

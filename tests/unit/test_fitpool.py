@@ -1,0 +1,105 @@
+"""fitpool: the refinement's fits on worker processes give exactly what they give in-process."""
+
+from __future__ import annotations
+
+import multiprocessing
+
+import pytest
+
+from appliance.analysis.fitpool import FitPool, shared_pool
+from appliance.analysis.refine import refine_track
+from tests.unit.test_refine_track import _track, shaded_clip
+
+
+def _centres(track):
+    return [(p.frame, p.u, p.v, p.radius_px) for p in track.points]
+
+
+def test_refine_track_on_two_worker_processes_is_the_in_process_result():
+    frames, truth = shaded_clip(seed=6, shadow_at=5)
+    track = _track(truth, 4.0, seed=4)
+    alone = refine_track(frames, track, 2000.0)
+    pool = FitPool(2)
+    try:
+        pool.warm_up()
+        assert pool._executor is not None  # really on workers, not the fallback
+        pooled = refine_track(frames, track, 2000.0, pool=pool)
+    finally:
+        pool.close()
+    assert _centres(pooled) == _centres(alone)
+    assert _centres(alone) != _centres(track)  # the fits did move the points
+
+
+def test_map_keeps_the_order_of_the_jobs():
+    pool = FitPool(2)
+    try:
+        assert list(pool.map(abs, range(-40, 0))) == list(range(40, 0, -1))
+    finally:
+        pool.close()
+
+
+def test_one_process_maps_in_the_caller():
+    pool = FitPool(1)
+    assert list(pool.map(abs, [-1, -2])) == [1, 2]
+    assert pool._executor is None
+
+
+def _inside_daemonic(q):
+    pool = FitPool(2)
+    q.put(list(pool.map(abs, [-3, -4, -5])))
+
+
+def test_a_pool_that_cannot_start_falls_back_to_fitting_in_process():
+    # multiprocessing refuses children to a daemonic process: the fits still run, in-process
+    ctx = multiprocessing.get_context("spawn")
+    q = ctx.Queue()
+    p = ctx.Process(target=_inside_daemonic, args=(q,), daemon=True)
+    p.start()
+    try:
+        assert q.get(timeout=60) == [3, 4, 5]
+    finally:
+        p.join(10)
+    assert p.exitcode == 0
+
+
+def test_shared_pool_is_one_per_size():
+    assert shared_pool(2) is shared_pool(2)
+    assert shared_pool(1) is not shared_pool(2)
+
+
+def _pool_owner(q):
+    pool = FitPool(2)
+    pool.warm_up()
+    q.put([p.pid for p in pool._executor._processes.values()])
+    import time
+
+    time.sleep(60)  # killed by the test long before
+
+
+def _alive(pid: int) -> bool:
+    import os
+
+    try:
+        with open(f"/proc/{pid}/stat") as f:
+            return f.read().split(") ")[1][0] != "Z"  # a zombie has ended
+    except FileNotFoundError:
+        return False
+
+
+def test_workers_end_when_the_process_that_started_them_is_killed():
+    import os
+    import signal
+    import time
+
+    ctx = multiprocessing.get_context("spawn")
+    q = ctx.Queue()
+    owner = ctx.Process(target=_pool_owner, args=(q,))
+    owner.start()
+    workers = q.get(timeout=60)
+    assert len(workers) == 2 and all(_alive(p) for p in workers)
+    os.kill(owner.pid, signal.SIGKILL)
+    owner.join(10)
+    deadline = time.monotonic() + 10
+    while any(_alive(p) for p in workers) and time.monotonic() < deadline:
+        time.sleep(0.1)
+    assert not any(_alive(p) for p in workers)
