@@ -1,6 +1,11 @@
 """Trigger to verdict for a 3 s 720p50 window (150 frames): decode + detect + track + fit, split by
 stage, p95 over repeats (target ≤ 1.0 s on the 2-core machine). Baseline in the same run: the
-same pipeline with paper 001's 2D fit (begira2d) in place of the ballistic fit."""
+same pipeline with paper 001's 2D fit (begira2d) in place of the ballistic fit.
+
+As in the daemon: the detector works on the frames while they decode (decode and detect overlap,
+so their times add up to more than the stage takes), and the track refinement's fits run on the
+fit pool's worker processes (one per core), started before the timed runs as the daemon starts
+them with its analysis process."""
 
 from __future__ import annotations
 
@@ -12,7 +17,7 @@ from pathlib import Path
 
 import numpy as np
 
-REPEATS = 5
+REPEATS = 10
 
 
 def _write_clip(path: Path, seed: int) -> tuple[object, object]:
@@ -45,6 +50,7 @@ def _write_clip(path: Path, seed: int) -> tuple[object, object]:
 
 def main() -> int:
     logging.disable(logging.INFO)
+    from appliance.config import RecordingConfig
     from appliance.analysis.measure import CourtGeometry, measure_clip
     from appliance.errors import CourtsideError
 
@@ -55,6 +61,10 @@ def main() -> int:
     except CourtsideError as exc:
         print(f"bench_measure: skipped: {exc}")
         return 1
+    from appliance.analysis.fitpool import shared_pool
+
+    pool = shared_pool(0)
+    pool.warm_up()
     court = CourtGeometry(line_width_mm=50.0, ball_diameter_mm=63.0)
     with tempfile.TemporaryDirectory() as d:
         clip = Path(d) / "window.ts"
@@ -62,8 +72,9 @@ def main() -> int:
         # it gives up on early would time less work than a trigger costs. Seeds tried are printed.
         for seed in range(7, 17):
             world, cal = _write_clip(clip, seed)
+            clip_mb = clip.stat().st_size / 1e6
             exposure_us = float(world.config.exposure_us)
-            m, _ = measure_clip(clip, cal, court, method="ballistic", detector=detector, exposure_us=exposure_us)
+            m, _ = measure_clip(clip, cal, court, method="ballistic", detector=detector, exposure_us=exposure_us, pool=pool)
             if m.bounce is not None:
                 break
             print(f"seed {seed}: {m.verdict} ({m.reason}); next seed")
@@ -73,13 +84,15 @@ def main() -> int:
             runs = []
             for _ in range(REPEATS):
                 t0 = time.perf_counter()
-                m, _ = measure_clip(clip, cal, court, method=method, detector=detector, exposure_us=exposure_us)
+                m, _ = measure_clip(clip, cal, court, method=method, detector=detector, exposure_us=exposure_us, pool=pool)
                 runs.append(((time.perf_counter() - t0) * 1e3, m))
             rows[method] = runs
-    print(f"window: begira seed {seed}, 150 frames 1280x720, truth {truth:+.1f} mm from the line")
+    print(f"window: begira seed {seed}, 150 frames 1280x720, truth {truth:+.1f} mm from the line; "
+          f"recorder defaults (entropy {RecordingConfig().entropy}), {clip_mb:.1f} MB; fit pool {pool.processes} processes")
     for method, runs in rows.items():
         total = np.array([r[0] for r in runs])
         stages = {k: np.median([r[1].timings_ms.get(k, 0.0) for r in runs]) for k in ("decode", "detect", "track", "refine", "fit", "verdict")}
+        stages["decode+detect"] = np.median([r[0] - sum(r[1].timings_ms.get(k, 0.0) for k in ("track", "refine", "fit", "verdict")) for r in runs])
         m = runs[-1][1]
         print(f"{method:10s} trigger-to-verdict 150 frames 720p50: p95 {np.percentile(total, 95):.0f} ms, median {np.median(total):.0f} ms "
               f"({', '.join(f'{k} {v:.0f}' for k, v in stages.items())} ms) -> {m.verdict}"

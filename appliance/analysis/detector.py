@@ -101,36 +101,14 @@ class BallDetector:
         Frames are consecutive grey images (h, w) uint8; at least 3 are needed for motion.
         """
         gray = _check_frames(frames)
-        h, w = gray[0].shape
-        x0, y0, x1, y1 = _roi_bounds(roi, w, h)
-        proposals = propose(gray, (x0, y0, x1, y1), self.params)
-        crops, owners = _gather_crops(gray, proposals)
-        hits = self._run_model(crops, owners)
-        out: list[list[Detection]] = []
-        for i in range(len(gray)):
-            dets: list[Detection] = []
-            for u, v, score in _merge(hits.get(i, []), self.params.merge_px):
-                if not (x0 <= u < x1 and y0 <= v < y1):
-                    continue
-                r = refine_center(gray, i, u, v, min_snr=self.params.min_snr)
-                if r is None:
-                    continue  # the net saw a ball the pixels do not support
-                if self.params.centre == "net" or (r.u - u) ** 2 + (r.v - v) ** 2 > self.params.max_refine_shift_px**2:
-                    # The blob around the hit is not the ball alone (a shadow, a line, a limb
-                    # touching it): the net's own centre is the better one; keep the radius.
-                    dets.append(Detection(frame=i, u=u, v=v, radius_px=r.radius_px, score=score))
-                else:
-                    dets.append(Detection(frame=i, u=r.u, v=r.v, radius_px=r.radius_px, score=score))
-            out.append(dets)
-        log_event(
-            log,
-            "detect",
-            level=logging.DEBUG,
-            frames=len(gray),
-            proposals=sum(len(p) for p in proposals),
-            detections=sum(len(d) for d in out),
-        )
-        return out
+        stream = self.stream(roi)
+        for g in gray:
+            stream.push(g)
+        return stream.finish()
+
+    def stream(self, roi: tuple[int, int, int, int] | None = None) -> "DetectionStream":
+        """detect() a frame at a time, for frames still being decoded (DetectionStream)."""
+        return DetectionStream(self, roi)
 
     def propose(self, gray: Sequence[np.ndarray], bounds: tuple[int, int, int, int]) -> list[list[tuple[float, float]]]:
         return propose(gray, bounds, self.params)
@@ -139,12 +117,16 @@ class BallDetector:
     def _run_model(self, crops: np.ndarray, owners: list[tuple[int, int, int]]) -> dict[int, list[tuple[float, float, float]]]:
         """Hits (u, v, score) per frame from the heatmaps of all crops."""
         hits: dict[int, list[tuple[float, float, float]]] = {}
+        for s in range(0, len(owners), self.params.batch):
+            self._batch_hits(crops[s : s + self.params.batch], owners[s : s + self.params.batch], hits)
+        return hits
+
+    def _batch_hits(self, crops: np.ndarray, owners: Sequence[tuple[int, int, int]],
+                    hits: dict[int, list[tuple[float, float, float]]]) -> None:
+        """The network on one batch of crops; its hits appended to `hits` (per frame, crop order)."""
         if len(owners) == 0:
-            return hits
-        p = self.params
-        maps = np.concatenate(
-            [self._session.run(None, {self._input: crops[s : s + p.batch]})[0] for s in range(0, len(owners), p.batch)]
-        )
+            return
+        maps = self._session.run(None, {self._input: crops})[0]
         prob = 1.0 / (1.0 + np.exp(-maps[:, 0]))
         # Local maxima of each heatmap (3×3) above the threshold.
         padded = np.pad(prob, ((0, 0), (1, 1), (1, 1)), constant_values=0.0)
@@ -152,42 +134,127 @@ class BallDetector:
         neigh = np.max(
             np.stack([padded[:, dy : dy + gh, dx : dx + gw] for dy in range(3) for dx in range(3)]), axis=0
         )
-        cand = np.argwhere((prob >= neigh) & (prob >= p.score_threshold))
+        cand = np.argwhere((prob >= neigh) & (prob >= self.params.score_threshold))
         for c, gy, gx in cand:
             frame, ox, oy = owners[c]
             u = ox + (gx + float(maps[c, 1, gy, gx])) * STRIDE - 0.5
             v = oy + (gy + float(maps[c, 2, gy, gx])) * STRIDE - 0.5
             hits.setdefault(frame, []).append((u, v, float(prob[c, gy, gx])))
-        return hits
+
+
+class DetectionStream:
+    """BallDetector.detect() fed one frame at a time: proposals and crops of frame i as soon as
+    frame i+1 is in, the network on every full batch of crops, the sub-pixel refinement (which
+    looks at frames on both sides, mirrored at the window's end) once the window is complete. The
+    batches are the ones a whole-window detect() makes, so the result is the same; the work is done
+    while the decoder, on the other core, produces the next frames."""
+
+    def __init__(self, detector: BallDetector, roi: tuple[int, int, int, int] | None = None) -> None:
+        self._det = detector
+        self._roi = roi
+        self.gray: list[np.ndarray] = []
+        self._bounds: tuple[int, int, int, int] = (0, 0, 0, 0)
+        self._proposer: _Proposer | None = None
+        self._crops: list[np.ndarray] = []
+        self._owners: list[tuple[int, int, int]] = []
+        self._hits: dict[int, list[tuple[float, float, float]]] = {}
+        self._proposals = 0
+
+    def push(self, frame: np.ndarray) -> None:
+        g = _check_frames([frame])[0]
+        if self.gray and g.shape != self.gray[0].shape:
+            raise UsageError("frames differ in size", hint="pass frames of one camera")
+        self.gray.append(g)
+        if self._proposer is None:
+            h, w = g.shape
+            self._bounds = _roi_bounds(self._roi, w, h)
+            self._proposer = _Proposer(self._bounds, self._det.params)
+        if len(self.gray) >= 2:
+            i = len(self.gray) - 2
+            self._take(i, self._proposer.frame(self.gray, i, last=False))
+
+    def _take(self, i: int, props: list[tuple[float, float]]) -> None:
+        self._proposals += len(props)
+        for u, v in props:
+            ox, oy = int(round(u)) - CROP // 2, int(round(v)) - CROP // 2
+            self._crops.append(crop_stack(self.gray, i, ox, oy))
+            self._owners.append((i, ox, oy))
+        batch = self._det.params.batch
+        while len(self._crops) >= batch:
+            self._det._batch_hits(np.stack(self._crops[:batch]), self._owners[:batch], self._hits)
+            del self._crops[:batch], self._owners[:batch]
+
+    def finish(self) -> list[list[Detection]]:
+        """The detections of every frame pushed (the window ends here)."""
+        if not self.gray or self._proposer is None:
+            raise UsageError("no frames to detect in", hint="pass the decoded frames of the clip")
+        gray, p = self.gray, self._det.params
+        self._take(len(gray) - 1, self._proposer.frame(gray, len(gray) - 1, last=True))
+        if self._crops:
+            self._det._batch_hits(np.stack(self._crops), self._owners, self._hits)
+            self._crops, self._owners = [], []
+        x0, y0, x1, y1 = self._bounds
+        out: list[list[Detection]] = []
+        for i in range(len(gray)):
+            dets: list[Detection] = []
+            for u, v, score in _merge(self._hits.get(i, []), p.merge_px):
+                if not (x0 <= u < x1 and y0 <= v < y1):
+                    continue
+                r = refine_center(gray, i, u, v, min_snr=p.min_snr)
+                if r is None:
+                    continue  # the net saw a ball the pixels do not support
+                if p.centre == "net" or (r.u - u) ** 2 + (r.v - v) ** 2 > p.max_refine_shift_px**2:
+                    # The blob around the hit is not the ball alone (a shadow, a line, a limb
+                    # touching it): the net's own centre is the better one; keep the radius.
+                    dets.append(Detection(frame=i, u=u, v=v, radius_px=r.radius_px, score=score))
+                else:
+                    dets.append(Detection(frame=i, u=r.u, v=r.v, radius_px=r.radius_px, score=score))
+            out.append(dets)
+        log_event(log, "detect", level=logging.DEBUG, frames=len(gray), proposals=self._proposals,
+                  detections=sum(len(d) for d in out))
+        return out
 
 
 def propose(
     gray: Sequence[np.ndarray], bounds: tuple[int, int, int, int], params: DetectorParams | None = None
 ) -> list[list[tuple[float, float]]]:
     """Per frame, full-resolution centres of the strongest moving blobs inside bounds."""
-    p = params or DetectorParams()
-    x0, y0, x1, y1 = bounds
+    pr = _Proposer(bounds, params or DetectorParams())
     n = len(gray)
-    pool = np.ones((SCALE, SCALE), np.uint8)
-    nms2 = (p.proposal_nms_px / SCALE) ** 2
-    out: list[list[tuple[float, float]]] = []
-    # |frame i − frame i+1| serves frames i and i+1: computed once (one full-res pass saved per frame)
-    nxt_diff: np.ndarray | None = None
-    prev_diff: np.ndarray | None = None
-    for i in range(n):
+    return [pr.frame(gray, i, last=i == n - 1) for i in range(n)]
+
+
+class _Proposer:
+    """propose() a frame at a time: frame i needs frames i−1, i and i+1 (the last frame: i−2)."""
+
+    def __init__(self, bounds: tuple[int, int, int, int], params: DetectorParams) -> None:
+        self.bounds, self.p = bounds, params
+        self._pool = np.ones((SCALE, SCALE), np.uint8)
+        # |frame i − frame i+1| serves frames i and i+1: computed once (one full-res pass saved per frame)
+        self._prev_diff: np.ndarray | None = None
+
+    def frame(self, gray: Sequence[np.ndarray], i: int, last: bool) -> list[tuple[float, float]]:
+        """Proposals of frame i, called for i = 0, 1, … in turn; `last`: no frame follows it."""
+        p = self.p
+        x0, y0, x1, y1 = self.bounds
+        nms2 = (p.proposal_nms_px / SCALE) ** 2
         cur = gray[i]
-        if i + 1 < n:
+        nxt_diff: np.ndarray | None = None
+        if not last:
             nxt_diff = cv2.absdiff(cur, gray[i + 1])
             d_b = nxt_diff
         else:
             d_b = cv2.absdiff(cur, gray[max(i - 2, 0)])
-        d_a = prev_diff if i > 0 and prev_diff is not None else (d_b if i + 1 < n else cv2.absdiff(cur, gray[min(i + 1, n - 1)]))
-        prev_diff = nxt_diff
+        if i > 0 and self._prev_diff is not None:
+            d_a = self._prev_diff
+        else:
+            d_a = d_b if not last else cv2.absdiff(cur, gray[i])  # a lone frame: no motion
+        self._prev_diff = nxt_diff
         # Moving in both directions: the ball's current footprint, not its ghosts. Differences at
         # full resolution (a 2 px ball vanishes in a 1/4 image), box-blurred against noise, then
         # max-pooled to 1/4 resolution where peaks are cheap to find.
         m = cv2.blur(cv2.min(d_a, d_b), (p.blur_px, p.blur_px))
-        low = cv2.dilate(m, pool)[SCALE // 2 :: SCALE, SCALE // 2 :: SCALE].astype(np.float32)
+        low = cv2.dilate(m, self._pool)[SCALE // 2 :: SCALE, SCALE // 2 :: SCALE].astype(np.float32)
         noise = float(np.median(low)) + 0.5
         # Centre-surround: a small isolated blob outranks the edge of a moving body.
         score = low - cv2.blur(low, (9, 9))
@@ -205,8 +272,7 @@ def propose(
             chosen.append((xf, yf))
             if len(chosen) >= p.max_proposals:
                 break
-        out.append(chosen)
-    return out
+        return chosen
 
 
 def _check_frames(frames: Sequence[np.ndarray]) -> list[np.ndarray]:

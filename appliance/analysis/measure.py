@@ -8,10 +8,12 @@ can fail on real footage ends in a NO_BOUNCE with a reason, or a typed error wit
 from __future__ import annotations
 
 import logging
+import queue
+import threading
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Callable, Sequence
+from typing import Any, Callable, Iterable, Iterator, Sequence, TypeVar
 
 import numpy as np
 
@@ -283,18 +285,105 @@ def measure_detections(
     return measure_track(ball.points, calibration, court, method, params, timings)
 
 
+# --------------------------------------------------------------------------- decode ∥ detect
+T = TypeVar("T")
+_END = object()
+
+
+@dataclass(frozen=True)
+class _Failed:
+    error: BaseException
+
+
+class _WholeWindow:
+    """The stream of a detector that only has detect(frames): it runs on the finished window."""
+
+    def __init__(self, detector: Any) -> None:
+        self._detector, self._frames = detector, []  # type: ignore[var-annotated]
+
+    def push(self, frame: np.ndarray) -> None:
+        self._frames.append(frame)
+
+    def finish(self) -> list[list[Any]]:
+        return self._detector.detect(self._frames)
+
+
+def detect_while_decoding(items: Iterable[T], detector: Any, gray_of: Callable[[T], np.ndarray],
+                          timings: dict[str, float], decode_key: str = "decode",
+                          check_first: Callable[[np.ndarray], None] | None = None,
+                          ) -> tuple[list[T], list[list[Any]]]:
+    """Run `items` (a decoder's frames) on a thread and detect each frame as it arrives
+    (BallDetector.stream): the decoder and the detector share the cores instead of taking turns.
+    Returns the items and the detections, the same as detecting the finished list. Whatever the
+    decoder or `check_first` (called with the first frame, e.g. to refuse a calibration of
+    another image size before any work) raises is raised here, and the decoder is stopped.
+    timings: `decode_key` (the decoder's wall time) and `detect` (the detector's own time; the two
+    overlap)."""
+    q: "queue.Queue[Any]" = queue.Queue(maxsize=32)  # bounded: a stalled detector holds few frames
+    stop = threading.Event()
+    t0 = time.perf_counter()
+
+    def produce() -> None:
+        it = iter(items)
+        try:
+            for item in it:
+                if stop.is_set():
+                    break
+                q.put(item)
+        except BaseException as exc:  # handed to the consumer, raised there
+            q.put(_Failed(exc))
+        finally:
+            close = getattr(it, "close", None)
+            if close is not None:
+                close()  # a generator's finally (the reader's held segments) runs now
+            timings[decode_key] = (time.perf_counter() - t0) * 1e3
+            q.put(_END)
+
+    thread = threading.Thread(target=produce, name="decode", daemon=True)
+    thread.start()
+    stream = detector.stream() if hasattr(detector, "stream") else _WholeWindow(detector)
+    got: list[T] = []
+    busy = 0.0
+    error: BaseException | None = None
+    try:
+        while True:
+            item = q.get()
+            if item is _END:
+                break
+            if isinstance(item, _Failed):
+                error = item.error
+                continue
+            gray = gray_of(item)
+            if not got and check_first is not None:
+                check_first(gray)
+            got.append(item)
+            t1 = time.perf_counter()
+            stream.push(gray)
+            busy += time.perf_counter() - t1
+    except BaseException:
+        stop.set()
+        while q.get() is not _END:  # let the decoder finish its put and stop
+            pass
+        raise
+    finally:
+        thread.join()
+    if error is not None:
+        raise error
+    t1 = time.perf_counter()
+    detections = stream.finish() if got else []
+    timings["detect"] = (busy + time.perf_counter() - t1) * 1e3
+    return got, detections
+
+
 # --------------------------------------------------------------------------- clips
-def decode_clip(path: str | Path) -> tuple[list[np.ndarray], np.ndarray]:
-    """Gray frames and their times (ns, from the PTS) of a TS clip."""
+def _iter_clip(p: Path) -> Iterator[tuple[np.ndarray, int]]:
+    """(gray frame, t_ns from the PTS) of a TS clip in decode order; a clip that breaks off after
+    some frames ends there with a warning."""
     import av
 
-    p = Path(path)
-    if not p.exists():
-        raise ClipError(f"no clip at {p}", hint="give the path of a .ts clip (courtside clip cuts one)")
-    frames: list[np.ndarray] = []
-    times: list[int] = []
     from appliance.recording.reader import DECODE_THREADS, luma
 
+    n = 0
     try:
         with av.open(str(p)) as container:
             if not container.streams.video:
@@ -306,18 +395,34 @@ def decode_clip(path: str | Path) -> tuple[list[np.ndarray], np.ndarray]:
                 if frame.pts is None:
                     continue
                 # the Y plane is the gray image: no colour conversion (half the decode time)
-                frames.append(luma(frame) if frame.format.name in ("yuv420p", "yuvj420p", "gray") else frame.to_ndarray(format="gray"))
-                times.append(int(round(float(frame.pts * tb) * 1e9)))
+                gray = luma(frame) if frame.format.name in ("yuv420p", "yuvj420p", "gray") else frame.to_ndarray(format="gray")
+                n += 1
+                yield gray, int(round(float(frame.pts * tb) * 1e9))
     except ClipError:
         raise
     except (av.error.FFmpegError, OSError, ValueError) as exc:
-        if not frames:
+        if not n:
             raise ClipError(f"cannot decode {p}: {exc}", hint="the file is not a playable video; cut the clip again") from exc
-        log_event(log, "clip_truncated", path=str(p), frames=len(frames), error=str(exc), level=logging.WARNING)
-    if not frames:
+        log_event(log, "clip_truncated", path=str(p), frames=n, error=str(exc), level=logging.WARNING)
+    if not n:
         raise ClipError(f"{p} holds no decodable frame", hint="the clip may be empty or corrupt; cut it again")
-    order = np.argsort(times, kind="stable")
-    return [frames[i] for i in order], np.array(times, np.int64)[order]
+
+
+def _clip_path(path: str | Path) -> Path:
+    p = Path(path)
+    if not p.exists():
+        raise ClipError(f"no clip at {p}", hint="give the path of a .ts clip (courtside clip cuts one)")
+    return p
+
+
+def _in_time_order(pairs: Sequence[tuple[np.ndarray, int]]) -> tuple[list[np.ndarray], np.ndarray]:
+    order = np.argsort([t for _, t in pairs], kind="stable")
+    return [pairs[i][0] for i in order], np.array([pairs[i][1] for i in order], np.int64)
+
+
+def decode_clip(path: str | Path) -> tuple[list[np.ndarray], np.ndarray]:
+    """Gray frames and their times (ns, from the PTS) of a TS clip."""
+    return _in_time_order(list(_iter_clip(_clip_path(path))))
 
 
 def measure_clip(
@@ -337,11 +442,21 @@ def measure_clip(
     them (the clip's index knows each frame's shutter, matched by time); `pool` as measure_frames'."""
     timings: dict[str, float] = {}
     t0 = time.perf_counter()
-    frames, t_ns = decode_clip(path)
-    timings["decode"] = (time.perf_counter() - t0) * 1e3
+    p = _clip_path(path)
+    if detector is None:
+        from appliance.analysis.detector import BallDetector
+
+        detector = BallDetector(model_path or None, threads=threads)
+    pairs, detections = detect_while_decoding(_iter_clip(p), detector, lambda pair: pair[0], timings,
+                                              check_first=lambda g: calibration.check_image_size(g.shape[1], g.shape[0]))
+    frames, t_ns = _in_time_order(pairs)
+    if np.any(np.diff([t for _, t in pairs]) < 0):  # decode order is not time order (B-frames): detect again in time order
+        t1 = time.perf_counter()
+        detections = detector.detect(frames)
+        timings["detect"] = (time.perf_counter() - t1) * 1e3
     if callable(exposure_us):
         exposure_us = exposure_us(t_ns)
-    m = measure_frames(frames, t_ns, calibration, court, method, detector, params, model_path, threads, timings,
-                       exposure_us=exposure_us, pool=pool)
+    m = measure_detections(detections, t_ns, calibration, court, method, params, timings,
+                           frames=frames if exposure_us is not None else None, exposure_us=exposure_us, pool=pool)
     m.timings_ms["total"] = (time.perf_counter() - t0) * 1e3
     return m, frames

@@ -99,8 +99,8 @@ def trajectory_samples(b: Any, ball_radius_mm: float, before_s: float = 0.6, aft
 
 
 def _measure_camera(cfg: Config, cam: CameraConfig, job: AnalysisJob, detector: Callable[[], Any]) -> dict[str, Any]:
-    from appliance.analysis.measure import CourtGeometry
-    from appliance.recording.reader import extract, wait_until_recorded
+    from appliance.analysis.measure import CourtGeometry, detect_while_decoding
+    from appliance.recording.reader import iter_extract, wait_until_recorded
 
     timings: dict[str, float] = {}
     t0 = time.perf_counter()
@@ -108,9 +108,17 @@ def _measure_camera(cfg: Config, cam: CameraConfig, job: AnalysisJob, detector: 
     t_to = job.t_trigger_ns + int(job.after_s * 1e9)
     recorded = wait_until_recorded(cfg.recording.dir, cam.name, t_to, job.after_s + RECORD_WAIT_EXTRA_S)
     timings["wait_recorded"] = (time.perf_counter() - t0) * 1e3
-    t1 = time.perf_counter()
-    decoded = extract(cfg.recording.dir, cam.name, t_from, t_to)
-    timings["extract"] = (time.perf_counter() - t1) * 1e3
+    # The window's frames are detected while they decode (the detection is the same either way).
+    # Without a calibration nothing is measured: the frames are only counted.
+    frames_in = iter_extract(cfg.recording.dir, cam.name, t_from, t_to)
+    if cam.calibration:
+        cal = _calibration(cam)
+        decoded, detections = detect_while_decoding(frames_in, detector(), lambda d: d.gray, timings, "extract",
+                                                    check_first=lambda g: cal.check_image_size(g.shape[1], g.shape[0]))
+    else:
+        t1 = time.perf_counter()
+        decoded, detections = list(frames_in), []
+        timings["extract"] = (time.perf_counter() - t1) * 1e3
     frames = [d.gray for d in decoded]
     t_ns = [int(d.record.t_ns) for d in decoded]
     # Each frame's own shutter, as the index recorded it (a console `shutter` applies mid-window):
@@ -125,11 +133,10 @@ def _measure_camera(cfg: Config, cam: CameraConfig, job: AnalysisJob, detector: 
     if not cam.calibration:
         out.update(verdict="NOT_CALIBRATED", reason=f"camera {cam.name} has no calibration", timings_ms=timings)
         return out
-    cal = _calibration(cam)
     court = CourtGeometry.from_config(cfg.court)
     exposures = _usable_exposures(exposure_us) if cfg.analysis.refine_track else None
     m = measure_window(frames, t_ns, exposures, cal, court, cfg.analysis.method, detector(), job.t_trigger_ns, timings,
-                       pool=_get_pool(cfg))
+                       pool=_get_pool(cfg), detections=detections)
     out["refined"] = "refine" in timings
     timings["total"] = (time.perf_counter() - t0) * 1e3
     out.update(m.to_json())
@@ -142,7 +149,7 @@ def _measure_camera(cfg: Config, cam: CameraConfig, job: AnalysisJob, detector: 
 
 def measure_window(frames: list[np.ndarray], t_ns: list[int], exposure_us: list[float] | None, cal: Any,
                    court: Any, method: str, detector: Any, t_press_ns: int, timings: dict[str, float],
-                   pool: Any = None) -> Any:
+                   pool: Any = None, detections: list[list[Any]] | None = None) -> Any:
     """Measure a trigger's window with the call on the last bounce before the press.
 
     The window runs on after the press (to see the ball leave), and a rally's next bounce often
@@ -153,9 +160,10 @@ def measure_window(frames: list[np.ndarray], t_ns: list[int], exposure_us: list[
 
     h, w = frames[0].shape[:2]
     cal.check_image_size(w, h)
-    t0 = time.perf_counter()
-    detections = detector.detect(frames)
-    timings["detect"] = (time.perf_counter() - t0) * 1e3
+    if detections is None:
+        t0 = time.perf_counter()
+        detections = detector.detect(frames)
+        timings["detect"] = (time.perf_counter() - t0) * 1e3
     m = measure_detections(detections, t_ns, cal, court, method, None, timings,
                            frames=frames if exposure_us is not None else None, exposure_us=exposure_us, pool=pool)
     later = [b for b in m.bounces if b.t_ns > t_press_ns]

@@ -122,3 +122,60 @@ def test_roi_limits_the_detections() -> None:
     assert all(not row for row in det.detect(clip.frames, roi=away))
     for row in det.detect(clip.frames, roi=(int(u) - 150, int(v) - 150, 300, 300)):
         assert all(int(u) - 150 <= d.u < int(u) + 150 and int(v) - 150 <= d.v < int(v) + 150 for d in row)
+
+
+def test_a_stream_of_frames_gives_the_whole_window_detection() -> None:
+    """Frames pushed one at a time while they decode: the proposals, the network's hits (in
+    batches cut where a whole-window run cuts them) and the detections of the finished list."""
+    from training.dataset import render_clip
+    from training.evaluate import EVAL_SEED0
+
+    from appliance.analysis.detector import _gather_crops
+
+    clip = render_clip(EVAL_SEED0 + 502, n_frames=12, h264_share=1.0, preset="begira")
+    det = BallDetector(params=DetectorParams(batch=7))  # several batches, one of them partial
+    gray = clip.frames
+    h, w = gray[0].shape
+    whole_props = propose(gray, (0, 0, w, h), det.params)
+    crops, owners = _gather_crops(gray, whole_props)
+    assert len(owners) > 2 * det.params.batch
+    whole_hits = det._run_model(crops, owners)
+    stream = det.stream()
+    for g in gray:
+        stream.push(g)
+    got = stream.finish()
+    assert stream._hits == whole_hits and stream._proposals == len(owners)
+    assert [[(d.u, d.v, d.radius_px, d.score) for d in row] for row in got] == \
+        [[(d.u, d.v, d.radius_px, d.score) for d in row] for row in det.detect(gray)]
+    assert sum(len(row) for row in got) > 0
+
+
+def test_detection_while_decoding_raises_the_decoders_error_and_stops_it() -> None:
+    from appliance.analysis.measure import detect_while_decoding
+
+    frames, _ = disc_clip(64, 40, 4.0, vx=12, seed=2)
+    det = BallDetector()
+    closed = []
+
+    def decoder(fail_at: int | None):
+        try:
+            for i, f in enumerate(frames):
+                if i == fail_at:
+                    raise UsageError("the clip breaks off", hint="cut it again")
+                yield f
+        finally:
+            closed.append(True)
+
+    timings: dict[str, float] = {}
+    got, dets = detect_while_decoding(decoder(None), det, lambda f: f, timings)
+    assert len(got) == len(frames) and len(dets) == len(frames) and {"decode", "detect"} <= set(timings)
+    with pytest.raises(UsageError, match="breaks off"):
+        detect_while_decoding(decoder(3), det, lambda f: f, {})
+
+    def refuse(g: np.ndarray) -> None:
+        raise UsageError(f"calibrated for another size than {g.shape[1]}x{g.shape[0]}", hint="recalibrate")
+
+    closed.clear()
+    with pytest.raises(UsageError, match="128x80"):
+        detect_while_decoding(decoder(None), det, lambda f: f, {}, check_first=refuse)
+    assert closed == [True]  # the decoder was stopped, its cleanup ran
