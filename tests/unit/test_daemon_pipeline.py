@@ -42,12 +42,12 @@ class _Detector:
 def test_each_frame_is_measured_with_its_own_exposure(monkeypatch, tmp_path: Path, exposures, want) -> None:
     seen: dict[str, Any] = {}
 
-    def fake_measure_detections(dets, t_ns, cal, court, method, params, timings, frames=None, exposure_us=None):
+    def fake_measure_detections(dets, t_ns, cal, court, method, params, timings, frames=None, exposure_us=None, pool=None):
         seen.update(exposure_us=exposure_us, t_ns=list(t_ns), n=len(dets), frames=frames)
         return measure.Measurement(verdict="NO_BOUNCE", bounce=None, reason="no_ball", timings_ms=timings)
 
     monkeypatch.setattr(reader, "wait_until_recorded", lambda *a, **k: True)
-    monkeypatch.setattr(reader, "extract", lambda *a, **k: _decoded(exposures))
+    monkeypatch.setattr(reader, "iter_extract", lambda *a, **k: iter(_decoded(exposures)))
     monkeypatch.setattr(measure, "measure_detections", fake_measure_detections)
     monkeypatch.setattr(pipeline, "_calibration", lambda cam: _Cal())
     cam = CameraConfig(name="a", driver="mock", calibration=str(tmp_path / "calib.json"))
@@ -82,7 +82,7 @@ def test_the_call_is_on_the_last_bounce_before_the_press(monkeypatch, second_fin
     first, later = _fit(t[15], 60.0), _fit(t[32] + 3_000_000, -1500.0)
     calls: list[int] = []
 
-    def fake(dets, t_ns, cal, court, method, params, timings, frames=None, exposure_us=None):
+    def fake(dets, t_ns, cal, court, method, params, timings, frames=None, exposure_us=None, pool=None):
         calls.append(len(dets))
         assert len(t_ns) == len(dets) and (exposure_us is None or len(exposure_us) == len(dets))
         if len(calls) == 1:  # the whole window: its last bounce is after the press
