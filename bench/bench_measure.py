@@ -4,8 +4,8 @@ same pipeline with paper 001's 2D fit (begira2d) in place of the ballistic fit.
 
 As in the daemon: the detector works on the frames while they decode (decode and detect overlap,
 so their times add up to more than the stage takes), and the track refinement's fits run on the
-fit pool's worker processes (one per core), started before the timed runs as the daemon starts
-them with its analysis process."""
+fit pool's worker processes (one per core). The pool and a practice measurement (warmup.practice)
+run before the timed runs, as the daemon's analysis process does when it starts."""
 
 from __future__ import annotations
 
@@ -63,8 +63,11 @@ def main() -> int:
         return 1
     from appliance.analysis.fitpool import shared_pool
 
+    from appliance.analysis.warmup import practice
+
     pool = shared_pool(0)
     pool.warm_up()
+    practice(detector, pool, 1280, 720)  # as the daemon's analysis process does when it starts
     court = CourtGeometry(line_width_mm=50.0, ball_diameter_mm=63.0)
     with tempfile.TemporaryDirectory() as d:
         clip = Path(d) / "window.ts"

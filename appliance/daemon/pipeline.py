@@ -67,12 +67,14 @@ def warm_up(cfg: Config) -> None:
     from appliance.analysis.detector import ModelError
     from appliance.recording import reader  # noqa: F401
 
+    from appliance.analysis.warmup import practice
+
     t0 = time.perf_counter()
     pool = _get_pool(cfg)
     if pool is not None:
         pool.warm_up()
     try:
-        _get_detector(cfg)
+        detector = _get_detector(cfg)
     except ModelError as exc:
         log_event(log, "detector_not_loaded", logging.WARNING, error=exc.message)
         return
@@ -82,6 +84,9 @@ def warm_up(cfg: Config) -> None:
                 _calibration(cam)
             except CourtsideError:
                 pass  # reported when a trigger needs it
+    # One practice measurement (per image size) so that the first trigger runs as fast as the rest.
+    for w, h in sorted({(c.width, c.height) for c in cfg.cameras if c.calibration}):
+        practice(detector, pool if cfg.analysis.refine_track else None, w, h)
     log_event(log, "analysis_warm", ms=round((time.perf_counter() - t0) * 1e3, 1))
 
 
