@@ -89,10 +89,11 @@ class RecordingConfig:
     )
     tune: str = _f("zerolatency", "x264 tune ('' = none)", choices=("", "zerolatency", "film", "grain", "fastdecode"))
     crf: int = _f(20, "x264 constant rate factor (lower = better)", minimum=0, maximum=51)
-    # CAVLC: at the bitrates a noisy sensor needs at CRF 20 (~50 Mbit/s at 720p50) the entropy
-    # coder is most of the work; CABAC saves ~18 % of the bytes but costs ~1.7x the encode CPU and
-    # ~2.2x the decode CPU, and the decode is the first stage of every measurement. The decoded
-    # pictures are the same bit for bit (ultrafast's mode decision does not use the coder's costs).
+    # CAVLC: on a noisy picture (the begira world at 1/500 s: ~50 Mbit/s at 720p50, CRF 20) the
+    # entropy coder is most of the work, and CABAC takes ~1.8x the encode CPU and ~2.5x the decode
+    # CPU (the decode is the first stage of every measurement) for ~18 % fewer bytes; on a clean
+    # picture (~6 Mbit/s) the two cost the same. The decoded pictures are the same bit for bit
+    # (ultrafast's mode decision does not use the coder's costs).
     entropy: str = _f("cavlc", "H.264 entropy coder (cavlc: faster to write and read; cabac: ~18 % smaller)",
                       choices=("cavlc", "cabac"))
     bitrate_kbps: int = _f(0, "target bitrate instead of CRF (0 = use crf)", minimum=0, maximum=200_000)

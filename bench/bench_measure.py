@@ -20,8 +20,9 @@ import numpy as np
 REPEATS = 10
 
 
-def _write_clip(path: Path, seed: int) -> tuple[object, object]:
-    """A 3 s begira window with its bounce 1.5 s in, H.264 exactly as the recorder writes it."""
+def _write_clip(path: Path, seed: int, entropy: str | None = None) -> tuple[object, object]:
+    """A 3 s begira window with its bounce 1.5 s in, H.264 exactly as the recorder writes it
+    (`entropy` overrides the recorder's default coder)."""
     import av
     from fractions import Fraction
 
@@ -36,7 +37,8 @@ def _write_clip(path: Path, seed: int) -> tuple[object, object]:
     with av.open(str(path), "w", format="mpegts") as out:
         st = out.add_stream("libx264", rate=50)
         st.width, st.height, st.pix_fmt = 1280, 720, "yuv420p"
-        st.codec_context.options = EncoderSettings.from_config(RecordingConfig()).x264_options(50.0)
+        rec = RecordingConfig() if entropy is None else RecordingConfig(entropy=entropy)
+        st.codec_context.options = EncoderSettings.from_config(rec).x264_options(50.0)
         gray = GrayFrame(1280, 720)  # into the Y plane, as the recorder does
         for t in t_ns:
             f = gray.load(world.render(t))
@@ -51,7 +53,7 @@ def _write_clip(path: Path, seed: int) -> tuple[object, object]:
 def main() -> int:
     logging.disable(logging.INFO)
     from appliance.config import RecordingConfig
-    from appliance.analysis.measure import CourtGeometry, measure_clip
+    from appliance.analysis.measure import CourtGeometry, decode_clip, measure_clip, measure_frames
     from appliance.errors import CourtsideError
 
     try:
@@ -90,8 +92,23 @@ def main() -> int:
                 m, _ = measure_clip(clip, cal, court, method=method, detector=detector, exposure_us=exposure_us, pool=pool)
                 runs.append(((time.perf_counter() - t0) * 1e3, m))
             rows[method] = runs
+        # The baseline: the same window measured as before decode and detection overlapped and
+        # the fits had worker processes, from a CABAC recording (the previous default).
+        _write_clip(clip, seed, entropy="cabac")
+        cabac_mb = clip.stat().st_size / 1e6
+        runs = []
+        for _ in range(REPEATS):
+            t0 = time.perf_counter()
+            timings: dict[str, float] = {}
+            frames, t_ns = decode_clip(clip)
+            timings["decode"] = (time.perf_counter() - t0) * 1e3
+            m = measure_frames(frames, t_ns, cal, court, "ballistic", detector, timings=timings, exposure_us=exposure_us)
+            runs.append(((time.perf_counter() - t0) * 1e3, m))
+        rows["in turn"] = runs
     print(f"window: begira seed {seed}, 150 frames 1280x720, truth {truth:+.1f} mm from the line; "
           f"recorder defaults (entropy {RecordingConfig().entropy}), {clip_mb:.1f} MB; fit pool {pool.processes} processes")
+    print(f"in turn = the baseline: ballistic from a CABAC recording ({cabac_mb:.1f} MB), decode, then detect, then the fits "
+          f"in one process")
     for method, runs in rows.items():
         total = np.array([r[0] for r in runs])
         stages = {k: np.median([r[1].timings_ms.get(k, 0.0) for r in runs]) for k in ("decode", "detect", "track", "refine", "fit", "verdict")}
@@ -100,8 +117,9 @@ def main() -> int:
         print(f"{method:10s} trigger-to-verdict 150 frames 720p50: p95 {np.percentile(total, 95):.0f} ms, median {np.median(total):.0f} ms "
               f"({', '.join(f'{k} {v:.0f}' for k, v in stages.items())} ms) -> {m.verdict}"
               + (f" {m.bounce.distance_to_line_mm:+.1f} mm" if m.bounce else f" ({m.reason})"))
-    ratio = np.percentile([r[0] for r in rows["ballistic"]], 95) / np.percentile([r[0] for r in rows["begira2d"]], 95)
-    print(f"ratio ballistic / begira2d (p95): {ratio:.2f}; target <= 1000 ms p95")
+    p95 = {k: np.percentile([r[0] for r in v], 95) for k, v in rows.items()}
+    print(f"ratio ballistic / begira2d (p95): {p95['ballistic'] / p95['begira2d']:.2f}; "
+          f"ballistic / in turn (p95): {p95['ballistic'] / p95['in turn']:.2f}; target <= 1000 ms p95")
     return 0
 
 

@@ -282,6 +282,50 @@ def live_reads(rec_dir: Path, cfg: RecordingConfig, trials: int) -> str:
             f"first reader's way {bw}; ratio {ratio:.2f}")
 
 
+def entropy(tmp: Path, cfg: RecordingConfig, reps: int = 2) -> str:
+    """Both entropy coders on a noisy sensor picture (the begira world, 1/500 s: what the
+    analysis decodes on every trigger): bytes, encode and decode CPU, and whether the decoded
+    pictures differ. The throughput rows above use clean synthetic frames (~6 Mbit/s)."""
+    import dataclasses
+    import fractions
+
+    import av
+
+    from appliance.analysis.measure import decode_clip
+    from appliance.recording.writer import EncoderSettings, GrayFrame
+    from hw_mocks.presets import make_world
+
+    world = make_world("begira", 7, players=1, t_contact_s=2.5)
+    t_ns = [int(1.0e9) + i * 20_000_000 for i in range(150)]
+    renders = [world.render(t) for t in t_ns]
+    rows, pictures = [], {}
+    for coder in ("cabac", "cavlc") * reps:
+        enc = EncoderSettings.from_config(dataclasses.replace(cfg, entropy=coder))
+        path = tmp / f"entropy_{coder}.ts"
+        c0 = _cpu_s()
+        with av.open(str(path), "w", format="mpegts") as out:
+            st = out.add_stream("libx264", rate=50)
+            st.width, st.height, st.pix_fmt = 1280, 720, "yuv420p"
+            st.codec_context.options = enc.x264_options(50.0)
+            gray = GrayFrame(1280, 720)
+            for k, img in enumerate(renders):
+                f = gray.load(img)
+                f.pts, f.time_base = k * 1800, fractions.Fraction(1, 90000)
+                for pk in st.encode(f):
+                    out.mux(pk)
+            for pk in st.encode():
+                out.mux(pk)
+        c1 = _cpu_s()
+        frames, _ = decode_clip(path)
+        c2 = _cpu_s()
+        pictures[coder] = frames
+        rows.append(f"  {coder.upper()}: {path.stat().st_size / 1e6:.1f} MB ({path.stat().st_size * 8 / 3e6:.0f} Mbit/s), "
+                    f"encode {c1 - c0:.2f} s CPU, decode {c2 - c1:.2f} s CPU")
+    same = all(np.array_equal(a, b) for a, b in zip(pictures["cabac"], pictures["cavlc"]))
+    return ("entropy coder on a noisy 720p50 window (begira world, 150 frames, CRF 20; default "
+            f"{RecordingConfig().entropy.upper()}), decoded pictures {'identical' if same else 'DIFFERENT'}:\n" + "\n".join(rows))
+
+
 def _rss_mb() -> float:
     return int(Path("/proc/self/statm").read_text().split()[1]) * os.sysconf("SC_PAGE_SIZE") / 2**20
 
@@ -327,7 +371,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--preset", help="x264 preset instead of the config default")
     ap.add_argument("--tune", help="x264 tune instead of the config default ('' for none)")
     ap.add_argument("--crf", type=int, help="CRF instead of the config default")
-    ap.add_argument("--only", choices=("throughput", "quality", "two_cameras", "live_reads", "rss_drift"),
+    ap.add_argument("--entropy", choices=("cavlc", "cabac"), help="entropy coder instead of the config default")
+    ap.add_argument("--only", choices=("throughput", "quality", "entropy", "two_cameras", "live_reads", "rss_drift"),
                     action="append",
                     help="run only these sections (repeatable)")
     ap.add_argument("--decode-threads", choices=("SLICE", "AUTO", "FRAME", "NONE"), help="reader decoder threads")
@@ -339,11 +384,13 @@ def main(argv: list[str] | None = None) -> int:
         cfg.tune = args.tune
     if args.crf is not None:
         cfg.crf = args.crf
+    if args.entropy:
+        cfg.entropy = args.entropy
     if args.decode_threads:
         reader_mod.DECODE_THREADS = args.decode_threads
     print(f"settings: preset {cfg.preset}, tune {cfg.tune or 'none'}, crf {cfg.crf}, bitrate_kbps {cfg.bitrate_kbps}, "
           f"gop {cfg.gop_s} s, load average {os.getloadavg()[0]:.1f}, "
-          f"High profile (CABAC and 8x8 transform on), yuv420p; {os.cpu_count()} CPUs; ffmpeg CLI is Debian's (its own libx264 build)")
+          f"High profile ({cfg.entropy.upper()}, 8x8 transform on), yuv420p; {os.cpu_count()} CPUs; ffmpeg CLI is Debian's (its own libx264 build)")
     tmp = Path(tempfile.mkdtemp(prefix="bench_rec_"))
     try:
         sections = [
@@ -353,6 +400,7 @@ def main(argv: list[str] | None = None) -> int:
             (two_cameras, (tmp / "two", cfg, args.two_seconds)),
             (live_reads, (tmp / "live", cfg, args.trials)),
             (rss_drift, (tmp / "rss", cfg, args.rss_seconds)),
+            (entropy, (tmp, cfg)),  # last: its renders would weigh on the RSS figure's start
         ]
         failed = 0
         sections = [(fn, a) for fn, a in sections if not args.only or fn.__name__ in args.only]
