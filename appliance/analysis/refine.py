@@ -565,10 +565,11 @@ def refine_track(
     geoms = [OutlineGeometry.at(pts[k].u, pts[k].v, focal_px, principal_px) for k in sel]
     run = map if pool is None else pool.map
 
-    def job(k: int, g: OutlineGeometry, u: float, v: float, r: float, blur: tuple[float, float], **kw: object) -> FitJob:
+    def job(k: int, g: OutlineGeometry, u: float, v: float, r: float, blur: tuple[float, float], fit_blur: bool = False,
+            fix_radius: bool = False, shadow: bool = False, light: np.ndarray | None = None) -> FitJob:
+        """fit_sphere(frames, pts[k].frame, …) with its pixels cut out here, fitted wherever `run` runs it."""
         data = _patch_data(frames, pts[k].frame, u, v, r, blur, p.margin_px, g)
-        return FitJob(data, u, v, r, blur, kw.get("fit_blur", False), kw.get("fix_radius", False), p, g,  # type: ignore[arg-type]
-                      kw.get("shadow", False), kw.get("light"))  # type: ignore[arg-type]
+        return FitJob(data, u, v, r, blur, fit_blur, fix_radius, p, g, shadow, light)
 
     low = {k: abs(pts[k].frame - centre) <= p.shadow_frames for k in sel}  # the shadow may meet the ball
     # First pass: centre and free radius on every radius_every-th point and near the bounce (there
