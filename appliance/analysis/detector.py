@@ -254,8 +254,9 @@ class _Proposer:
         # full resolution (a 2 px ball vanishes in a 1/4 image), box-blurred against noise, then
         # max-pooled to 1/4 resolution where peaks are cheap to find.
         m = cv2.blur(cv2.min(d_a, d_b), (p.blur_px, p.blur_px))
-        low = cv2.dilate(m, self._pool)[SCALE // 2 :: SCALE, SCALE // 2 :: SCALE].astype(np.float32)
-        noise = float(np.median(low)) + 0.5
+        low8 = cv2.dilate(m, self._pool)[SCALE // 2 :: SCALE, SCALE // 2 :: SCALE]
+        low = low8.astype(np.float32)
+        noise = _median_u8(low8) + 0.5
         # Centre-surround: a small isolated blob outranks the edge of a moving body.
         score = low - cv2.blur(low, (9, 9))
         thr = max(p.min_motion, p.noise_factor * noise)
@@ -273,6 +274,17 @@ class _Proposer:
             if len(chosen) >= p.max_proposals:
                 break
         return chosen
+
+
+def _median_u8(a: np.ndarray) -> float:
+    """np.median of a uint8 array, exactly, from its histogram (a fifth of the time of a sort)."""
+    counts = np.cumsum(np.bincount(a.ravel(), minlength=256))
+    n = int(counts[-1])
+    hi = int(np.searchsorted(counts, n // 2, side="right"))
+    if n % 2:
+        return float(hi)
+    lo = int(np.searchsorted(counts, n // 2 - 1, side="right"))
+    return (lo + hi) / 2.0
 
 
 def _check_frames(frames: Sequence[np.ndarray]) -> list[np.ndarray]:

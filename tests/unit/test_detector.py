@@ -179,3 +179,18 @@ def test_detection_while_decoding_raises_the_decoders_error_and_stops_it() -> No
     with pytest.raises(UsageError, match="128x80"):
         detect_while_decoding(decoder(None), det, lambda f: f, {}, check_first=refuse)
     assert closed == [True]  # the decoder was stopped, its cleanup ran
+
+
+def test_the_histogram_median_is_numpys_median() -> None:
+    from hypothesis import given, settings
+    from hypothesis import strategies as st
+    from hypothesis.extra.numpy import arrays
+
+    from appliance.analysis.detector import _median_u8
+
+    @settings(max_examples=300, deadline=None)
+    @given(arrays(np.uint8, st.tuples(st.integers(1, 60), st.integers(1, 60))))
+    def same(a: np.ndarray) -> None:
+        assert _median_u8(a) == float(np.median(a.astype(np.float32)))
+
+    same()
