@@ -14,7 +14,7 @@ import dataclasses
 import logging
 import math
 from dataclasses import dataclass
-from typing import TYPE_CHECKING, Sequence
+from typing import TYPE_CHECKING, Callable, Iterable, Sequence
 
 import cv2
 import numpy as np
@@ -300,41 +300,59 @@ def _sphere_directions(n: int) -> np.ndarray:
     return np.column_stack([rr * np.cos(phi), rr * np.sin(phi), z])
 
 
+@dataclass(frozen=True)
+class LightJob:
+    """One ball's part of estimate_light: its cut-out pixels, its fit and the candidate lights."""
+
+    data: tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]
+    fit: "SphereFit"
+    geom: OutlineGeometry
+    time_step_px: float
+    lights: np.ndarray  # (m, 3) camera axes
+
+
+def light_costs(job: LightJob) -> np.ndarray:
+    """The cost of each candidate light (m, 3) on one ball at once: the four light-free terms and
+    the clamped cosine of every candidate, solved by batched normal equations, in the ball's own
+    noise units."""
+    xs, ys, d, bg = job.data
+    f, g, Ls = job.fit, job.geom, job.lights
+    cov, nx, ny, nz = _sphere_samples(xs, ys, f.u, f.v, f.radius_px, f.blur_u_px, f.blur_v_px, job.time_step_px, g)
+    base = _shading_terms((cov, nx, ny, nz), 1, g, None)  # (4, P): what no light direction changes
+    target = d + base[0] * bg
+    F = Ls @ g.normal_frame().T  # each light in (nx, ny, nz) components, (m, 3)
+    lit = (cov[None] * np.maximum(F[:, 0, None, None] * nx + F[:, 1, None, None] * ny
+                                  + F[:, 2, None, None] * nz, 0.0)).mean(axis=1)  # (m, P)
+    A = np.concatenate([np.broadcast_to(base, (len(Ls),) + base.shape), lit[:, None]], axis=1)  # (m, 5, P)
+    G = A @ A.transpose(0, 2, 1) + 1e-9 * np.eye(5)
+    coef = np.linalg.solve(G, (A @ target)[..., None])[..., 0]  # (m, 5)
+    r = target - np.einsum("mk,mkp->mp", coef, A)
+    return np.einsum("mp,mp->m", r, r) / np.maximum(np.median(np.abs(r), axis=1) ** 2, 0.25)
+
+
 def estimate_light(frames: Sequence[np.ndarray], fits: Sequence[tuple[int, "SphereFit", OutlineGeometry]],
-                   params: "SphereFitParams", n_points: int = 6) -> np.ndarray | None:
+                   params: "SphereFitParams", n_points: int = 6, run: Callable[..., Iterable[np.ndarray]] = map,
+                   ) -> np.ndarray | None:
     """The light's direction (camera axes, towards the light) that best explains the shading of
     the largest well-fitted balls of a track (one light for the whole clip: the camera and the
     floodlights do not move). A coarse lattice, then a finer one around its best; None when too few
-    balls are large enough to show their shading."""
+    balls are large enough to show their shading. `run` maps light_costs over the balls (a
+    FitPool's map puts them on several cores)."""
     good = sorted([f for f in fits if f[1].ok and f[1].radius_px >= params.light_min_radius_px], key=lambda f: -f[1].radius_px)[:n_points]
     if len(good) < 3:
         return None
-    # What no light direction changes, per ball: its samples, the normal frame, the four light-free
-    # terms and the fit's target.
-    data = []
+    balls = []
     for index, f, g in good:
         pd = _patch_data(frames, index, f.u, f.v, f.radius_px, (f.blur_u_px, f.blur_v_px), params.margin_px, g)
         if pd is not None:
-            xs, ys, d, bg = pd
-            samples = _sphere_samples(xs, ys, f.u, f.v, f.radius_px, f.blur_u_px, f.blur_v_px, params.time_step_px, g)
-            base = _shading_terms(samples, 1, g, None)  # (4, P)
-            data.append((samples, g.normal_frame(), base, d + base[0] * bg))
-    if len(data) < 3:
+            balls.append((pd, f, g))
+    if len(balls) < 3:
         return None
 
     def costs(Ls: np.ndarray) -> np.ndarray:
-        """The cost of each candidate light (m, 3) at once: per ball, the four light-free terms and
-        the clamped cosine of every candidate, solved by batched normal equations."""
         total = np.zeros(len(Ls))
-        for (cov, nx, ny, nz), frame, base, target in data:
-            F = Ls @ frame.T  # each light in (nx, ny, nz) components, (m, 3)
-            lit = (cov[None] * np.maximum(F[:, 0, None, None] * nx + F[:, 1, None, None] * ny
-                                          + F[:, 2, None, None] * nz, 0.0)).mean(axis=1)  # (m, P)
-            A = np.concatenate([np.broadcast_to(base, (len(Ls),) + base.shape), lit[:, None]], axis=1)  # (m, 5, P)
-            G = A @ A.transpose(0, 2, 1) + 1e-9 * np.eye(5)
-            coef = np.linalg.solve(G, (A @ target)[..., None])[..., 0]  # (m, 5)
-            r = target - np.einsum("mk,mkp->mp", coef, A)
-            total += np.einsum("mp,mp->m", r, r) / np.maximum(np.median(np.abs(r), axis=1) ** 2, 0.25)  # each ball in its own noise units
+        for c in run(light_costs, [LightJob(pd, f, g, params.time_step_px, Ls) for pd, f, g in balls]):
+            total += c  # in the balls' order, whichever core computed each
         return total
 
     coarse = _sphere_directions(96)
@@ -597,7 +615,8 @@ def refine_track(
         first.append(f)
     light = None
     if p.light:
-        light = estimate_light(frames, [(pts[k].frame, f, g) for k, f, g in zip(sel, first, geoms) if f is not None], p)
+        light = estimate_light(frames, [(pts[k].frame, f, g) for k, f, g in zip(sel, first, geoms) if f is not None], p,
+                               run=run)
     ok = np.array([f is not None and f.ok for f in first], bool)
     t_s = np.array([pts[k].t_ns for k in sel], float) * 1e-9
     r_first = np.array([f.radius_px if f is not None else np.nan for f in first], float)
