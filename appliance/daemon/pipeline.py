@@ -61,13 +61,13 @@ def _get_detector(cfg: Config) -> Any:
 
 
 def warm_up(cfg: Config) -> None:
-    """Load the detector and the measurement code before the first trigger needs them. A missing
-    model is not an error here: the trigger reports it, with its hint."""
+    """Load the detector and the measurement code, start the fit pool and run a practice
+    measurement before the first trigger needs them. A missing model is not an error here: the
+    trigger reports it, with its hint."""
     from appliance.analysis import measure  # noqa: F401  (imports the fit and the tracker)
     from appliance.analysis.detector import ModelError
-    from appliance.recording import reader  # noqa: F401
-
     from appliance.analysis.warmup import practice
+    from appliance.recording import reader  # noqa: F401
 
     t0 = time.perf_counter()
     pool = _get_pool(cfg)
@@ -104,7 +104,8 @@ def trajectory_samples(b: Any, ball_radius_mm: float, before_s: float = 0.6, aft
 
 
 def _measure_camera(cfg: Config, cam: CameraConfig, job: AnalysisJob, detector: Callable[[], Any]) -> dict[str, Any]:
-    from appliance.analysis.measure import CourtGeometry, detect_while_decoding
+    from appliance.analysis.measure import CourtGeometry
+    from appliance.analysis.streaming import detect_while_decoding
     from appliance.recording.reader import iter_extract, wait_until_recorded
 
     timings: dict[str, float] = {}

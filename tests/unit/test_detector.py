@@ -151,7 +151,7 @@ def test_a_stream_of_frames_gives_the_whole_window_detection() -> None:
 
 
 def test_detection_while_decoding_raises_the_decoders_error_and_stops_it() -> None:
-    from appliance.analysis.measure import detect_while_decoding
+    from appliance.analysis.streaming import detect_while_decoding
 
     frames, _ = disc_clip(64, 40, 4.0, vx=12, seed=2)
     det = BallDetector()
