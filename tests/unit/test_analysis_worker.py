@@ -1,0 +1,68 @@
+"""The analysis process: it may start the fit pool's workers, and none of them outlives the daemon."""
+
+from __future__ import annotations
+
+import multiprocessing
+import os
+import signal
+import time
+
+from appliance.config import Config
+
+
+def _alive(pid: int) -> bool:
+    try:
+        with open(f"/proc/{pid}/stat") as f:
+            return f.read().split(") ")[1][0] != "Z"
+    except FileNotFoundError:
+        return False
+
+
+def _children(pid: int) -> list[int]:
+    out = []
+    for entry in os.listdir("/proc"):
+        if entry.isdigit():
+            try:
+                with open(f"/proc/{entry}/stat") as f:
+                    if int(f.read().split(") ")[1].split()[1]) == pid:
+                        out.append(int(entry))
+            except (FileNotFoundError, ProcessLookupError, IndexError, ValueError):
+                continue
+    return out
+
+
+def _is_worker(pid: int) -> bool:
+    try:
+        with open(f"/proc/{pid}/cmdline", "rb") as f:
+            return b"spawn_main" in f.read()  # not multiprocessing's resource tracker
+    except FileNotFoundError:
+        return False
+
+
+def _daemon_main(q) -> None:
+    from appliance.daemon.analysis_worker import AnalysisWorker
+
+    cfg = Config()
+    worker = AnalysisWorker(cfg, lambda msg: None)
+    worker.start()
+    q.put(worker.pid)
+    time.sleep(120)  # killed by the test long before
+
+
+def test_the_analysis_process_starts_fit_workers_and_all_end_when_the_daemon_is_killed():
+    ctx = multiprocessing.get_context("spawn")
+    q = ctx.Queue()
+    daemon = ctx.Process(target=_daemon_main, args=(q,))
+    daemon.start()
+    analysis = q.get(timeout=60)
+    deadline = time.monotonic() + 60
+    while len([p for p in _children(analysis) if _is_worker(p)]) < 2 and time.monotonic() < deadline:
+        time.sleep(0.1)  # warm_up starts the pool
+    fit_workers = [p for p in _children(analysis) if _is_worker(p) and _alive(p)]
+    assert len(fit_workers) >= 2, fit_workers  # a daemonic process could not have started them
+    os.kill(daemon.pid, signal.SIGKILL)
+    daemon.join(10)
+    deadline = time.monotonic() + 15
+    while any(_alive(p) for p in [analysis, *fit_workers]) and time.monotonic() < deadline:
+        time.sleep(0.1)
+    assert not any(_alive(p) for p in [analysis, *fit_workers])
