@@ -8,14 +8,7 @@ import signal
 import time
 
 from appliance.config import Config
-
-
-def _alive(pid: int) -> bool:
-    try:
-        with open(f"/proc/{pid}/stat") as f:
-            return f.read().split(") ")[1][0] != "Z"
-    except FileNotFoundError:
-        return False
+from tests.unit.procs import alive, wait_all_ended
 
 
 def _children(pid: int) -> list[int]:
@@ -58,11 +51,8 @@ def test_the_analysis_process_starts_fit_workers_and_all_end_when_the_daemon_is_
     deadline = time.monotonic() + 60
     while len([p for p in _children(analysis) if _is_worker(p)]) < 2 and time.monotonic() < deadline:
         time.sleep(0.1)  # warm_up starts the pool
-    fit_workers = [p for p in _children(analysis) if _is_worker(p) and _alive(p)]
+    fit_workers = [p for p in _children(analysis) if _is_worker(p) and alive(p)]
     assert len(fit_workers) >= 2, fit_workers  # a daemonic process could not have started them
     os.kill(daemon.pid, signal.SIGKILL)
     daemon.join(10)
-    deadline = time.monotonic() + 15
-    while any(_alive(p) for p in [analysis, *fit_workers]) and time.monotonic() < deadline:
-        time.sleep(0.1)
-    assert not any(_alive(p) for p in [analysis, *fit_workers])
+    assert wait_all_ended([analysis, *fit_workers], 15) == []

@@ -8,6 +8,7 @@ import pytest
 
 from appliance.analysis.fitpool import FitPool, shared_pool
 from appliance.analysis.refine import refine_track
+from tests.unit.procs import alive, wait_all_ended
 from tests.unit.test_refine_track import _track, shaded_clip
 
 
@@ -76,30 +77,16 @@ def _pool_owner(q):
     time.sleep(60)  # killed by the test long before
 
 
-def _alive(pid: int) -> bool:
-    import os
-
-    try:
-        with open(f"/proc/{pid}/stat") as f:
-            return f.read().split(") ")[1][0] != "Z"  # a zombie has ended
-    except FileNotFoundError:
-        return False
-
-
 def test_workers_end_when_the_process_that_started_them_is_killed():
     import os
     import signal
-    import time
 
     ctx = multiprocessing.get_context("spawn")
     q = ctx.Queue()
     owner = ctx.Process(target=_pool_owner, args=(q,))
     owner.start()
     workers = q.get(timeout=60)
-    assert len(workers) == 2 and all(_alive(p) for p in workers)
+    assert len(workers) == 2 and all(alive(p) for p in workers)
     os.kill(owner.pid, signal.SIGKILL)
     owner.join(10)
-    deadline = time.monotonic() + 10
-    while any(_alive(p) for p in workers) and time.monotonic() < deadline:
-        time.sleep(0.1)
-    assert not any(_alive(p) for p in workers)
+    assert wait_all_ended(workers, 10) == []
