@@ -5,7 +5,9 @@ then the replay clip. Yields messages for the supervisor (see analysis_worker)."
 from __future__ import annotations
 
 import logging
+import threading
 import time
+from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 from typing import Any, Callable, Iterator
 
@@ -29,6 +31,7 @@ class NothingRecorded(CourtsideError):
 
 _calibrations: dict[str, tuple[float, Any]] = {}
 _detector: Any = None
+_detector_lock = threading.Lock()
 
 
 def _calibration(cam: CameraConfig) -> Any:
@@ -53,11 +56,12 @@ def _get_pool(cfg: Config) -> Any:
 
 def _get_detector(cfg: Config) -> Any:
     global _detector
-    if _detector is None:
-        from appliance.analysis.detector import BallDetector
+    with _detector_lock:  # the cameras' measuring threads ask for it at once
+        if _detector is None:
+            from appliance.analysis.detector import BallDetector
 
-        _detector = BallDetector(cfg.analysis.model or None, threads=cfg.analysis.threads)
-    return _detector
+            _detector = BallDetector(cfg.analysis.model or None, threads=cfg.analysis.threads)
+        return _detector
 
 
 def warm_up(cfg: Config) -> None:
@@ -213,15 +217,23 @@ def run_job(job: AnalysisJob, cfg: Config) -> Iterator[dict[str, Any]]:
 
     t0 = time.perf_counter()
     cams = [c for c in cfg.cameras if c.name in job.cameras]
-    per_camera: list[dict[str, Any]] = []
-    for cam in cams:
+
+    def one(cam: CameraConfig) -> dict[str, Any]:
         try:
-            per_camera.append(_measure_camera(cfg, cam, job, lambda: _get_detector(cfg)))
+            return _measure_camera(cfg, cam, job, lambda: _get_detector(cfg))
         except ModelError:
             raise  # no model, no measurement on any camera: the job fails saying so
         except CourtsideError as exc:
             log_event(log, "camera_not_measured", logging.WARNING, id=job.id, camera=cam.name, error=str(exc))
-            per_camera.append({"camera": cam.name, "verdict": "NOT_MEASURED", "reason": exc.message})
+            return {"camera": cam.name, "verdict": "NOT_MEASURED", "reason": exc.message}
+
+    # The cameras' windows are measured side by side: one camera's fits run on the pool while the
+    # next one's window decodes. The detector and the pool serve both threads.
+    if len(cams) > 1:
+        with ThreadPoolExecutor(len(cams), thread_name_prefix="measure") as ex:
+            per_camera = list(ex.map(one, cams))
+    else:
+        per_camera = [one(cam) for cam in cams]
     if not any(r.get("frames") for r in per_camera):
         raise NothingRecorded(f"no camera had recorded the moment of trigger #{job.id}",
                               hint="check `courtside status`: are the cameras streaming?")

@@ -90,3 +90,28 @@ def test_workers_end_when_the_process_that_started_them_is_killed():
     os.kill(owner.pid, signal.SIGKILL)
     owner.join(10)
     assert wait_all_ended(workers, 10) == []
+
+
+def test_two_cameras_measured_side_by_side_get_what_they_get_one_after_the_other():
+    """The daemon measures a trigger's cameras on two threads sharing one detector and one pool."""
+    from concurrent.futures import ThreadPoolExecutor
+
+    from appliance.analysis.detector import BallDetector
+
+    det = BallDetector()
+    clips = [shaded_clip(seed=s, shadow_at=5) for s in (6, 9)]
+
+    def measure(k: int):
+        frames, truth = clips[k]
+        dets = det.detect(frames)
+        refined = refine_track(frames, _track(truth, 4.0, seed=k), 2000.0, pool=pool)
+        return [[(d.u, d.v) for d in row] for row in dets], _centres(refined)
+
+    pool = FitPool(2)
+    try:
+        alone = [measure(0), measure(1)]
+        with ThreadPoolExecutor(2) as ex:
+            together = list(ex.map(measure, [0, 1]))
+    finally:
+        pool.close()
+    assert together == alone
