@@ -22,19 +22,18 @@ from pathlib import Path
 
 import numpy as np
 
-SHOTS = 3
+SHOTS = 6
 
 
-def _analysis_alone(cfg, t_trigger_ns: int) -> float:
-    """Seconds to extract and measure every camera's window of one trigger, in this process, as the
-    daemon does (per-frame exposure from the index, the call on the bounce before the press)."""
+def _analysis_alone(cfg, t_trigger_ns: int, det) -> float:
+    """Seconds to extract and measure every camera's window of one trigger in this process, the
+    cameras in turn and the fits in-process, with the daemon's code otherwise (per-frame exposure
+    from the index, the call on the bounce before the press)."""
     from appliance.analysis.calibration import load_calibration
-    from appliance.analysis.detector import BallDetector
     from appliance.analysis.measure import CourtGeometry
     from appliance.daemon.pipeline import _usable_exposures, measure_window
     from appliance.recording.reader import extract
 
-    det = BallDetector(cfg.analysis.model or None, threads=cfg.analysis.threads)
     t0 = time.perf_counter()
     for cam in cfg.cameras:
         frames = extract(cfg.recording.dir, cam.name, t_trigger_ns - int(cfg.trigger.before_s * 1e9),
@@ -99,12 +98,16 @@ def main(argv: list[str] | None = None) -> int:
         st = request(app.sock, "status")
     finally:
         app.close()
-    alone = [_analysis_alone(cfg, t) for t in triggers]
+    from appliance.analysis.detector import BallDetector
+
+    det = BallDetector(cfg.analysis.model or None, threads=cfg.analysis.threads)
+    _analysis_alone(cfg, triggers[0], det)  # warm, as the daemon's analysis process is
+    alone = [_analysis_alone(cfg, t, det) for t in triggers]
     print(f"trigger to verdict (press -> console line), {len(lat_s)} presses, 2 cameras 640x360, window "
           f"{cfg.trigger.before_s:g}+{cfg.trigger.after_s:g} s:")
     print(f"  median {statistics.median(lat_s):.2f} s, max {max(lat_s):.2f} s "
           f"(analysis process: median {statistics.median(worker_ms) / 1000:.2f} s)")
-    print(f"  baseline, analysis alone in one process: median {statistics.median(alone):.2f} s; "
+    print(f"  baseline, analysis alone in one process (cameras in turn, fits in-process): median {statistics.median(alone):.2f} s; "
           f"ratio {statistics.median(lat_s) / statistics.median(alone):.2f} "
           f"(the daemon adds the after_s wait of {cfg.trigger.after_s:g} s, the queue and the console)")
     drops = sum(c["frames_dropped"] for c in st["cameras"])
