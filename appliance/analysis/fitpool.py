@@ -120,11 +120,14 @@ class FitPool:
 
 
 _shared: dict[int, FitPool] = {}
+_shared_lock = threading.Lock()
 
 
 def shared_pool(processes: int = 0) -> FitPool:
-    """One pool per size for the whole process (the daemon's analysis worker, the CLI, a bench)."""
+    """One pool per size for the whole process (the daemon's analysis worker, the CLI, a bench);
+    safe to ask for from several threads (a trigger's cameras are measured side by side)."""
     n = usable_cpus() if processes <= 0 else int(processes)
-    if n not in _shared:
-        _shared[n] = FitPool(n)
-    return _shared[n]
+    with _shared_lock:
+        if n not in _shared:
+            _shared[n] = FitPool(n)
+        return _shared[n]
