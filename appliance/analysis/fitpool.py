@@ -37,7 +37,6 @@ def die_with_parent(poll_s: float = 0.5) -> None:
     """End this process soon after its parent dies (a killed daemon, a terminated analysis
     process), so that no worker outlives it outside systemd's cgroup. A thread watches the parent
     pid: PR_SET_PDEATHSIG would fire when the parent's *thread* that started us ends."""
-    import threading
     import time
 
     parent = os.getppid()
@@ -80,15 +79,22 @@ class FitPool:
                     ctx = multiprocessing.get_context("spawn")
                     self._executor = cf.ProcessPoolExecutor(self.processes, mp_context=ctx, initializer=_worker_start)
                 except _START_ERRORS as exc:
-                    self._give_up(exc)
+                    self._broken = True
+                    log_event(log, "fit_pool_unavailable", logging.WARNING, error=repr(exc),
+                              fallback="fits run in the analysis process")
             return self._executor
 
     def _give_up(self, exc: BaseException) -> None:
-        self._broken = True
-        log_event(log, "fit_pool_unavailable", logging.WARNING, error=repr(exc), fallback="fits run in the analysis process")
-        if self._executor is not None:
-            self._executor.shutdown(wait=False, cancel_futures=True)
-            self._executor = None
+        """A worker that died (killed, out of memory) costs this call its pool: the next one starts
+        fresh workers. Workers that cannot be started at all are not tried again."""
+        lost_worker = isinstance(exc, BrokenProcessPool)
+        self._broken = not lost_worker
+        log_event(log, "fit_pool_lost" if lost_worker else "fit_pool_unavailable", logging.WARNING, error=repr(exc),
+                  fallback="this call's fits run in the analysis process" if lost_worker else "fits run in the analysis process")
+        with self._lock:
+            if self._executor is not None:
+                self._executor.shutdown(wait=False, cancel_futures=True)
+                self._executor = None
 
     def warm_up(self) -> None:
         """Start the workers now (a first trigger would otherwise wait ~0.5 s for them)."""

@@ -115,3 +115,22 @@ def test_two_cameras_measured_side_by_side_get_what_they_get_one_after_the_other
     finally:
         pool.close()
     assert together == alone
+
+
+def test_a_killed_worker_costs_one_call_its_pool_and_the_next_call_has_fresh_workers():
+    import os
+    import signal
+    import time
+
+    pool = FitPool(2)
+    try:
+        pool.warm_up()
+        old = set(pool._executor._processes)
+        os.kill(next(iter(old)), signal.SIGKILL)
+        time.sleep(0.5)
+        assert list(pool.map(abs, range(-6, 0))) == [6, 5, 4, 3, 2, 1]  # served, in-process if need be
+        assert list(pool.map(abs, range(-6, 0))) == [6, 5, 4, 3, 2, 1]
+        assert pool._executor is not None and not pool._broken  # on workers again
+        assert not (set(pool._executor._processes) & old)
+    finally:
+        pool.close()
