@@ -73,16 +73,17 @@ class FitPool:
         self._lock = threading.Lock()
 
     def _get(self) -> cf.ProcessPoolExecutor | None:
+        failed: BaseException | None = None
         with self._lock:
             if self._executor is None and not self._broken:
                 try:
                     ctx = multiprocessing.get_context("spawn")
                     self._executor = cf.ProcessPoolExecutor(self.processes, mp_context=ctx, initializer=_worker_start)
                 except _START_ERRORS as exc:
-                    self._broken = True
-                    log_event(log, "fit_pool_unavailable", logging.WARNING, error=repr(exc),
-                              fallback="fits run in the analysis process")
-            return self._executor
+                    failed = exc
+        if failed is not None:
+            self._give_up(failed)
+        return self._executor
 
     def _give_up(self, exc: BaseException) -> None:
         """A worker that died (killed, out of memory) costs this call its pool: the next one starts

@@ -314,7 +314,8 @@ class LightJob:
 def light_costs(job: LightJob) -> np.ndarray:
     """The cost of each candidate light (m, 3) on one ball at once: the four light-free terms and
     the clamped cosine of every candidate, solved by batched normal equations, in the ball's own
-    noise units."""
+    noise units. The ball's samples are computed again for each lattice (coarse, then fine): a
+    job is all a worker process sees, and the samples cost ~4 % of the coarse lattice (~4 ms)."""
     xs, ys, d, bg = job.data
     f, g, Ls = job.fit, job.geom, job.lights
     cov, nx, ny, nz = _sphere_samples(xs, ys, f.u, f.v, f.radius_px, f.blur_u_px, f.blur_v_px, job.time_step_px, g)
@@ -390,10 +391,8 @@ def fit_sphere(
     centres by up to ~1 px on balls lit from above and seen from above. `shadow` adds the ball's
     shadow on the court (near the bounce).
     """
-    p = params or SphereFitParams()
-    data = _patch_data(frames, index, u0, v0, r0, (float(blur_uv[0]), float(blur_uv[1])), p.margin_px, geom)
-    return fit_patch(FitJob(data, u0, v0, r0, (float(blur_uv[0]), float(blur_uv[1])), fit_blur, fix_radius, p, geom,
-                            shadow, light))
+    return fit_patch(FitJob.cut(frames, index, u0, v0, r0, blur_uv, params or SphereFitParams(), geom,
+                                fit_blur=fit_blur, fix_radius=fix_radius, shadow=shadow, light=light))
 
 
 @dataclass(frozen=True)
@@ -411,6 +410,15 @@ class FitJob:
     geom: OutlineGeometry
     shadow: bool
     light: np.ndarray | None
+
+    @classmethod
+    def cut(cls, frames: Sequence[np.ndarray], index: int, u0: float, v0: float, r0: float, blur_uv: tuple[float, float],
+            params: SphereFitParams, geom: OutlineGeometry, fit_blur: bool = False, fix_radius: bool = False,
+            shadow: bool = False, light: np.ndarray | None = None) -> "FitJob":
+        """The job of fit_sphere(frames, index, …), its pixels cut out of the frames here."""
+        blur = (float(blur_uv[0]), float(blur_uv[1]))
+        data = _patch_data(frames, index, u0, v0, r0, blur, params.margin_px, geom)
+        return cls(data, u0, v0, r0, blur, fit_blur, fix_radius, params, geom, shadow, light)
 
 
 def fit_patch(job: FitJob) -> SphereFit:
@@ -583,12 +591,6 @@ def refine_track(
     geoms = [OutlineGeometry.at(pts[k].u, pts[k].v, focal_px, principal_px) for k in sel]
     run = map if pool is None else pool.map
 
-    def job(k: int, g: OutlineGeometry, u: float, v: float, r: float, blur: tuple[float, float], fit_blur: bool = False,
-            fix_radius: bool = False, shadow: bool = False, light: np.ndarray | None = None) -> FitJob:
-        """fit_sphere(frames, pts[k].frame, …) with its pixels cut out here, fitted wherever `run` runs it."""
-        data = _patch_data(frames, pts[k].frame, u, v, r, blur, p.margin_px, g)
-        return FitJob(data, u, v, r, blur, fit_blur, fix_radius, p, g, shadow, light)
-
     low = {k: abs(pts[k].frame - centre) <= p.shadow_frames for k in sel}  # the shadow may meet the ball
     # First pass: centre and free radius on every radius_every-th point and near the bounce (there
     # also with the shadow). The fits are independent: `pool` may run them on other cores.
@@ -600,8 +602,8 @@ def refine_track(
         q, (bu, bv, free) = pts[k], blurs[k]
         for with_shadow in ((False, True) if low[k] else (False,)):
             todo.append((j, with_shadow))
-            jobs.append(job(k, g, q.u, q.v, max(q.radius_px, 1.0) * p.radius_gain, (bu, bv), fit_blur=free,
-                            shadow=with_shadow))
+            jobs.append(FitJob.cut(frames, q.frame, q.u, q.v, max(q.radius_px, 1.0) * p.radius_gain, (bu, bv), p, g,
+                                   fit_blur=free, shadow=with_shadow))
     done = dict(zip(todo, run(fit_patch, jobs)))
     first: list[SphereFit | None] = []
     for j, k in enumerate(sel):
@@ -622,7 +624,7 @@ def refine_track(
     r_first = np.array([f.radius_px if f is not None else np.nan for f in first], float)
     radius = _smooth_radius(t_s, r_first, ok)  # NaN for a point without its own fit when too few fits to smooth
     # Second pass: the centre again with the smoothed radius (and the clip's light).
-    todo2: list[int] = []
+    todo2: list[tuple[int, float]] = []  # (k, smoothed radius)
     jobs = []
     for k, f, r, g in zip(sel, first, radius, geoms):
         q = pts[k]
@@ -630,21 +632,21 @@ def refine_track(
             if not np.isfinite(r):
                 continue
             bu, bv, free = blurs[k]
-            jobs.append(job(k, g, q.u, q.v, float(r), (bu, bv), fit_blur=free, fix_radius=True, light=light))
+            jobs.append(FitJob.cut(frames, q.frame, q.u, q.v, float(r), (bu, bv), p, g, fit_blur=free, fix_radius=True,
+                                   light=light))
         elif not f.ok:
             continue
         else:
-            jobs.append(job(k, g, f.u, f.v, float(r), (f.blur_u_px, f.blur_v_px), fix_radius=True, shadow=low[k],
-                            light=light))
-        todo2.append(k)
+            jobs.append(FitJob.cut(frames, q.frame, f.u, f.v, float(r), (f.blur_u_px, f.blur_v_px), p, g, fix_radius=True,
+                                   shadow=low[k], light=light))
+        todo2.append((k, float(r)))
     out = list(pts)
     refined = 0
-    r_of = dict(zip(sel, radius))
-    for k, s in zip(todo2, run(fit_patch, jobs)):
+    for (k, r), s in zip(todo2, run(fit_patch, jobs)):
         q = pts[k]
         if s.ok and math.hypot(s.u - q.u, s.v - q.v) <= p.max_shift_px:
             refined += 1
-            out[k] = dataclasses.replace(q, u=s.u, v=s.v, radius_px=float(r_of[k]))
+            out[k] = dataclasses.replace(q, u=s.u, v=s.v, radius_px=r)
     log_event(log, "refine_track", level=logging.DEBUG, points=len(pts), fitted=len(sel), refined=refined)
     return dataclasses.replace(track, points=out)
 
