@@ -100,10 +100,9 @@ class BallDetector:
 
         Frames are consecutive grey images (h, w) uint8; at least 3 are needed for motion.
         """
-        gray = _check_frames(frames)
         stream = self.stream(roi)
-        for g in gray:
-            stream.push(g)
+        for f in frames:
+            stream.push(f)  # each frame checked there
         return stream.finish()
 
     def stream(self, roi: tuple[int, int, int, int] | None = None) -> "DetectionStream":
@@ -161,7 +160,7 @@ class DetectionStream:
         self._proposals = 0
 
     def push(self, frame: np.ndarray) -> None:
-        g = _check_frames([frame])[0]
+        g = _gray(frame)
         if self.gray and g.shape != self.gray[0].shape:
             raise UsageError("frames differ in size", hint="pass frames of one camera")
         self.gray.append(g)
@@ -287,22 +286,16 @@ def _median_u8(a: np.ndarray) -> float:
     return (lo + hi) / 2.0
 
 
-def _check_frames(frames: Sequence[np.ndarray]) -> list[np.ndarray]:
-    if len(frames) == 0:
-        raise UsageError("no frames to detect in", hint="pass the decoded frames of the clip")
-    gray: list[np.ndarray] = []
-    for f in frames:
-        a = np.asarray(f)
-        if a.ndim == 3 and a.shape[2] == 3:
-            a = cv2.cvtColor(a, cv2.COLOR_BGR2GRAY)
-        if a.ndim != 2:
-            raise UsageError(f"frame of shape {a.shape} is not a grey image", hint="pass (h, w) uint8 luma planes")
-        if a.dtype != np.uint8:
-            a = np.clip(a, 0, 255).astype(np.uint8)
-        gray.append(a)
-    if any(g.shape != gray[0].shape for g in gray):
-        raise UsageError("frames differ in size", hint="pass frames of one camera")
-    return gray
+def _gray(frame: np.ndarray) -> np.ndarray:
+    """A frame as the (h, w) uint8 grey image the detector works on (BGR is converted)."""
+    a = np.asarray(frame)
+    if a.ndim == 3 and a.shape[2] == 3:
+        a = cv2.cvtColor(a, cv2.COLOR_BGR2GRAY)
+    if a.ndim != 2:
+        raise UsageError(f"frame of shape {a.shape} is not a grey image", hint="pass (h, w) uint8 luma planes")
+    if a.dtype != np.uint8:
+        a = np.clip(a, 0, 255).astype(np.uint8)
+    return a
 
 
 def _roi_bounds(roi: tuple[int, int, int, int] | None, w: int, h: int) -> tuple[int, int, int, int]:

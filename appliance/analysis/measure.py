@@ -210,6 +210,15 @@ def measure_track(
     return Measurement(verdict=v.call, bounce=last, bounces=fits, reason=None, timings_ms=timings, margin_mm=v.margin_mm, **extra)
 
 
+def _detector(detector: Any, model_path: str | None, threads: int) -> Any:
+    """The detector given, or one of the model at model_path (None: the shipped model)."""
+    if detector is not None:
+        return detector
+    from appliance.analysis.detector import BallDetector
+
+    return BallDetector(model_path or None, threads=threads)
+
+
 def measure_frames(
     frames: Sequence[np.ndarray],
     t_ns: Sequence[int],
@@ -236,11 +245,7 @@ def measure_frames(
     h, w = frames[0].shape[:2]
     calibration.check_image_size(w, h)
     t0 = time.perf_counter()
-    if detector is None:
-        from appliance.analysis.detector import BallDetector
-
-        detector = BallDetector(model_path or None, threads=threads)
-    detections = detector.detect(frames)
+    detections = _detector(detector, model_path, threads).detect(frames)
     timings["detect"] = (time.perf_counter() - t0) * 1e3
     return measure_detections(detections, t_ns, calibration, court, method, params, timings,
                               frames=frames if exposure_us is not None else None, exposure_us=exposure_us,
@@ -352,10 +357,7 @@ def measure_clip(
     timings: dict[str, float] = {}
     t0 = time.perf_counter()
     p = _clip_path(path)
-    if detector is None:
-        from appliance.analysis.detector import BallDetector
-
-        detector = BallDetector(model_path or None, threads=threads)
+    detector = _detector(detector, model_path, threads)
     pairs, detections = detect_while_decoding(_iter_clip(p), detector, lambda pair: pair[0], timings,
                                               check_first=lambda g: calibration.check_image_size(g.shape[1], g.shape[0]))
     frames, t_ns = _in_time_order(pairs)

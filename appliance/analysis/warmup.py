@@ -48,9 +48,10 @@ def practice_scene(width: int, height: int, seed: int = 0) -> tuple[list[np.ndar
     return frames, centres
 
 
-def practice(detector: Any, pool: Any, width: int, height: int) -> float:
-    """Detect and refine the practice scene once; returns the milliseconds it took. Anything it
-    raises is logged, never passed on: a practice run that fails only leaves the first trigger slow."""
+def practice(detector: Any, pool: Any, width: int, height: int, refine: bool = True) -> float:
+    """Detect and (with `refine`, as the triggers will) refine the practice scene once; returns the
+    milliseconds it took. Anything it raises is logged, never passed on: a practice run that fails
+    only leaves the first trigger slow."""
     from appliance.analysis.refine import refine_track
     from appliance.analysis.tracker import Track, TrackPoint
 
@@ -62,9 +63,10 @@ def practice(detector: Any, pool: Any, width: int, height: int) -> float:
             for f in frames:
                 stream.push(f)
             stream.finish()
-        track = Track(points=[TrackPoint(k, k * 20_000_000, u, v, RADIUS_PX * 0.8, 0.9) for k, (u, v) in enumerate(centres)],
-                      score=0.9)
-        refine_track(frames, track, 1000.0, pool=pool)
+        if refine:
+            track = Track(points=[TrackPoint(k, k * 20_000_000, u, v, RADIUS_PX * 0.8, 0.9) for k, (u, v) in enumerate(centres)],
+                          score=0.9)
+            refine_track(frames, track, 1000.0, pool=pool)
     except Exception as exc:  # the practice must never stop the analysis process from serving
         log_event(log, "practice_failed", logging.WARNING, error=repr(exc))
     ms = (time.perf_counter() - t0) * 1e3

@@ -90,7 +90,7 @@ def warm_up(cfg: Config) -> None:
                 pass  # reported when a trigger needs it
     # One practice measurement (per image size) so that the first trigger runs as fast as the rest.
     for w, h in sorted({(c.width, c.height) for c in cfg.cameras if c.calibration}):
-        practice(detector, pool if cfg.analysis.refine_track else None, w, h)
+        practice(detector, pool, w, h, refine=cfg.analysis.refine_track)
     log_event(log, "analysis_warm", ms=round((time.perf_counter() - t0) * 1e3, 1))
 
 
