@@ -28,7 +28,6 @@ import multiprocessing as mp
 import sys
 import time
 from dataclasses import dataclass
-from fractions import Fraction
 from typing import Any
 
 import numpy as np
@@ -68,28 +67,13 @@ def _encode_decode(frames: list[np.ndarray], t_ns: list[int], fps: float) -> tup
     """H.264 at the recorder's defaults into an in-memory MPEG-TS, then decoded back (PTS times)."""
     import av
 
-    from appliance.config import RecordingConfig
     from appliance.recording.reader import luma
-    from appliance.recording.writer import EncoderSettings, GrayFrame
+    from bench.h264 import write_gray_ts
 
     buf = io.BytesIO()
     h, w = frames[0].shape
-    tb = Fraction(1, 90000)
-    with av.open(buf, "w", format="mpegts") as out:
-        st = out.add_stream("libx264", rate=int(round(fps)))
-        st.width, st.height, st.pix_fmt = w, h, "yuv420p"
-        # exactly the recorder's encoder (preset, tune, CRF, GOP, x264 params) from its default config
-        st.codec_context.options = EncoderSettings.from_config(RecordingConfig()).x264_options(fps)
-        base = t_ns[0]
-        gray = GrayFrame(w, h)  # the gray image goes into the Y plane as the recorder puts it
-        for img, t in zip(frames, t_ns):
-            f = gray.load(img)
-            f.pts = ((t - base) * 9 + 50_000) // 100_000
-            f.time_base = tb
-            for p in st.encode(f):
-                out.mux(p)
-        for p in st.encode():
-            out.mux(p)
+    base = t_ns[0]
+    write_gray_ts(buf, frames, t_ns, fps, w, h)
     buf.seek(0)
     dec, times = [], []
     with av.open(buf, "r", format="mpegts") as inp:

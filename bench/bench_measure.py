@@ -23,30 +23,16 @@ REPEATS = 10
 def _write_clip(path: Path, seed: int, entropy: str | None = None) -> tuple[object, object]:
     """A 3 s begira window with its bounce 1.5 s in, H.264 exactly as the recorder writes it
     (`entropy` overrides the recorder's default coder)."""
-    import av
-    from fractions import Fraction
-
     from appliance.analysis.calibration import calibrate_from_marks, marks_from_json
     from appliance.config import RecordingConfig
-    from appliance.recording.writer import EncoderSettings, GrayFrame
+    from bench.h264 import write_gray_ts
     from hw_mocks.presets import make_world
 
     world = make_world("begira", seed, players=1, t_contact_s=2.5)
     cal = calibrate_from_marks(marks_from_json(world.marks(0.5, np.random.default_rng(seed), include_intrinsics=True)))
     t_ns = [int(1.0e9) + i * 20_000_000 for i in range(150)]
-    with av.open(str(path), "w", format="mpegts") as out:
-        st = out.add_stream("libx264", rate=50)
-        st.width, st.height, st.pix_fmt = 1280, 720, "yuv420p"
-        rec = RecordingConfig() if entropy is None else RecordingConfig(entropy=entropy)
-        st.codec_context.options = EncoderSettings.from_config(rec).x264_options(50.0)
-        gray = GrayFrame(1280, 720)  # into the Y plane, as the recorder does
-        for t in t_ns:
-            f = gray.load(world.render(t))
-            f.pts, f.time_base = (t - t_ns[0]) * 9 // 100_000, Fraction(1, 90000)
-            for p in st.encode(f):
-                out.mux(p)
-        for p in st.encode():
-            out.mux(p)
+    rec = RecordingConfig() if entropy is None else RecordingConfig(entropy=entropy)
+    write_gray_ts(path, (world.render(t) for t in t_ns), t_ns, 50.0, 1280, 720, rec)
     return world, cal
 
 
@@ -64,7 +50,6 @@ def main() -> int:
         print(f"bench_measure: skipped: {exc}")
         return 1
     from appliance.analysis.fitpool import shared_pool
-
     from appliance.analysis.warmup import practice
 
     pool = shared_pool(0)

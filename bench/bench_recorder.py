@@ -287,12 +287,9 @@ def entropy(tmp: Path, cfg: RecordingConfig, reps: int = 2) -> str:
     analysis decodes on every trigger): bytes, encode and decode CPU, and whether the decoded
     pictures differ. The throughput rows above use clean synthetic frames (~6 Mbit/s)."""
     import dataclasses
-    import fractions
-
-    import av
 
     from appliance.analysis.measure import decode_clip
-    from appliance.recording.writer import EncoderSettings, GrayFrame
+    from bench.h264 import write_gray_ts
     from hw_mocks.presets import make_world
 
     world = make_world("begira", 7, players=1, t_contact_s=2.5)
@@ -300,21 +297,9 @@ def entropy(tmp: Path, cfg: RecordingConfig, reps: int = 2) -> str:
     renders = [world.render(t) for t in t_ns]
     rows, pictures = [], {}
     for coder in ("cabac", "cavlc") * reps:
-        enc = EncoderSettings.from_config(dataclasses.replace(cfg, entropy=coder))
         path = tmp / f"entropy_{coder}.ts"
         c0 = _cpu_s()
-        with av.open(str(path), "w", format="mpegts") as out:
-            st = out.add_stream("libx264", rate=50)
-            st.width, st.height, st.pix_fmt = 1280, 720, "yuv420p"
-            st.codec_context.options = enc.x264_options(50.0)
-            gray = GrayFrame(1280, 720)
-            for k, img in enumerate(renders):
-                f = gray.load(img)
-                f.pts, f.time_base = k * 1800, fractions.Fraction(1, 90000)
-                for pk in st.encode(f):
-                    out.mux(pk)
-            for pk in st.encode():
-                out.mux(pk)
+        write_gray_ts(path, renders, t_ns, 50.0, 1280, 720, dataclasses.replace(cfg, entropy=coder))
         c1 = _cpu_s()
         frames, _ = decode_clip(path)
         c2 = _cpu_s()
