@@ -2,13 +2,11 @@
 
 from __future__ import annotations
 
-import multiprocessing
 import os
-import signal
 import time
 
 from appliance.config import Config
-from tests.unit.procs import alive, wait_all_ended
+from tests.unit.procs import alive, kill, start_owner, wait_all_ended
 
 
 def _children(pid: int) -> list[int]:
@@ -43,16 +41,11 @@ def _daemon_main(q) -> None:
 
 
 def test_the_analysis_process_starts_fit_workers_and_all_end_when_the_daemon_is_killed():
-    ctx = multiprocessing.get_context("spawn")
-    q = ctx.Queue()
-    daemon = ctx.Process(target=_daemon_main, args=(q,))
-    daemon.start()
-    analysis = q.get(timeout=60)
+    daemon, analysis = start_owner(_daemon_main)
     deadline = time.monotonic() + 60
     while len([p for p in _children(analysis) if _is_worker(p)]) < 2 and time.monotonic() < deadline:
         time.sleep(0.1)  # warm_up starts the pool
     fit_workers = [p for p in _children(analysis) if _is_worker(p) and alive(p)]
     assert len(fit_workers) >= 2, fit_workers  # a daemonic process could not have started them
-    os.kill(daemon.pid, signal.SIGKILL)
-    daemon.join(10)
+    kill(daemon)
     assert wait_all_ended([analysis, *fit_workers], 15) == []

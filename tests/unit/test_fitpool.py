@@ -8,7 +8,7 @@ import pytest
 
 from appliance.analysis.fitpool import FitPool, shared_pool
 from appliance.analysis.refine import refine_track
-from tests.unit.procs import alive, wait_all_ended
+from tests.unit.procs import alive, kill, start_owner, wait_all_ended
 from tests.unit.test_refine_track import _track, shaded_clip
 
 
@@ -78,17 +78,9 @@ def _pool_owner(q):
 
 
 def test_workers_end_when_the_process_that_started_them_is_killed():
-    import os
-    import signal
-
-    ctx = multiprocessing.get_context("spawn")
-    q = ctx.Queue()
-    owner = ctx.Process(target=_pool_owner, args=(q,))
-    owner.start()
-    workers = q.get(timeout=60)
+    owner, workers = start_owner(_pool_owner)
     assert len(workers) == 2 and all(alive(p) for p in workers)
-    os.kill(owner.pid, signal.SIGKILL)
-    owner.join(10)
+    kill(owner)
     assert wait_all_ended(workers, 10) == []
 
 
