@@ -352,7 +352,8 @@ class CourtWorld:
         for scale_mm, amp in ((1200.0, 0.8), (260.0, 0.6), (60.0, 0.45), (15.0, 0.35)):
             fade = np.clip(1.5 - foot / scale_mm, 0.0, 1.0).astype(np.float32)
             tex += amp * fade * _value_noise(rng, (X / scale_mm).astype(np.float32), (Y / scale_mm).astype(np.float32))
-        albedo = cfg.court_albedo * (1.0 + cfg.court_texture * tex)
+        # The texture is Gaussian: at a strong texture its 3σ dips would make a negative albedo.
+        albedo = cfg.court_albedo * np.maximum(1.0 + cfg.court_texture * tex, 0.05)
         paint = [PaintedRect(-_BIG, _BIG, -cfg.line_width_mm, 0.0, cfg.line_albedo), *cfg.lines]
         for r in paint:
             cov = _box_cover(X, gx, r.x0, r.x1) * _box_cover(Y, gy, r.y0, r.y1)
