@@ -390,7 +390,9 @@ class CourtWorld:
             facing = -np.sign(wall.at_mm - c[ax])  # the wall's normal points to the camera's side
             n_dot[surface == k + 1] = max(0.0, facing * Ld[ax])
         n_dot[surface == -1] = 0.5
-        var = 1.0 + cfg.light_variation * _value_noise(rng, (X / 3000.0).astype(np.float32), (Y / 3000.0).astype(np.float32))
+        # Gaussian as well: kept above zero where a strong variation dips below −1
+        var = np.maximum(1.0 + cfg.light_variation * _value_noise(rng, (X / 3000.0).astype(np.float32),
+                                                                    (Y / 3000.0).astype(np.float32)), 0.05)
         direct = (1.0 - cfg.ambient) * np.maximum(n_dot, 0.0)
         illum = cfg.lighting * var * (cfg.ambient + direct)
         self._direct_frac = (direct / (cfg.ambient + direct + 1e-9)).astype(np.float32)

@@ -215,11 +215,13 @@ def test_value_noise_samples_maps_longer_than_opencv_remap_takes():
     np.testing.assert_array_equal(long[:, :20_000], short)
 
 
-def test_strong_court_texture_never_gives_a_negative_radiance():
-    # The texture is Gaussian noise: at court_texture 0.3 its deepest dips would be a negative
-    # albedo, which the sensor model turned into NaN grey levels (691 pixels of this view).
+@pytest.mark.parametrize("texture, variation, seed", [(0.3, 0.0, 30), (0.0, 0.6, 14)])
+def test_strong_texture_or_light_variation_never_gives_a_negative_radiance(texture, variation, seed):
+    # Both are Gaussian noise: their deepest dips would be a negative albedo or light, which the
+    # sensor model turned into NaN grey levels (691 and 106 pixels of these views).
     cam = PinholeCamera.look_at((-3000, 0, 3000), (4000, 0, 0), 800.0, 640, 360)
-    world = CourtWorld(SceneConfig(camera=cam, flights=[], court_texture=0.3, gain_db=18.0, seed=30))
+    world = CourtWorld(SceneConfig(camera=cam, flights=[], court_texture=texture, light_variation=variation,
+                                   gain_db=18.0, seed=seed))
     assert np.all(np.isfinite(world._rad0)) and world._rad0.min() > 0
     with np.errstate(all="raise"):
         frame = world.render(0)
