@@ -21,6 +21,7 @@ from appliance.analysis.tracker import track_ball
 from training.dataset import render_clip
 from training.evaluate import EVAL_SEED0, evaluate, evaluate_refinement, format_refine_report, format_report
 
+# BENCH_DETECTOR_MODEL=path.onnx scores another model (a candidate from `make model`) the same way.
 N_EVAL = int(os.environ.get("BENCH_DETECTOR_CLIPS", "40"))
 N_REFINE = int(os.environ.get("BENCH_REFINE_CLIPS", "12"))
 N_SPLIT = int(os.environ.get("BENCH_SPLIT_FRAMES", "30"))  # render_clip spans at most 0.6 s (30 frames at 50 fps)
@@ -108,7 +109,7 @@ def _split(det: BallDetector) -> None:
 
 
 def main() -> None:
-    det = BallDetector(threads=1)
+    det = BallDetector(os.environ.get("BENCH_DETECTOR_MODEL") or None, threads=1)  # default: the shipped model
     _split(det)
     rep = evaluate_refinement(det, range(EVAL_SEED0, EVAL_SEED0 + N_REFINE))
     print(f"tracked-point refinement (refine_track) on {N_REFINE} held-out begira clips of 30 frames, H.264 at the"
@@ -116,9 +117,13 @@ def main() -> None:
     print(format_refine_report(rep) + "\n")
     ours_ms, dense_ms = _speed(det)
     print(f"detector: {ours_ms:.2f} ms per 720p frame (1 thread); dense CNN over the frame {dense_ms:.1f} ms; ratio {dense_ms / ours_ms:.1f}x")
-    for preset, label in (("begira", "paper 001's set-up (begira preset, H.264 half the time)"),
-                          (None, "wide random scenes (training distribution, harder: small far balls, high gain)")):
-        rep = evaluate(det, range(EVAL_SEED0, EVAL_SEED0 + N_EVAL), preset=preset)
+    for preset, options, label in (
+        ("begira", None, "paper 001's set-up (begira preset, H.264 half the time)"),
+        ("rally", {"camera": "b", "width": 640, "height": 360},
+         "the demo's and e2e's mock camera b (rally preset, 640x360: 1.5-3 px balls)"),
+        (None, None, "wide random scenes (training distribution, harder: small far balls, high gain)"),
+    ):
+        rep = evaluate(det, range(EVAL_SEED0, EVAL_SEED0 + N_EVAL), preset=preset, world_options=options)
         print(f"\nheld-out quality, {label}: {N_EVAL} scenes (seeds {EVAL_SEED0}..), 4 px tolerance;"
               " goals F1 >= 0.98, unblurred RMSE <= 0.3 px")
         print(format_report(rep))

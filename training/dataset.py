@@ -127,9 +127,11 @@ def h264_roundtrip(frames: list[np.ndarray], crf: int = 18, preset: str = "veryf
 
 
 def render_clip(seed: int, n_frames: int = 12, h264_share: float = 0.5, width: int = 1280, height: int = 720,
-                preset: str | None = None, encoder: dict[str, str] | None = None) -> Clip:
+                preset: str | None = None, encoder: dict[str, str] | None = None,
+                world_options: dict[str, object] | None = None) -> Clip:
     """A clip of a random scene, or of the product's own `preset` world ("begira", "rally").
-    `encoder`: libx264 options for the H.264 round trip (default: a random rough setting)."""
+    `encoder`: libx264 options for the H.264 round trip (default: a random rough setting);
+    `world_options`: make_world keywords for a preset (camera, width, height, …)."""
     rng = np.random.default_rng([seed, 0xC11B])
     if preset is None:
         cfg, t_c = random_scene(seed, width, height)
@@ -137,7 +139,10 @@ def render_clip(seed: int, n_frames: int = 12, h264_share: float = 0.5, width: i
     else:
         from hw_mocks.presets import make_world
 
-        world = make_world(preset, int(seed), seen_s=0.2) if preset == "begira" else make_world(preset, int(seed))
+        opts = dict(world_options or {})
+        if preset == "begira":
+            opts.setdefault("seen_s", 0.2)
+        world = make_world(preset, int(seed), **opts)
         cfg = world.config
         t_c = world.bounces(0, int(6e9))[0].t_ns / 1e9
     flight_at = world._flight_at  # the flight in the air at a time (rally: one of many)

@@ -104,11 +104,12 @@ def evaluate_clip(detector: BallDetector, clip: Clip, tol_px: float = 4.0) -> li
 
 
 def evaluate(detector: BallDetector, seeds: Iterable[int], n_frames: int = 12, h264_share: float = 0.5,
-             preset: str | None = None) -> Report:
-    """`preset` None: the wide random scenes; "begira"/"rally": the product's own worlds."""
+             preset: str | None = None, world_options: dict[str, object] | None = None) -> Report:
+    """`preset` None: the wide random scenes; "begira"/"rally": the product's own worlds
+    (`world_options`: make_world keywords, e.g. a camera view and size)."""
     rep = Report(Tally(), Tally(), {b[2]: Tally() for b in BLUR_BINS}, {b[2]: Tally() for b in DIST_BINS}, 0)
     for s in seeds:
-        clip = render_clip(int(s), n_frames=n_frames, h264_share=h264_share, preset=preset)
+        clip = render_clip(int(s), n_frames=n_frames, h264_share=h264_share, preset=preset, world_options=world_options)
         for t, blur, dist in evaluate_clip(detector, clip):
             rep.frames += 1
             rep.overall.add(t)

@@ -4,7 +4,7 @@
 
 Reproducible data: scene seeds 0..clips-1 for training (evaluation uses seeds from 1_000_000 up),
 torch seeded, CPU only. The training length is a time budget (--minutes; the machine is shared), so
-the number of steps, and the weights, depend on the CPU's speed. Defaults = the shipped model (v4). CenterNet-style loss: focal loss on the centre heatmap, L1 on the cell offset.
+the number of steps, and the weights, depend on the CPU's speed. Defaults = the shipped model (v5). CenterNet-style loss: focal loss on the centre heatmap, L1 on the cell offset.
 """
 
 from __future__ import annotations
@@ -23,6 +23,18 @@ from training.dataset import clip_samples, render_clip
 from training.model import CROP, STRIDE, BallNet
 
 
+# Half the scenes are the product's own preset worlds: paper 001's set-up, the rally at 720p, and
+# the two views of the daemon's mock cameras at 640×360 (balls of 1.5–3 px crossing lines and
+# their own shadows at the bounce, which v4 had never seen and lost there). Scene seeds are
+# 0..clips−1: rally seeds are 4, 6, 7 mod 8, never the e2e rally's seed 2; begira seeds stay below
+# the accuracy bench's 1000 while clips ≤ 1000; evaluation uses seeds ≥ 1 000 000.
+SCENE_CYCLE: tuple[tuple[str | None, dict[str, object] | None], ...] = (
+    (None, None), (None, None), ("begira", None), (None, None),
+    ("rally", {"camera": "a", "width": 640, "height": 360}), (None, None), ("rally", None),
+    ("rally", {"camera": "b", "width": 640, "height": 360}),
+)
+
+
 def build_dataset(n_clips: int, seed0: int = 0, cache: str | None = None, n_frames: int = 12) -> dict[str, np.ndarray]:
     if cache and os.path.isfile(cache):
         with np.load(cache) as z:
@@ -31,9 +43,8 @@ def build_dataset(n_clips: int, seed0: int = 0, cache: str | None = None, n_fram
     parts: dict[str, list[np.ndarray]] = {"x": [], "heat": [], "off": [], "mask": []}
     t0 = time.perf_counter()
     for k in range(n_clips):
-        # Every third scene is one of the product's own preset worlds (seeds disjoint from evaluation).
-        preset = (None, None, "begira", None, None, "rally")[k % 6]
-        clip = render_clip(seed0 + k, n_frames=n_frames, preset=preset)
+        preset, options = SCENE_CYCLE[k % len(SCENE_CYCLE)]
+        clip = render_clip(seed0 + k, n_frames=n_frames, preset=preset, world_options=options)
         x, heat, off, mask = clip_samples(clip, rng, jitter_pos=3)
         for name, a in zip(("x", "heat", "off", "mask"), (x, heat, off, mask)):
             parts[name].append(a)
@@ -141,8 +152,8 @@ def export(model: BallNet, path: str) -> None:
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--out", required=True, help="the .onnx file to write")
-    ap.add_argument("--clips", type=int, default=240, help="rendered training scenes")
-    ap.add_argument("--minutes", type=float, default=16.0, help="training time budget (CPU)")
+    ap.add_argument("--clips", type=int, default=480, help="rendered training scenes")
+    ap.add_argument("--minutes", type=float, default=45.0, help="training time budget (CPU)")
     ap.add_argument("--threads", type=int, default=2)
     ap.add_argument("--frames", type=int, default=24, help="consecutive frames rendered per scene")
     ap.add_argument("--cache", default=None, help="npz file to keep the rendered samples in")
