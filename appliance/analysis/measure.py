@@ -26,6 +26,11 @@ log = logging.getLogger("courtside.analysis.measure")
 
 METHODS = ("ballistic", "begira2d")
 CONFIDENT_SIGMA_MM = 25.0  # a fit this sure of its contact is a bounce, wherever it lies
+# A refined centre is half the detector's and half the sphere fit's: the shipped net (v5) and the
+# fit miss the silhouette centre by 0.66 and 0.71 px RMSE on the 120 dev bounces (seeds 2040-2159),
+# largely independently, and the blend by 0.58 px; the bounces' mean error went 3.31 -> 2.99 mm.
+# Shares 0.35 and 0.65 gave 3.07 and 3.00 mm. A new model needs this checked again.
+DETECTOR_CENTRE_SHARE = 0.5
 
 
 class ClipError(CourtsideError):
@@ -284,7 +289,7 @@ def measure_detections(
         t1 = time.perf_counter()
         K = np.asarray(calibration.K, float)
         ball = refine_track(frames, ball, exposure_us, float(K[0, 0]), (float(K[0, 2]), float(K[1, 2])),
-                            half_window=refine_half_window, pool=pool)
+                            half_window=refine_half_window, pool=pool, detector_share=DETECTOR_CENTRE_SHARE)
         timings["refine"] = (time.perf_counter() - t1) * 1e3
     return measure_track(ball.points, calibration, court, method, params, timings)
 

@@ -552,6 +552,7 @@ def refine_track(
     half_window: int | None = None,
     around_frame: int | None = None,
     pool: "FitPool | None" = None,
+    detector_share: float = 0.0,
 ) -> "Track":
     """The track with each point's centre and radius from a moving-sphere fit (fit_sphere).
 
@@ -570,7 +571,13 @@ def refine_track(
 
     `pool` (fitpool.FitPool) runs the independent per-point fits on several processes; the result
     is the same as without it.
+
+    `detector_share` (0..1): a refined point's centre is this share of the detector's centre plus
+    the rest of the fit's. Where the two err independently the blend beats both (measure.py says
+    by how much for the shipped detector); 0 keeps the fit's centre alone.
     """
+    if not 0.0 <= detector_share <= 1.0:
+        raise UsageError(f"detector_share={detector_share} is outside 0..1", hint="give the detector's share of the centre")
     p = params or SphereFitParams()
     pts = sorted(track.points, key=lambda q: q.t_ns)
     centre = (bounce_frame(track) if around_frame is None else int(around_frame)) if pts else 0
@@ -646,7 +653,8 @@ def refine_track(
         q = pts[k]
         if s.ok and math.hypot(s.u - q.u, s.v - q.v) <= p.max_shift_px:
             refined += 1
-            out[k] = dataclasses.replace(q, u=s.u, v=s.v, radius_px=r)
+            a = detector_share
+            out[k] = dataclasses.replace(q, u=(1.0 - a) * s.u + a * q.u, v=(1.0 - a) * s.v + a * q.v, radius_px=r)
     log_event(log, "refine_track", level=logging.DEBUG, points=len(pts), fitted=len(sel), refined=refined)
     return dataclasses.replace(track, points=out)
 

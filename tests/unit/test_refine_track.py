@@ -116,6 +116,23 @@ def test_a_fit_on_empty_court_keeps_the_detector_point() -> None:
     assert [(p.u, p.v) for p in out.points] == [(380.0, 10.0), (390.0, 12.0)]
 
 
+def test_detector_share_blends_the_detectors_centre_into_each_refined_point() -> None:
+    frames, truth = shaded_clip(seed=1)
+    exposure_us = 0.2 * FRAME_DT_NS / 1000.0
+    before = _track(truth, 4.0, seed=2)
+    fit = refine_track(frames, before, exposure_us)
+    blend = refine_track(frames, before, exposure_us, detector_share=0.25)
+    for b, f, d in zip(blend.points, fit.points, before.points):
+        if (f.u, f.v) == (d.u, d.v):  # not refined: the detector's point either way
+            assert (b.u, b.v) == (d.u, d.v)
+        else:
+            assert b.u == pytest.approx(0.75 * f.u + 0.25 * d.u) and b.v == pytest.approx(0.75 * f.v + 0.25 * d.v)
+            assert b.radius_px == f.radius_px
+    assert refine_track(frames, before, exposure_us, detector_share=1.0).points[3].u == before.points[3].u
+    with pytest.raises(UsageError):
+        refine_track(frames, before, exposure_us, detector_share=1.5)
+
+
 def test_per_frame_exposures_must_match_the_frames() -> None:
     frames, truth = shaded_clip(n=5, seed=4)
     with pytest.raises(UsageError):
