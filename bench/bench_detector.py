@@ -113,7 +113,7 @@ def main() -> None:
     _split(det)
     rep = evaluate_refinement(det, range(EVAL_SEED0, EVAL_SEED0 + N_REFINE))
     print(f"tracked-point refinement (refine_track) on {N_REFINE} held-out begira clips of 30 frames, H.264 at the"
-          " recorder's settings; before = detector centres, goal <= 0.3 px")
+          " recorder's settings; before = detector centres, after = the sphere fit, blended = what the measurement uses; goal <= 0.3 px")
     print(format_refine_report(rep) + "\n")
     ours_ms, dense_ms = _speed(det)
     print(f"detector: {ours_ms:.2f} ms per 720p frame (1 thread); dense CNN over the frame {dense_ms:.1f} ms; ratio {dense_ms / ours_ms:.1f}x")

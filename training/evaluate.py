@@ -166,6 +166,7 @@ class CentreErrors:
 class RefineReport:
     before: dict[str, CentreErrors]  # "all", "blur …", "dist …"
     after: dict[str, CentreErrors]
+    blended: dict[str, CentreErrors]  # the measurement's centre: measure.DETECTOR_CENTRE_SHARE of before, the rest after
     seconds_per_point: float
 
 
@@ -180,9 +181,12 @@ def evaluate_refinement(detector: BallDetector, seeds: Iterable[int], n_frames: 
     from appliance.analysis.tracker import track_ball
     from training.dataset import recorder_x264_options
 
+    from appliance.analysis.measure import DETECTOR_CENTRE_SHARE as share
+
     keys = ["all"] + [f"blur {b[2]}" for b in BLUR_BINS] + [f"dist {b[2]}" for b in DIST_BINS]
     before = {k: CentreErrors() for k in keys}
     after = {k: CentreErrors() for k in keys}
+    blended = {k: CentreErrors() for k in keys}
     spent, n_pts = 0.0, 0
     for s in seeds:
         clip = render_clip(int(s), n_frames=n_frames, h264_share=1.0, preset=preset, encoder=recorder_x264_options())
@@ -205,17 +209,21 @@ def evaluate_refinement(detector: BallDetector, seeds: Iterable[int], n_frames: 
                 continue
             r = refined[q.frame]
             e1 = float(np.hypot(r.u - truth[0], r.v - truth[1]))
+            # refine_track(detector_share=share) as measure calls it, from the same two centres
+            bu, bv = (share * q.u + (1 - share) * r.u, share * q.v + (1 - share) * r.v) if (r.u, r.v) != (q.u, q.v) else (q.u, q.v)
+            e2 = float(np.hypot(bu - truth[0], bv - truth[1]))
             rt = float(clip.radii[q.frame] or 0.0)
             for k in ("all", f"blur {_bin(clip.blur_px[q.frame], BLUR_BINS)}", f"dist {_bin(clip.distance_mm[q.frame], DIST_BINS)}"):
                 before[k].add(e0, q.radius_px - rt)
                 after[k].add(e1, r.radius_px - rt)
-    return RefineReport(before, after, spent / max(1, n_pts))
+                blended[k].add(e2, r.radius_px - rt)
+    return RefineReport(before, after, blended, spent / max(1, n_pts))
 
 
 def format_refine_report(rep: RefineReport) -> str:
-    lines = ["group          n   RMSE px before  after   radius bias px before  after"]
+    lines = ["group          n   RMSE px before  after  blended   radius bias px before  after"]
     for k in rep.before:
-        b, a = rep.before[k], rep.after[k]
-        lines.append(f"{k:<12} {b.n:>4}   {b.rmse_px:8.3f}  {a.rmse_px:8.3f}   {b.radius_bias_px:+10.3f}  {a.radius_bias_px:+8.3f}")
+        b, a, m = rep.before[k], rep.after[k], rep.blended[k]
+        lines.append(f"{k:<12} {b.n:>4}   {b.rmse_px:8.3f}  {a.rmse_px:8.3f} {m.rmse_px:8.3f}   {b.radius_bias_px:+10.3f}  {a.radius_bias_px:+8.3f}")
     lines.append(f"refinement {rep.seconds_per_point * 1e3:.2f} ms per tracked point")
     return "\n".join(lines)
