@@ -244,10 +244,14 @@ class Supervisor:
         """A camera that lost frames says so in the log (and the console's `log`), once per tick."""
         for name, svc in self.captures.items():
             st = svc.status()
+            gap_ms = svc.take_longest_read_gap_ms()  # over this tick, asked every tick
             before = self._dropped.get(name, 0)
             if st.frames_dropped > before:
+                # the longest wait between two frames read: beyond what the camera's buffers hold,
+                # the capture thread fell behind (the CPU, the GIL); below it, the camera skipped
                 log_event(log, "camera_dropped_frames", logging.WARNING, camera=name,
-                          dropped=st.frames_dropped - before, total=st.frames_dropped)
+                          dropped=st.frames_dropped - before, total=st.frames_dropped,
+                          longest_read_gap_ms=None if gap_ms is None else round(gap_ms, 1))
             self._dropped[name] = st.frames_dropped
 
     def health(self) -> tuple[bool, str]:

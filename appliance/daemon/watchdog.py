@@ -271,6 +271,11 @@ class CaptureService:
         log_event(log, "control_applied", camera=self.cfg.name, control=name, asked=value, applied=applied)
         return applied
 
+    def take_longest_read_gap_ms(self) -> float | None:
+        """CameraRecording.take_longest_gap_ms of this camera's capture thread (None before it runs)."""
+        rec = self._rec
+        return None if rec is None else rec.take_longest_gap_ms()
+
     def status(self) -> CaptureStatus:
         with self._lock:
             cam = self._cam

@@ -44,6 +44,7 @@ class CameraRecording:
         self._last_error: str | None = None
         self._last_t_ns: int | None = None
         self._last_mono_ns: int | None = None
+        self._longest_gap_ns = 0  # between two frames read, since take_longest_gap_ms last asked
 
     @property
     def camera(self) -> Camera:
@@ -93,6 +94,14 @@ class CameraRecording:
         last = self._last_mono_ns
         return None if last is None else (time.clock_gettime_ns(time.CLOCK_MONOTONIC) - last) / 1e9
 
+    def take_longest_gap_ms(self) -> float:
+        """The longest wait between two frames read since the last call (then starts again): when
+        a camera drops frames, this says whether this thread fell behind (longer than the camera's
+        buffers last) or the camera itself skipped them."""
+        with self._lock:
+            gap, self._longest_gap_ns = self._longest_gap_ns, 0
+        return gap / 1e6
+
     def stats(self) -> CaptureStats:
         with self._lock:
             return CaptureStats(self._frames, self._timeouts, self._lost, self._last_error, self._last_t_ns,
@@ -121,7 +130,10 @@ class CameraRecording:
                 time.sleep(0.1)
                 continue
             self.recorder.submit(frame)
+            now = time.clock_gettime_ns(time.CLOCK_MONOTONIC)
             with self._lock:
                 self._frames += 1
                 self._last_t_ns = frame.t_ns
-                self._last_mono_ns = time.clock_gettime_ns(time.CLOCK_MONOTONIC)
+                if self._last_mono_ns is not None:
+                    self._longest_gap_ns = max(self._longest_gap_ns, now - self._last_mono_ns)
+                self._last_mono_ns = now

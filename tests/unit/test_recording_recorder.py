@@ -259,6 +259,27 @@ def test_capture_service_reports_a_lost_camera_and_takes_a_replacement(tmp_path)
     assert [list(read_index(s.idx).records["seq"]) for s in segs] == [list(range(40)), list(range(30))]
 
 
+def test_capture_reports_its_longest_wait_between_frames_then_starts_again(tmp_path):
+    class StallingCamera(FakeCamera):
+        def read(self, timeout_s: float = 1.0) -> Frame:
+            frame = super().read(timeout_s)
+            if frame.seq == 10:
+                time.sleep(0.3)  # this thread held up: the frame after it comes 300 ms late
+            return frame
+
+    src = SyntheticSource(seed=9, t0_ns=T0)
+    rec = Recorder("cam0", make_config(tmp_path, segment_s=60.0), 320, 180, 50.0)
+    svc = CameraRecording(StallingCamera(src, range(0, 30)), rec, read_timeout_s=0.2)
+    svc.start()
+    deadline = time.monotonic() + 10
+    while svc.alive and time.monotonic() < deadline:
+        time.sleep(0.01)
+    svc.stop()
+    assert svc.stats().frames_read == 30
+    assert 290 <= svc.take_longest_gap_ms() < 2000
+    assert svc.take_longest_gap_ms() == 0.0  # asked again: nothing read since
+
+
 def test_courtside_record_gives_the_camera_room_for_the_queue(tmp_path, monkeypatch, capsys):
     import drivers.factory
     from appliance.cli import main as cli_main
