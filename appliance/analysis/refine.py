@@ -207,28 +207,67 @@ class OutlineGeometry:
         return np.stack([ex, ey, -c])
 
 
+def _sample_count(bu: float, bv: float, step_px: float) -> int:
+    """Sample times over the exposure: one per step_px of the centre's travel."""
+    return max(1, int(math.ceil(math.hypot(bu, bv) / step_px)))
+
+
 def _sphere_samples(xs: np.ndarray, ys: np.ndarray, u: float, v: float, r: float, bu: float, bv: float,
                     step_px: float, geom: OutlineGeometry) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     """Coverage and image-axes normal (nx, ny, nz), each (k, P), of a sphere's image at the k
     sample times of the exposure, its centre moving from (u, v) − b/2 to (u, v) + b/2.
     Anti-aliased by each pixel's signed distance to the outline (area coverage to first order),
     so the model is smooth in u, v, r."""
-    k = max(1, int(math.ceil(math.hypot(bu, bv) / step_px)))
+    one = [np.array([float(x)]) for x in (u, v, r, bu, bv)]
+    cov, nx, ny, nz = _sphere_samples_many(xs, ys, *one, _sample_count(bu, bv, step_px), geom)
+    return cov[0], nx[0], ny[0], nz[0]
+
+
+def _sphere_samples_many(xs: np.ndarray, ys: np.ndarray, u: np.ndarray, v: np.ndarray, r: np.ndarray, bu: np.ndarray,
+                         bv: np.ndarray, k: int, geom: OutlineGeometry,
+                         ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """_sphere_samples of m spheres at once (u … bv each (m,), k sample times for all): each (m, k, P)."""
     s = (np.arange(k) + 0.5) / k - 0.5
     a_t = r * geom.sec
     a_r = a_t * geom.sec
     off = geom.tan_over_f * a_t * a_t
     ex, ey = geom.ex, geom.ey
-    dx = xs[None, :] - (u + off * ex + s * bu)[:, None]
-    dy = ys[None, :] - (v + off * ey + s * bv)[:, None]
-    pr = (dx * ex + dy * ey) / a_r  # normalised ellipse coordinates: radial, tangential
-    pt = (dy * ex - dx * ey) / a_t
-    rho = np.sqrt(pr * pr + pt * pt) + 1e-9
-    grad = np.maximum(np.sqrt((pr / a_r) ** 2 + (pt / a_t) ** 2) / rho, 1e-6)  # |∇ρ| in 1/px
-    cov = np.clip((1.0 - rho) / grad + 0.5, 0.0, 1.0)
-    nx = pr * ex - pt * ey  # the sphere's normal seen in the image axes
-    ny = pr * ey + pt * ex
-    nz = np.sqrt(np.clip(1.0 - rho * rho, 0.0, None))
+    dx = xs - ((u + off * ex)[:, None] + s * bu[:, None])[:, :, None]
+    dy = ys - ((v + off * ey)[:, None] + s * bv[:, None])[:, :, None]
+    a_r, a_t = a_r[:, None, None], a_t[:, None, None]
+    # The arithmetic of the plain expressions, in place: the arrays are a few thousand elements,
+    # where allocating the temporaries costs as much as the arithmetic.
+    pr = dx * ex  # normalised ellipse coordinates: radial, tangential
+    pr += dy * ey
+    pr /= a_r
+    pt = dy * ex
+    pt -= dx * ey
+    pt /= a_t
+    rho = pr * pr
+    rho += np.multiply(pt, pt, out=dx)
+    np.sqrt(rho, out=rho)
+    rho += 1e-9
+    grad = np.divide(pr, a_r, out=dx)  # |∇ρ| in 1/px
+    grad *= grad
+    g2 = np.divide(pt, a_t, out=dy)
+    g2 *= g2
+    grad += g2
+    np.sqrt(grad, out=grad)
+    grad /= rho
+    np.maximum(grad, 1e-6, out=grad)
+    cov = np.subtract(1.0, rho)
+    cov /= grad
+    cov += 0.5
+    np.maximum(cov, 0.0, out=cov)
+    np.minimum(cov, 1.0, out=cov)
+    nx = pr * ex  # the sphere's normal seen in the image axes
+    nx -= np.multiply(pt, ey, out=dx)
+    ny = np.multiply(pr, ey, out=pr)
+    ny += np.multiply(pt, ex, out=dy)
+    nz = np.multiply(rho, rho, out=rho)
+    np.subtract(1.0, nz, out=nz)
+    np.maximum(nz, 0.0, out=nz)
+    np.sqrt(nz, out=nz)
     return cov, nx, ny, nz
 
 
@@ -236,42 +275,79 @@ def _shading_terms(samples: tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray
                    light: np.ndarray | None) -> np.ndarray:
     """Exposure-averaged coverage × shading terms, (4, P) for order 1 (1, nx, ny, nz), (9, P) for
     order 2 (the quadratic terms too: a Lambertian sphere under a distant light is close to second
-    order in its normal, Ramamoorthi & Hanrahan 2001), (5, P) with a known light."""
+    order in its normal, Ramamoorthi & Hanrahan 2001), (5, P) with a known light. Samples of m
+    spheres ((m, k, P) each, from _sphere_samples_many) give (m, terms, P)."""
     cov, nx, ny, nz = samples
-    terms = [cov, cov * nx, cov * ny, cov * nz]
+    if cov.ndim == 2:
+        return _shading_terms((cov[None], nx[None], ny[None], nz[None]), order, geom, light)[0]
+    n_terms = 5 if light is not None else 9 if order >= 2 else 4
+    terms = np.empty((cov.shape[0], n_terms) + cov.shape[1:])  # (m, terms, k, P), written in place
+    terms[:, 0] = cov
+    for j, n in enumerate((nx, ny, nz), start=1):
+        np.multiply(cov, n, out=terms[:, j])
     if light is not None:
         # Lambertian under a known distant light: the clamped cosine (the terminator), which a
         # low-order polynomial in the normal can only approximate; the linear terms carry the
         # sky's and the court's diffuse light
         F = geom.normal_frame() @ np.asarray(light, float)  # the light in (nx, ny, nz) components
-        terms.append(cov * np.maximum(nx * F[0] + ny * F[1] + nz * F[2], 0.0))
-    elif order >= 2:
-        terms += [cov * nx * ny, cov * nx * nz, cov * ny * nz, cov * nx * nx, cov * ny * ny]
-    return np.stack(terms).mean(axis=1)
+        lit = np.multiply(nx, F[0], out=terms[:, 4])
+        lit += ny * F[1]
+        lit += nz * F[2]
+        np.maximum(lit, 0.0, out=lit)
+        lit *= cov
+    elif order >= 2:  # cov·nx·ny, cov·nx·nz, cov·ny·nz, cov·nx², cov·ny²
+        for j, (c, n) in enumerate(((1, ny), (1, nz), (2, nz), (1, nx), (2, ny)), start=4):
+            np.multiply(terms[:, c], n, out=terms[:, j])
+    return terms.mean(axis=2)
 
 
 def _sphere_basis(xs: np.ndarray, ys: np.ndarray, u: float, v: float, r: float, bu: float, bv: float,
                   step_px: float, order: int = 2, geom: OutlineGeometry = OutlineGeometry(),
                   light: np.ndarray | None = None) -> np.ndarray:
-    """The model's basis at (u, v, r, blur): _shading_terms of _sphere_samples.
+    """The model's basis at (u, v, r, blur): _shading_terms of _sphere_samples."""
+    one = [np.array([float(x)]) for x in (u, v, r, bu, bv)]
+    return _sphere_basis_many(xs, ys, *one, step_px, order, geom, light)[0]
 
-    Only the pixels the swept ball can cover are evaluated (the rest of the square patch is zero
+
+def _sphere_basis_many(xs: np.ndarray, ys: np.ndarray, u: np.ndarray, v: np.ndarray, r: np.ndarray, bu: np.ndarray,
+                       bv: np.ndarray, step_px: float, order: int = 2, geom: OutlineGeometry = OutlineGeometry(),
+                       light: np.ndarray | None = None) -> np.ndarray:
+    """_sphere_basis of m spheres at once (u … bv each (m,)): (m, terms, P). The finite-difference
+    Jacobian of a fit asks for the model at several nearby parameters together: one numpy pass
+    over them costs little more than one over a single sphere, whose time goes to call overhead.
+
+    Only the pixels the swept balls can cover are evaluated (the rest of the square patch is zero
     in every term): a third to a half of them, and the same basis, at a fraction of the cost."""
     a = r * geom.sec * geom.sec  # the outline's long semi-axis
     off = geom.tan_over_f * (r * geom.sec) ** 2
     cu, cv = u + off * geom.ex, v + off * geom.ey
     # distance of each pixel to the centre's path over the exposure (a segment)
     blen2 = bu * bu + bv * bv
-    px, py = xs - cu, ys - cv
-    if blen2 > 1e-12:
-        t = np.clip((px * bu + py * bv) / blen2, -0.5, 0.5)
-        px, py = px - t * bu, py - t * bv
-    near = px * px + py * py <= (a + 2.0) ** 2  # coverage is zero beyond ~0.5 px outside the outline
-    if near.all():
-        return _shading_terms(_sphere_samples(xs, ys, u, v, r, bu, bv, step_px, geom), order, geom, light)
-    inner = _shading_terms(_sphere_samples(xs[near], ys[near], u, v, r, bu, bv, step_px, geom), order, geom, light)
-    out = np.zeros((inner.shape[0], len(xs)))
-    out[:, near] = inner
+    px, py = xs - cu[:, None], ys - cv[:, None]
+    moving = blen2 > 1e-12
+    t = np.clip((px * bu[:, None] + py * bv[:, None]) / np.where(moving, blen2, 1.0)[:, None], -0.5, 0.5)
+    t = np.where(moving[:, None], t, 0.0)
+    px, py = px - t * bu[:, None], py - t * bv[:, None]
+    # coverage is zero beyond ~0.5 px outside the outline: what no sphere reaches is zero in all terms
+    near = (px * px + py * py <= ((a + 2.0) ** 2)[:, None]).any(axis=0)
+    ks = [_sample_count(b0, b1, step_px) for b0, b1 in zip(bu.tolist(), bv.tolist())]
+    out: np.ndarray | None = None
+    for k in sorted(set(ks)):  # the sets that share a sample count go together (all of them, nearly always)
+        sel = np.flatnonzero(np.array(ks) == k) if len(set(ks)) > 1 else slice(None)
+        if near.all():
+            terms = _shading_terms(_sphere_samples_many(xs, ys, u[sel], v[sel], r[sel], bu[sel], bv[sel], k, geom),
+                                   order, geom, light)
+        else:
+            inner = _shading_terms(_sphere_samples_many(xs[near], ys[near], u[sel], v[sel], r[sel], bu[sel], bv[sel],
+                                                         k, geom), order, geom, light)
+            terms = np.zeros(inner.shape[:2] + (len(xs),))
+            terms[:, :, near] = inner
+        if isinstance(sel, slice):
+            return terms
+        if out is None:
+            out = np.empty((len(u),) + terms.shape[1:])
+        out[sel] = terms
+    assert out is not None
     return out
 
 
@@ -319,15 +395,26 @@ def light_costs(job: LightJob) -> np.ndarray:
     xs, ys, d, bg = job.data
     f, g, Ls = job.fit, job.geom, job.lights
     cov, nx, ny, nz = _sphere_samples(xs, ys, f.u, f.v, f.radius_px, f.blur_u_px, f.blur_v_px, job.time_step_px, g)
-    base = _shading_terms((cov, nx, ny, nz), 1, g, None)  # (4, P): what no light direction changes
-    target = d + base[0] * bg
+    # Only where the ball covers a pixel do the terms differ from zero: the candidates' terms are
+    # computed there, and the residual elsewhere is the target itself.
+    on = (cov > 0.0).any(axis=0)
+    cov, nx, ny, nz = cov[:, on], nx[:, on], ny[:, on], nz[:, on]
+    base = _shading_terms((cov, nx, ny, nz), 1, g, None)  # (4, P_on): what no light direction changes
+    target = d.copy()
+    target[on] += base[0] * bg[on]
     F = Ls @ g.normal_frame().T  # each light in (nx, ny, nz) components, (m, 3)
-    lit = (cov[None] * np.maximum(F[:, 0, None, None] * nx + F[:, 1, None, None] * ny
-                                  + F[:, 2, None, None] * nz, 0.0)).mean(axis=1)  # (m, P)
-    A = np.concatenate([np.broadcast_to(base, (len(Ls),) + base.shape), lit[:, None]], axis=1)  # (m, 5, P)
+    cosine = F[:, 0, None, None] * nx
+    cosine += F[:, 1, None, None] * ny
+    cosine += F[:, 2, None, None] * nz
+    np.maximum(cosine, 0.0, out=cosine)
+    cosine *= cov
+    lit = cosine.mean(axis=1)  # (m, P_on)
+    A = np.concatenate([np.broadcast_to(base, (len(Ls),) + base.shape), lit[:, None]], axis=1)  # (m, 5, P_on)
     G = A @ A.transpose(0, 2, 1) + 1e-9 * np.eye(5)
-    coef = np.linalg.solve(G, (A @ target)[..., None])[..., 0]  # (m, 5)
-    r = target - np.einsum("mk,mkp->mp", coef, A)
+    t_on = target[on]
+    coef = np.linalg.solve(G, (A @ t_on)[..., None])[..., 0]  # (m, 5)
+    r = np.broadcast_to(target, (len(Ls), len(target))).copy()
+    r[:, on] = t_on - np.einsum("mk,mkp->mp", coef, A)
     return np.einsum("mp,mp->m", r, r) / np.maximum(np.median(np.abs(r), axis=1) ** 2, 0.25)
 
 
@@ -421,6 +508,52 @@ class FitJob:
         return cls(data, u0, v0, r0, blur, fit_blur, fix_radius, params, geom, shadow, light)
 
 
+class BatchedDifferences:
+    """fun and jac for scipy's least_squares from a residual function of many parameter sets at
+    once (`many`: (m, n) → (m, P)): the Jacobian is the forward differences scipy itself takes for
+    jac="2-point" with diff_step=rel_step (same steps, same values, so the same fit), but all n
+    columns come from one call of `many`, which for the sphere model costs little more than one
+    set. scipy has no public call for its steps alone (scipy.optimize._numdiff), hence `steps`."""
+
+    def __init__(self, many: Callable[[np.ndarray], np.ndarray], lo: Sequence[float], hi: Sequence[float],
+                 rel_step: float) -> None:
+        self.many, self.rel_step = many, rel_step
+        self.lo, self.hi = np.asarray(lo, float), np.asarray(hi, float)
+        self._last: tuple[np.ndarray, np.ndarray] | None = None  # scipy asks the Jacobian where it last evaluated
+
+    def fun(self, x: np.ndarray) -> np.ndarray:
+        res = self.many(x[None])[0]
+        self._last = (x.copy(), res)
+        return res
+
+    def steps(self, x: np.ndarray) -> np.ndarray:
+        """rel_step × |x|, the float64 default (√eps) where that step vanishes (x = 0), turned
+        backwards, or shortened, where a bound is in the way."""
+        lo, hi = self.lo, self.hi
+        sign = np.where(x >= 0, 1.0, -1.0)
+        h = self.rel_step * sign * np.abs(x)
+        h = np.where((x + h) - x == 0, np.finfo(float).eps ** 0.5 * sign * np.maximum(1.0, np.abs(x)), h)
+        lower, upper = x - lo, hi - x
+        violated = ((x + h) < lo) | ((x + h) > hi)
+        fitting = np.abs(h) <= np.maximum(lower, upper)
+        h[violated & fitting] *= -1
+        forward = (upper >= lower) & ~fitting
+        h[forward] = upper[forward]
+        backward = (upper < lower) & ~fitting
+        h[backward] = -lower[backward]
+        return h
+
+    def jac(self, x: np.ndarray) -> np.ndarray:
+        h = self.steps(x)
+        if self._last is not None and np.array_equal(self._last[0], x):
+            f0, F = self._last[1], self.many(x + np.diag(h))
+        else:
+            F = self.many(np.vstack([x[None], x + np.diag(h)]))
+            f0, F = F[0], F[1:]
+        dx = (x + h) - x  # the step as represented, as scipy's differences take it
+        return ((F - f0) / dx[:, None]).T
+
+
 def fit_patch(job: FitJob) -> SphereFit:
     """fit_sphere on pixels already cut out of the frames."""
     from scipy.optimize import least_squares
@@ -445,23 +578,28 @@ def fit_patch(job: FitJob) -> SphereFit:
 
     n_base = (2 if fix_radius else 3) + (2 if fit_blur else 0)
 
-    def solve(q: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        u, v, r, b0, b1 = unpack(q)
-        A = _sphere_basis(xs, ys, u, v, r, b0, b1, p.time_step_px, p.shading_order, geom, light)
-        target = d + A[0] * bg  # I − B(1 − C)
+    def solve(Q: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Residuals (m, P) and shading coefficients of the m parameter sets Q (m, n) at once."""
+        m = len(Q)
+        u, v = u0 + Q[:, 0], v0 + Q[:, 1]
+        r = np.maximum(np.full(m, r0) if fix_radius else Q[:, 2], p.min_radius_px)
+        kb = 2 if fix_radius else 3
+        b0, b1 = (Q[:, kb], Q[:, kb + 1]) if fit_blur else (np.full(m, bu), np.full(m, bv))
+        A = _sphere_basis_many(xs, ys, u, v, r, b0, b1, p.time_step_px, p.shading_order, geom, light)
+        target = d + A[:, 0] * bg  # I − B(1 − C)
         if shadow:
             # The ball's shadow on the court, which meets the ball at the contact: the background
             # darkened (by an unknown share) over a soft ellipse below the ball, hidden behind it.
-            su, sv, sq = q[n_base : n_base + 3]
-            a_s, b_s = 1.05 * r, max(sq, 0.1) * r
-            rho = np.hypot((xs - u - su) / a_s, (ys - v - sv) / b_s)
-            edge = max(0.15 * r, 0.7) / b_s  # a penumbra about a pixel wide
-            S = np.clip((1.0 - rho) / edge + 0.5, 0.0, 1.0)
-            A = np.vstack([A, -bg * (1.0 - A[0]) * S])
+            su, sv, sq = Q[:, n_base], Q[:, n_base + 1], Q[:, n_base + 2]
+            a_s, b_s = 1.05 * r, np.maximum(sq, 0.1) * r
+            rho = np.hypot((xs - u[:, None] - su[:, None]) / a_s[:, None], (ys - v[:, None] - sv[:, None]) / b_s[:, None])
+            edge = np.maximum(0.15 * r, 0.7) / b_s  # a penumbra about a pixel wide
+            S = np.clip((1.0 - rho) / edge[:, None] + 0.5, 0.0, 1.0)
+            A = np.concatenate([A, (-bg * (1.0 - A[:, 0]) * S)[:, None]], axis=1)
         Aw = A * weights
-        G = Aw @ A.T + 1e-6 * np.eye(len(A))
-        coef = np.linalg.solve(G, Aw @ target)
-        return (target - coef @ A) * np.sqrt(weights), coef
+        G = Aw @ A.transpose(0, 2, 1) + 1e-6 * np.eye(A.shape[1])
+        coef = np.linalg.solve(G, Aw @ target[:, :, None])[:, :, 0]
+        return (target - (coef[:, None, :] @ A)[:, 0]) * np.sqrt(weights), coef
 
     s = 2 * p.max_shift_px
     q0 = [0.0, 0.0]
@@ -482,15 +620,17 @@ def fit_patch(job: FitJob) -> SphereFit:
     q = np.array(q0, float)
     try:
         for rnd in range(2):  # the reweighted round starts where the first stopped: a few steps do
-            q = least_squares(lambda q: solve(q)[0], q, bounds=(lo, hi), diff_step=1e-3, xtol=p.xtol, ftol=p.ftol,
+            problem = BatchedDifferences(lambda Q: solve(Q)[0], lo, hi, rel_step=1e-3)  # with this round's weights
+            q = least_squares(problem.fun, q, jac=problem.jac, bounds=(lo, hi), xtol=p.xtol, ftol=p.ftol,
                               max_nfev=p.max_nfev if rnd == 0 else p.reweighted_nfev).x
             # Reweight once: pixels the sphere cannot explain (a limb, a shadow, a code block) count less.
-            res, _ = solve(q)
+            res = solve(q[None])[0][0]
             sigma = max(1.4826 * float(np.median(np.abs(res))), 0.5)
             weights = 1.0 / np.maximum(1.0, (np.abs(res) / (p.robust_sigma * sigma)) ** 2)
     except (ValueError, np.linalg.LinAlgError):
         return fail
-    res, coef = solve(q)
+    res_m, coef_m = solve(q[None])
+    res, coef = res_m[0], coef_m[0]
     rms = float(np.sqrt(np.mean(res * res)))
     u, v, r, b0, b1 = unpack(q)
     # What the ball explains: the squared residual of "no ball here" (I = B) minus the fit's, in
