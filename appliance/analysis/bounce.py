@@ -184,7 +184,29 @@ def _robust_linear_solve(
     """_linear_solve started on the frames nearest the contact (|dt| <= core_s), then grown to the
     whole window with Huber weights and hard rejection, so that stray detections (a shoe, the
     ball's shadow while the ball is above the view) do not move the hypothesis. Returns the
-    solution and the final weights."""
+    solution and the final weights.
+
+    A stray inside the core itself (a false detection where the ball enters the view, five frames
+    before the contact) can bend the start so far that the growth rejects the true points of that
+    side instead: where a side keeps fewer than three points, the start is made again on half the
+    core, and the solution that keeps more points on its weaker side is returned."""
+    theta, w = _grown_linear_solve(cam, uv_ideal, dt, r_mm, huber_px, core_s)
+    if _weaker_side(w, dt) >= 3:
+        return theta, w
+    theta2, w2 = _grown_linear_solve(cam, uv_ideal, dt, r_mm, huber_px, 0.5 * core_s)
+    if theta2 is not None and (theta is None or _weaker_side(w2, dt) > _weaker_side(w, dt)):
+        return theta2, w2
+    return theta, w
+
+
+def _weaker_side(w: np.ndarray, dt: np.ndarray) -> int:
+    """Points kept (weight > 0) on the side of the contact that keeps fewer."""
+    return int(min(np.sum(w[dt < 0] > 0), np.sum(w[dt >= 0] > 0)))
+
+
+def _grown_linear_solve(
+    cam: _Camera, uv_ideal: np.ndarray, dt: np.ndarray, r_mm: float, huber_px: float, core_s: float
+) -> tuple[np.ndarray | None, np.ndarray]:
     w = (np.abs(dt) <= core_s).astype(float)
     if np.sum(w[dt < 0] > 0) < 3 or np.sum(w[dt >= 0] > 0) < 3:
         w = np.ones(len(dt))

@@ -147,3 +147,23 @@ def test_a_ball_leaving_faster_than_it_came_is_no_bounce(cal):
         with pytest.raises(BounceError) as exc:
             fit_bounce(observe(Shot(5000.0, 40.0, v_in, np.array(v_out)), rng), cal, PARAMS)
         assert "not physical" in str(exc.value)
+
+
+def test_a_false_first_point_where_the_ball_enters_the_view_does_not_hide_the_bounce(cal):
+    """As in the accuracy bench's seed 1144: the ball comes into the view five frames before the
+    contact and the track starts on a false detection ~95 px off, inside the frames that seed the
+    robust start. The start must not bend to it and throw out the true points of that side (it
+    did: no bounce at all here, or a split four frames late)."""
+    for vx in (9000.0, 14000.0, 20000.0):
+        rng = np.random.default_rng(22)
+        shot = Shot(5000.0, 130.0, np.array([vx, 1500.0, -4500.0]), np.array([0.8 * vx, 1200.0, 2700.0]))
+        full = observe(shot, rng, noise_px=0.3, n_side=16)
+        obs = full.subset(np.arange(11, len(full)))  # five frames before the contact
+        obs.uv[0] += [-77.0, -56.0]  # the track's first point is something else
+        clean = fit_bounce(obs.subset(np.arange(1, len(obs))), cal, PARAMS)
+        cands = find_bounce_candidates(obs, cal, PARAMS)
+        assert [k for k, _ in cands] == [4], vx
+        fit = fit_bounce(obs, cal, PARAMS, split_index=cands[0][0])
+        assert int(obs.frame[0]) in fit.outliers
+        assert abs(fit.distance_to_line_mm - clean.distance_to_line_mm) < 1.0
+        assert abs(fit.distance_to_line_mm - 130.0) < 6.0
