@@ -82,12 +82,19 @@ class Observations:
     t_ns: np.ndarray  # (n,) int64
     uv: np.ndarray  # (n, 2) distorted image px
     radius_px: np.ndarray  # (n,)
+    # (n,) how much each centre counts in the fit, relative to a typical one: the inverse of its
+    # expected error (measure.centre_weights); None: all alike
+    weight: np.ndarray | None = None
 
     def __len__(self) -> int:
         return len(self.frame)
 
     def subset(self, mask: np.ndarray) -> "Observations":
-        return Observations(self.frame[mask], self.t_ns[mask], self.uv[mask], self.radius_px[mask])
+        w = None if self.weight is None else self.weight[mask]
+        return Observations(self.frame[mask], self.t_ns[mask], self.uv[mask], self.radius_px[mask], w)
+
+    def weights(self) -> np.ndarray:
+        return np.ones(len(self.frame)) if self.weight is None else np.asarray(self.weight, float)
 
 
 @dataclass
@@ -179,7 +186,8 @@ def _linear_solve(cam: _Camera, uv_ideal: np.ndarray, dt: np.ndarray, r_mm: floa
 
 
 def _robust_linear_solve(
-    cam: _Camera, uv_ideal: np.ndarray, dt: np.ndarray, r_mm: float, huber_px: float, core_s: float
+    cam: _Camera, uv_ideal: np.ndarray, dt: np.ndarray, r_mm: float, huber_px: float, core_s: float,
+    w_obs: np.ndarray | None = None,
 ) -> tuple[np.ndarray | None, np.ndarray]:
     """_linear_solve started on the frames nearest the contact (|dt| <= core_s), then grown to the
     whole window with Huber weights and hard rejection, so that stray detections (a shoe, the
@@ -190,10 +198,10 @@ def _robust_linear_solve(
     before the contact) can bend the start so far that the growth rejects the true points of that
     side instead: where a side keeps fewer than three points, the start is made again on half the
     core, and the solution that keeps more points on its weaker side is returned."""
-    theta, w = _grown_linear_solve(cam, uv_ideal, dt, r_mm, huber_px, core_s)
+    theta, w = _grown_linear_solve(cam, uv_ideal, dt, r_mm, huber_px, core_s, w_obs)
     if _weaker_side(w, dt) >= 3:
         return theta, w
-    theta2, w2 = _grown_linear_solve(cam, uv_ideal, dt, r_mm, huber_px, 0.5 * core_s)
+    theta2, w2 = _grown_linear_solve(cam, uv_ideal, dt, r_mm, huber_px, 0.5 * core_s, w_obs)
     if theta2 is not None and (theta is None or _weaker_side(w2, dt) > _weaker_side(w, dt)):
         return theta2, w2
     return theta, w
@@ -205,7 +213,8 @@ def _weaker_side(w: np.ndarray, dt: np.ndarray) -> int:
 
 
 def _grown_linear_solve(
-    cam: _Camera, uv_ideal: np.ndarray, dt: np.ndarray, r_mm: float, huber_px: float, core_s: float
+    cam: _Camera, uv_ideal: np.ndarray, dt: np.ndarray, r_mm: float, huber_px: float, core_s: float,
+    w_obs: np.ndarray | None = None,
 ) -> tuple[np.ndarray | None, np.ndarray]:
     w = (np.abs(dt) <= core_s).astype(float)
     if np.sum(w[dt < 0] > 0) < 3 or np.sum(w[dt >= 0] > 0) < 3:
@@ -215,7 +224,7 @@ def _grown_linear_solve(
         theta = _linear_solve(cam, uv_ideal, dt, r_mm, w)
         if theta is None:
             return None, w
-        r = _residuals(np.concatenate([[0.0], theta]), cam, uv_ideal, dt, r_mm, 0.0).reshape(-1, 2)
+        r = _residuals(np.concatenate([[0.0], theta]), cam, uv_ideal, dt, r_mm, 0.0, w_obs).reshape(-1, 2)
         e = np.hypot(r[:, 0], r[:, 1])
         w = np.sqrt(np.minimum(1.0, 2.0 * huber_px / np.maximum(e, 1e-9)))  # Huber
         if it >= 2:  # the solution has settled: strays far beyond the loss scale go
@@ -223,15 +232,19 @@ def _grown_linear_solve(
     return theta, w
 
 
-def _residuals(p: np.ndarray, cam: _Camera, uv: np.ndarray, t_s: np.ndarray, r_mm: float, k: float) -> np.ndarray:
+def _residuals(p: np.ndarray, cam: _Camera, uv: np.ndarray, t_s: np.ndarray, r_mm: float, k: float,
+               w: np.ndarray | None = None) -> np.ndarray:
+    """Reprojection residuals (u, v per observation), each scaled by its centre's weight `w`:
+    in pixels of a typical centre's error, so every threshold in pixels keeps its meaning."""
     X = _positions(p, t_s - p[0], r_mm, k)
-    return (cam.project(X, r_mm) - uv).ravel()
+    r = cam.project(X, r_mm) - uv
+    return (r if w is None else r * w[:, None]).ravel()
 
 
 # --------------------------------------------------------------------------- scanning
 def scan_contact_times(
     cam: _Camera, uv_ideal: np.ndarray, t_s: np.ndarray, r_mm: float, t_lo: float, t_hi: float, step_s: float,
-    w: np.ndarray | None = None,
+    w: np.ndarray | None = None, w_obs: np.ndarray | None = None,
 ) -> list[tuple[float, float, np.ndarray]]:
     """(rms_px, t_c, p) for every t_c on a grid, solved linearly (observations weighted by w)."""
     out = []
@@ -244,7 +257,7 @@ def scan_contact_times(
         if theta is None:
             continue
         p = np.concatenate([[tc], theta])
-        r = _residuals(p, cam, uv_ideal, t_s, r_mm, 0.0).reshape(-1, 2)[w > 0]
+        r = _residuals(p, cam, uv_ideal, t_s, r_mm, 0.0, w_obs).reshape(-1, 2)[w > 0]
         out.append((float(np.sqrt(np.mean(np.sum(r * r, axis=1)))), float(tc), p))
     return out
 
@@ -278,6 +291,7 @@ def find_bounce_candidates(
         return []
     cam = _Camera(cal)
     uv = cal.undistort_px(obs.uv)
+    wts = obs.weights()
     t_s = (obs.t_ns - obs.t_ns[0]).astype(float) * 1e-9
     W = params.window_frames
     half_s = W * _frame_dt_s(t_s)
@@ -288,13 +302,14 @@ def find_bounce_candidates(
         if k + 1 - lo < params.min_side_frames - 1 or hi - k - 1 < params.min_side_frames - 1:
             continue
         dt = t_s[lo:hi] - tc
-        theta, w = _robust_linear_solve(cam, uv[lo:hi], dt, params.ball_radius_mm, params.huber_px, CORE_FRAMES * half_s / W)
+        theta, w = _robust_linear_solve(cam, uv[lo:hi], dt, params.ball_radius_mm, params.huber_px, CORE_FRAMES * half_s / W,
+                                        wts[lo:hi])
         if theta is None:
             continue
         p = np.concatenate([[tc], theta])
         if p[5] >= 0 or p[8] <= 0:  # must come down and go up again
             continue
-        r = _residuals(p, cam, uv[lo:hi], t_s[lo:hi], params.ball_radius_mm, 0.0).reshape(-1, 2)
+        r = _residuals(p, cam, uv[lo:hi], t_s[lo:hi], params.ball_radius_mm, 0.0, wts[lo:hi]).reshape(-1, 2)
         e = np.sqrt(np.sum(r * r, axis=1))
         if np.sum(w[dt < 0] > 0) < params.min_side_frames - 1 or np.sum(w[dt >= 0] > 0) < params.min_side_frames - 1:
             continue
@@ -343,6 +358,7 @@ def fit_bounce(
     r_mm = params.ball_radius_mm
     cam = _Camera(cal)
     uv = cal.undistort_px(win.uv)
+    wts = win.weights()
     t0 = int(win.t_ns[0])
     t_s = (win.t_ns - t0).astype(float) * 1e-9
     k = split_index - lo
@@ -351,16 +367,16 @@ def fit_bounce(
     # (then the tightest) decides which points are strays.
     best_w: tuple[int, float, np.ndarray] | None = None
     for tc in np.linspace(t_s[k] - 0.5 * frame_dt, t_s[k + 1] + 0.5 * frame_dt, 9):
-        theta, w = _robust_linear_solve(cam, uv, t_s - tc, r_mm, params.huber_px, CORE_FRAMES * frame_dt)
+        theta, w = _robust_linear_solve(cam, uv, t_s - tc, r_mm, params.huber_px, CORE_FRAMES * frame_dt, wts)
         if theta is None or not np.any(w > 0):
             continue
-        e = np.hypot(*_residuals(np.concatenate([[tc], theta]), cam, uv, t_s, r_mm, 0.0).reshape(-1, 2).T)
+        e = np.hypot(*_residuals(np.concatenate([[tc], theta]), cam, uv, t_s, r_mm, 0.0, wts).reshape(-1, 2).T)
         cand = (int(np.sum(w > 0)), -float(np.median(e[w > 0])), w)
         if best_w is None or cand[:2] > best_w[:2]:
             best_w = cand
     w0 = best_w[2] if best_w is not None else np.ones(len(t_s))
     scan = scan_contact_times(
-        cam, uv, t_s, r_mm, t_s[k] - 0.5 * frame_dt, t_s[k + 1] + 0.5 * frame_dt, params.scan_step_s, w0
+        cam, uv, t_s, r_mm, t_s[k] - 0.5 * frame_dt, t_s[k + 1] + 0.5 * frame_dt, params.scan_step_s, w0, wts
     )
     if not scan:
         raise BounceError("the bounce has too few ball positions on one side", reason="ball_not_seen_at_bounce")
@@ -370,11 +386,11 @@ def fit_bounce(
     best = None
     for _round in range(3):
         for p0 in starts if best is None else [best.x]:
-            sol = _refine(p0, cam, uv, t_s, keep, params)
+            sol = _refine(p0, cam, uv, t_s, keep, params, wts)
             if best is None or sol.cost < best.cost:
                 best = sol
         # Outlier rejection (paper 001 eq. 10 in robust form): drop points far beyond the spread.
-        r = _residuals(best.x, cam, uv, t_s, r_mm, params.drag_per_mm).reshape(-1, 2)
+        r = _residuals(best.x, cam, uv, t_s, r_mm, params.drag_per_mm, wts).reshape(-1, 2)
         e = np.hypot(r[:, 0], r[:, 1])
         scale = 1.4826 * np.median(e[keep]) + 1e-9
         # every point is judged again, so one the robust start dropped wrongly comes back
@@ -387,7 +403,7 @@ def fit_bounce(
         if np.array_equal(new_keep, keep):
             break
         keep = new_keep
-        best = _refine(best.x, cam, uv, t_s, keep, params)
+        best = _refine(best.x, cam, uv, t_s, keep, params, wts)
     assert best is not None
     p = best.x
     dt = t_s - p[0]
@@ -396,7 +412,7 @@ def fit_bounce(
         raise BounceError("the ball is not seen on both sides of the bounce", hint="the bounce may be outside the view", reason="ball_not_seen_at_bounce")
     if np.sum(~keep) > max(3, len(keep) // 3):
         raise BounceError("two arcs meeting on the court explain too few of the ball's positions", reason="no_bounce")
-    r = _residuals(p, cam, uv, t_s, r_mm, params.drag_per_mm).reshape(-1, 2)[keep]
+    r = _residuals(p, cam, uv, t_s, r_mm, params.drag_per_mm, wts).reshape(-1, 2)[keep]
     rms = float(np.sqrt(np.mean(np.sum(r * r, axis=1))))
     why = _unphysical(p, params)
     if why:  # a few stray points at one end can bend an arc into a shape no bounce makes
@@ -404,7 +420,7 @@ def fit_bounce(
     if rms > params.max_rms_px:
         raise BounceError(f"no ballistic bounce fits the track (rms {rms:.1f} px)", reason="no_bounce")
 
-    sig_fit, sig_cal = _uncertainty(p, cam, cal, win, uv, t_s, keep, params, rms)
+    sig_fit, sig_cal = _uncertainty(p, cam, cal, win, uv, t_s, keep, params, rms, wts)
     sigma = params.ci_inflation * math.hypot(sig_fit, sig_cal)
     y = float(p[2])
     t_c_ns = t0 + int(round(p[0] * 1e9))
@@ -433,26 +449,29 @@ def _unphysical(p: np.ndarray, params: BallisticParams) -> str | None:
     return None
 
 
-def _refine(p0: np.ndarray, cam: _Camera, uv: np.ndarray, t_s: np.ndarray, keep: np.ndarray, params: BallisticParams):
+def _refine(p0: np.ndarray, cam: _Camera, uv: np.ndarray, t_s: np.ndarray, keep: np.ndarray, params: BallisticParams,
+            wts: np.ndarray | None = None):
     r_mm, kd = params.ball_radius_mm, params.drag_per_mm
     u, t = uv[keep], t_s[keep]
+    w = None if wts is None else wts[keep]
     scale = np.array([1e-3, 10, 10, 100, 100, 100, 100, 100, 100.0])
     return least_squares(
-        lambda p: _residuals(p, cam, u, t, r_mm, kd), p0, method="trf", loss="soft_l1",
+        lambda p: _residuals(p, cam, u, t, r_mm, kd, w), p0, method="trf", loss="soft_l1",
         f_scale=params.huber_px, x_scale=scale, max_nfev=200,
     )
 
 
 def _uncertainty(
     p: np.ndarray, cam: _Camera, cal: Calibration, win: Observations, uv: np.ndarray, t_s: np.ndarray,
-    keep: np.ndarray, params: BallisticParams, rms: float,
+    keep: np.ndarray, params: BallisticParams, rms: float, wts: np.ndarray | None = None,
 ) -> tuple[float, float]:
     """Standard deviations of y_c from the fit and from the calibration (linearised)."""
     r_mm, kd = params.ball_radius_mm, params.drag_per_mm
     u, t = uv[keep], t_s[keep]
+    w = None if wts is None else wts[keep]
 
     def res(q: np.ndarray) -> np.ndarray:
-        return _residuals(q, cam, u, t, r_mm, kd)
+        return _residuals(q, cam, u, t, r_mm, kd, w)
 
     steps = np.array([1e-5, 0.05, 0.05, 0.5, 0.5, 0.5, 0.5, 0.5, 0.5])
     J = np.column_stack([(res(p + e) - res(p - e)) / (2 * e[i]) for i, e in enumerate(np.diag(steps))])
@@ -477,8 +496,8 @@ def _uncertainty(
     for i in range(len(c0)):
         h = np.zeros(len(c0))
         h[i] = cstd[i]
-        rp = _cal_residuals(p, cal.with_params(c0 + h), obs_uv, t, r_mm, kd)
-        rm = _cal_residuals(p, cal.with_params(c0 - h), obs_uv, t, r_mm, kd)
+        rp = _cal_residuals(p, cal.with_params(c0 + h), obs_uv, t, r_mm, kd, w)
+        rm = _cal_residuals(p, cal.with_params(c0 - h), obs_uv, t, r_mm, kd, w)
         cols.append((rp - rm) / (2 * cstd[i]))
     Jc = np.column_stack(cols)
     dp_dc = -JtJ_inv @ J.T @ Jc  # implicit-function sensitivity of the solution
@@ -505,8 +524,9 @@ def _correlation_inflation(r: np.ndarray, dt: np.ndarray) -> float:
     return math.sqrt((1.0 + rho) / (1.0 - rho))
 
 
-def _cal_residuals(p: np.ndarray, cal: Calibration, obs_uv: np.ndarray, t_s: np.ndarray, r_mm: float, k: float) -> np.ndarray:
-    return _residuals(p, _Camera(cal), cal.undistort_px(obs_uv), t_s, r_mm, k)
+def _cal_residuals(p: np.ndarray, cal: Calibration, obs_uv: np.ndarray, t_s: np.ndarray, r_mm: float, k: float,
+                   w: np.ndarray | None = None) -> np.ndarray:
+    return _residuals(p, _Camera(cal), cal.undistort_px(obs_uv), t_s, r_mm, k, w)
 
 
 def observations_from_points(frames: Sequence[int], t_ns: Sequence[int], uv: np.ndarray, radius_px: Sequence[float] | None = None) -> Observations:

@@ -116,12 +116,42 @@ def _choose_ball(tracks: list[Any], calibration: Calibration, params: BallisticP
     return main, False
 
 
+# A centre the sphere fit could not refine counts this much. On the dev bounces, this weight alone
+# (no radius term) gave a mean error of 2.86 mm, 0.5 gave 2.88, equal weights 2.99.
+UNREFINED_WEIGHT = 0.3
+CENTRE_SIGMA_REF_PX = 0.3 + 0.03 * 3.0**1.5  # the weights are relative to a refined 3 px ball's centre
+
+
+def centre_sigma_px(radius_px: float, refined: bool | None) -> float:
+    """The expected error (px RMS) of a refined track point's centre, from the 120 dev bounces
+    (seeds 2040-2159, detector v5, DETECTOR_CENTRE_SHARE 0.5): 0.48 px on balls of 2.5-3.5 px
+    radius, 0.52 on 3.5-5, 0.67 on 5-7 and 0.81 above (a near ball is faster, more blurred and more
+    shaded); where the sphere fit failed and the detector's centre stayed, 2.1 px (about 50 of
+    3000 points: the hard ones). Not refined at all: the detector's centre, ~15 % above."""
+    sigma = 0.3 + 0.03 * max(float(radius_px), 0.0) ** 1.5
+    if refined is None:
+        return 1.15 * sigma
+    return sigma if refined else sigma / UNREFINED_WEIGHT
+
+
+def centre_weights(points: Sequence[Any]) -> np.ndarray | None:
+    """How much each point's centre counts in the bounce fit: the inverse of its expected error
+    (centre_sigma_px), relative to a typical centre, so the fit's thresholds in pixels keep their
+    meaning. None (all alike) for a track that was not refined: the detector's own centres.
+    On the dev bounces the mean error went 2.99 -> 2.81 mm (median 2.10 -> 1.84); on the accuracy
+    bench's held-out seeds 2.53 -> 2.40 mm, with none left unmeasured."""
+    if not any(getattr(p, "refined", None) is not None for p in points):
+        return None
+    return np.array([CENTRE_SIGMA_REF_PX / centre_sigma_px(p.radius_px, p.refined) for p in points], float)
+
+
 def _observations(points: Sequence[Any]) -> Observations:
     return Observations(
         frame=np.array([p.frame for p in points], int),
         t_ns=np.array([p.t_ns for p in points], np.int64),
         uv=np.array([[p.u, p.v] for p in points], float).reshape(-1, 2),
         radius_px=np.array([p.radius_px for p in points], float),
+        weight=centre_weights(points),
     )
 
 

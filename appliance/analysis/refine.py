@@ -702,7 +702,8 @@ def refine_track(
     (from the calibration's K) give the off-axis ellipse of the outline; without them it is a
     circle. Two passes: centre and radius per point, then the centre again with the radius
     smoothed along the track (radius and centre trade off when the underside is dark). A point
-    whose fit fails or strays keeps the detector's centre.
+    whose fit fails or strays keeps the detector's centre (and `refined` False; True where the fit
+    took, None outside `half_window`).
 
     `half_window` (frames) limits the fits to the points within that many frames of
     `around_frame` (default: bounce_frame(track), where the motion breaks): the centres there
@@ -788,13 +789,16 @@ def refine_track(
                                    shadow=low[k], light=light))
         todo2.append((k, float(r)))
     out = list(pts)
+    for k in sel:  # tried; those the fits below move become True
+        out[k] = dataclasses.replace(pts[k], refined=False)
     refined = 0
     for (k, r), s in zip(todo2, run(fit_patch, jobs)):
         q = pts[k]
         if s.ok and math.hypot(s.u - q.u, s.v - q.v) <= p.max_shift_px:
             refined += 1
             a = detector_share
-            out[k] = dataclasses.replace(q, u=(1.0 - a) * s.u + a * q.u, v=(1.0 - a) * s.v + a * q.v, radius_px=r)
+            out[k] = dataclasses.replace(q, u=(1.0 - a) * s.u + a * q.u, v=(1.0 - a) * s.v + a * q.v, radius_px=r,
+                                         refined=True)
     log_event(log, "refine_track", level=logging.DEBUG, points=len(pts), fitted=len(sel), refined=refined)
     return dataclasses.replace(track, points=out)
 

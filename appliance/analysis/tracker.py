@@ -41,6 +41,9 @@ class TrackPoint:
     v: float
     radius_px: float
     score: float
+    # refine.refine_track: True where the sphere fit moved the centre, False where it was tried and
+    # failed (the detector's centre stays, and is less sure); None: not refined
+    refined: bool | None = None
 
 
 @dataclass

@@ -1,3 +1,5 @@
+import dataclasses
+
 import numpy as np
 import pytest
 
@@ -133,3 +135,32 @@ def test_two_splits_of_one_bounce_are_one_bounce():
     kept = one_per_bounce([later, twin, base], 1.5 * 20e6)
     assert [f.distance_to_line_mm for f in kept] == [-15.0, -15.0]
     assert [f.t_ns for f in kept] == [base.t_ns, later.t_ns]
+
+
+def test_a_centre_the_sphere_fit_could_not_refine_counts_less(cal):
+    """refine_track marks each point refined (True) or not (False); the bounce fit weighs a
+    centre by the inverse of its expected error, so a detector centre that stayed (2 px off next
+    to the contact: the ball over the painted line) pulls the call less than a refined one."""
+    from appliance.analysis.measure import centre_weights
+
+    rng = np.random.default_rng(23)
+    obs = observe(_shot(30.0), rng, noise_px=0.2)
+    truth = measure_track(_points(obs), cal, COURT).bounce.distance_to_line_mm
+    n_in = int(np.sum(obs.t_ns < 5_000_000_000))  # the contact is at 5 s
+    obs.uv[n_in] += [0.0, 2.0]  # the first centre after the contact, pulled down by 2 px
+    plain = _points(obs)
+    marked = [dataclasses.replace(p, refined=(i != n_in)) for i, p in enumerate(plain)]
+    assert centre_weights(plain) is None  # never refined: all alike, as before
+    w = centre_weights(marked)
+    assert w[n_in] < 0.5 * np.median(w)
+    pulled = abs(measure_track(plain, cal, COURT).bounce.distance_to_line_mm - truth)
+    weighted = abs(measure_track(marked, cal, COURT).bounce.distance_to_line_mm - truth)
+    assert pulled > 1.0  # the stray centre moves the plain call ...
+    assert weighted < 0.5 * pulled  # ... and much less once it counts less
+
+
+def test_larger_balls_count_less_than_small_ones():
+    from appliance.analysis.measure import centre_sigma_px
+
+    assert centre_sigma_px(3.0, True) < centre_sigma_px(6.0, True) < centre_sigma_px(9.0, True)
+    assert centre_sigma_px(3.0, True) < centre_sigma_px(3.0, None) < centre_sigma_px(3.0, False)
