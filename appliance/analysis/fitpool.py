@@ -31,6 +31,7 @@ R = TypeVar("R")
 # (a worker killed), and AssertionError, which multiprocessing raises inside a daemonic process.
 _POOL_ERRORS = (OSError, AssertionError, BrokenProcessPool)
 _START_ERRORS = _POOL_ERRORS + (ValueError, RuntimeError)
+WORKER_BLAS_THREADS_VAR = "OPENBLAS_NUM_THREADS"  # numpy's and scipy's wheels ship OpenBLAS
 
 
 def die_with_parent(poll_s: float = 0.5) -> None:
@@ -76,6 +77,10 @@ class FitPool:
         failed: BaseException | None = None
         with self._lock:
             if self._executor is None and not self._broken:
+                # One worker per core already: numpy's BLAS threads on top of them would contend
+                # for the same cores (the measure bench's track: 0.74 -> 0.64 s). Set before the
+                # workers are spawned, it reaches them; an installer's own setting is kept.
+                os.environ.setdefault(WORKER_BLAS_THREADS_VAR, "1")
                 try:
                     ctx = multiprocessing.get_context("spawn")
                     self._executor = cf.ProcessPoolExecutor(self.processes, mp_context=ctx, initializer=_worker_start)

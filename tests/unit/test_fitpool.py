@@ -39,6 +39,27 @@ def test_map_keeps_the_order_of_the_jobs():
         pool.close()
 
 
+def test_the_workers_run_one_blas_thread_each(monkeypatch):
+    """One worker per core already; BLAS threads on top would contend for the cores. An
+    installer's own setting is kept."""
+    import os
+
+    from appliance.analysis.fitpool import WORKER_BLAS_THREADS_VAR
+
+    monkeypatch.delenv(WORKER_BLAS_THREADS_VAR, raising=False)
+    pool = FitPool(2)
+    try:
+        assert list(pool.map(os.getenv, [WORKER_BLAS_THREADS_VAR] * 4)) == ["1"] * 4
+    finally:
+        pool.close()
+    monkeypatch.setenv(WORKER_BLAS_THREADS_VAR, "3")
+    pool = FitPool(2)
+    try:
+        assert list(pool.map(os.getenv, [WORKER_BLAS_THREADS_VAR] * 4)) == ["3"] * 4
+    finally:
+        pool.close()
+
+
 def test_one_process_maps_in_the_caller():
     pool = FitPool(1)
     assert list(pool.map(abs, [-1, -2])) == [1, 2]
