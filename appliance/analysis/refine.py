@@ -314,7 +314,7 @@ def _sphere_basis_many(xs: np.ndarray, ys: np.ndarray, u: np.ndarray, v: np.ndar
                        light: np.ndarray | None = None) -> np.ndarray:
     """_sphere_basis of m spheres at once (u … bv each (m,)): (m, terms, P). The finite-difference
     Jacobian of a fit asks for the model at several nearby parameters together: one numpy pass
-    over them costs little more than one over a single sphere, whose time goes to call overhead.
+    over them saves the per-call overhead of one pass each (the arithmetic itself stays).
 
     Only the pixels the swept balls can cover are evaluated (the rest of the square patch is zero
     in every term): a third to a half of them, and the same basis, at a fraction of the cost."""
@@ -512,8 +512,8 @@ class BatchedDifferences:
     """fun and jac for scipy's least_squares from a residual function of many parameter sets at
     once (`many`: (m, n) → (m, P)): the Jacobian is the forward differences scipy itself takes for
     jac="2-point" with diff_step=rel_step (same steps, same values, so the same fit), but all n
-    columns come from one call of `many`, which for the sphere model costs little more than one
-    set. scipy has no public call for its steps alone (scipy.optimize._numdiff), hence `steps`."""
+    columns come from one call of `many` (for the sphere model, fewer numpy calls than one per
+    column). scipy has no public call for its steps alone (scipy.optimize._numdiff), hence `steps`."""
 
     def __init__(self, many: Callable[[np.ndarray], np.ndarray], lo: Sequence[float], hi: Sequence[float],
                  rel_step: float) -> None:
