@@ -3,7 +3,9 @@ for decoding, detection or fitting. Jobs go in one at a time (the queue of waiti
 in the supervisor, where it can be reported and a job cancelled); results come back as messages:
 
     {"id", "stage": "measured", "result": {...}}   once the verdict is known (announce it now)
-    {"id", "stage": "replay", "path", "render_ms"}  once the replay clip is written
+    {"id", "stage": "replay", "path", "render_ms"}  once the replay clip is written (replay_worker:
+                                                    it may come after the job's "done")
+    {"id", "stage": "replay_failed", "error", "hint"}  the clip could not be written
     {"id", "stage": "error", "error", "hint"}       the job failed; the worker goes on
 """
 
@@ -49,12 +51,16 @@ def _child_main(cfg: Config, jobs: "mp.Queue[Any]", results: "mp.Queue[Any]", ni
 
     setup_logging(cfg.logging.level, cfg.logging.modules)
     from appliance.daemon.pipeline import run_job, warm_up  # heavy imports happen here, in the child
+    from appliance.daemon.replay_worker import ReplayRenderer
 
+    renderer = ReplayRenderer(results.put, logging_setup=(cfg.logging.level, cfg.logging.modules))
+    renderer.start()
     warm_up(cfg)  # the first trigger must not pay for loading the model
 
     while True:
         item = jobs.get()
         if item is None:
+            renderer.close()
             return
         kind, payload = item
         if kind == "config":
@@ -63,6 +69,10 @@ def _child_main(cfg: Config, jobs: "mp.Queue[Any]", results: "mp.Queue[Any]", ni
         job: AnalysisJob = payload
         try:
             for message in run_job(job, cfg):
+                if message.get("stage") == "replay_request":
+                    # the clip renders on its own process; this one is free for the next trigger
+                    renderer.submit(job.id, message["input"], message["path"], message["settings"])
+                    continue
                 results.put({"id": job.id, **message})
         except Exception as exc:
             from appliance.errors import CourtsideError

@@ -1,6 +1,7 @@
 """One trigger's work, run inside the analysis process: wait for the "after" part to be recorded,
 extract the window from every camera on the line, measure each, pick the call, write the report,
-then the replay clip. Yields messages for the supervisor (see analysis_worker)."""
+then ask for the replay clip. Yields messages for the supervisor (see analysis_worker), and a
+"replay_request" that the analysis process hands to its replay renderer (replay_worker)."""
 
 from __future__ import annotations
 
@@ -277,7 +278,7 @@ def run_job(job: AnalysisJob, cfg: Config) -> Iterator[dict[str, Any]]:
     result["timings_ms"]["trigger_to_verdict"] = round((time.perf_counter() - t0) * 1e3, 1)
     yield {"stage": "measured", "result": result}
     if want_replay:
-        from appliance.outputs.replay import ReplayInput, ReplaySettings, render_replay
+        from appliance.outputs.replay import ReplayInput, ReplaySettings
 
         b = m.bounce
         t_traj, xyz = trajectory_samples(b, cfg.court.ball_diameter_mm / 2)
@@ -287,5 +288,6 @@ def run_job(job: AnalysisJob, cfg: Config) -> Iterator[dict[str, Any]]:
                           cfg.court.ball_diameter_mm, cfg.court.contact_radius_mm,
                           title=f"COURTSIDE REPLAY #{job.id}  {chosen.get('camera')}")
         s = ReplaySettings(width=cfg.outputs.replay_width, height=cfg.outputs.replay_height, fps=cfg.outputs.replay_fps)
-        res = render_replay(inp, replay_path, s)
-        yield {"stage": "replay", "path": str(res.path), "render_ms": round(res.render_ms, 1), "frames": res.frames}
+        # What to render, not the rendering: the analysis process hands it to the replay renderer
+        # (replay_worker) and serves the next trigger meanwhile.
+        yield {"stage": "replay_request", "input": inp, "path": str(replay_path), "settings": s}

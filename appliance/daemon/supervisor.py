@@ -371,6 +371,10 @@ class Supervisor:
             self.events.append({"kind": "replay", "id": rec.id, "path": msg.get("path"),
                                 "render_ms": msg.get("render_ms"), "frames": msg.get("frames")})
             self._emit("replay", {"id": rec.id, "path": msg.get("path")})
+        elif stage == "replay_failed":  # the verdict stands; only its clip is missing
+            log_event(log, "replay_failed", logging.WARNING, id=rec.id, error=msg.get("error"), hint=msg.get("hint"))
+            self.events.append({"kind": "replay_failed", "id": rec.id, "error": msg.get("error"), "hint": msg.get("hint")})
+            self._emit("replay_failed", {"id": rec.id, "error": msg.get("error")})
         elif stage == "error":
             rec.error = str(msg.get("error"))
             if rec.state != "cancelled":
