@@ -34,12 +34,18 @@ _START_ERRORS = _POOL_ERRORS + (ValueError, RuntimeError)
 WORKER_BLAS_THREADS_VAR = "OPENBLAS_NUM_THREADS"  # numpy's and scipy's wheels ship OpenBLAS
 
 
-def die_with_parent(poll_s: float = 0.5) -> None:
+def die_with_parent(poll_s: float = 0.5, parent: int | None = None) -> None:
     """End this process soon after its parent dies (a killed daemon, a terminated analysis
     process), so that no worker outlives it outside systemd's cgroup. A thread watches the parent
-    pid: PR_SET_PDEATHSIG would fire when the parent's *thread* that started us ends."""
+    pid: PR_SET_PDEATHSIG would fire when the parent's *thread* that started us ends.
+
+    `parent`: the pid that started us, as that process saw itself. A spawned child runs this only
+    after its interpreter has started and imported; a parent killed meanwhile has already left it
+    to init, whose pid it would otherwise watch for ever."""
     import time
 
+    if parent is not None and os.getppid() != parent:
+        os._exit(0)
     parent = os.getppid()
 
     def watch() -> None:
@@ -50,8 +56,8 @@ def die_with_parent(poll_s: float = 0.5) -> None:
     threading.Thread(target=watch, name="parent-watch", daemon=True).start()
 
 
-def _worker_start() -> None:
-    die_with_parent()
+def _worker_start(parent: int | None = None) -> None:
+    die_with_parent(parent=parent)
     import scipy.optimize  # noqa: F401  (the imports a first fit would pay for)
 
     import appliance.analysis.refine  # noqa: F401
@@ -83,7 +89,8 @@ class FitPool:
                 os.environ.setdefault(WORKER_BLAS_THREADS_VAR, "1")
                 try:
                     ctx = multiprocessing.get_context("spawn")
-                    self._executor = cf.ProcessPoolExecutor(self.processes, mp_context=ctx, initializer=_worker_start)
+                    self._executor = cf.ProcessPoolExecutor(self.processes, mp_context=ctx, initializer=_worker_start,
+                                                         initargs=(os.getpid(),))
                 except _START_ERRORS as exc:
                     failed = exc
         if failed is not None:

@@ -39,10 +39,10 @@ class AnalysisJob:
     meta: dict[str, Any] = field(default_factory=dict)
 
 
-def _child_main(cfg: Config, jobs: "mp.Queue[Any]", results: "mp.Queue[Any]", nice: int) -> None:
+def _child_main(cfg: Config, jobs: "mp.Queue[Any]", results: "mp.Queue[Any]", nice: int, parent: int | None = None) -> None:
     from appliance.analysis.fitpool import die_with_parent
 
-    die_with_parent()  # not a daemonic process (it starts the fit workers): it must not outlive us
+    die_with_parent(parent=parent)  # not a daemonic process (it starts the fit workers): it must not outlive us
     try:
         os.nice(nice)
     except OSError:
@@ -120,7 +120,7 @@ class AnalysisWorker:
         env_notify = os.environ.pop("NOTIFY_SOCKET", None)  # the child must never talk to systemd
         try:
             self._proc = self._ctx.Process(
-                target=_child_main, args=(self.cfg, self._jobs, self._results, self.cfg.analysis.nice),
+                target=_child_main, args=(self.cfg, self._jobs, self._results, self.cfg.analysis.nice, os.getpid()),
                 # Not daemonic: a daemonic process may not start the refinement's worker processes.
                 # stop() ends it (registered at exit too), and it dies with us (die_with_parent).
                 name="courtside-analysis", daemon=False,

@@ -48,10 +48,10 @@ def render_message(job_id: int, inp: Any, path: str, settings: Any) -> dict[str,
 
 
 def _renderer_main(jobs: "mp.Queue[Any]", results: "mp.Queue[Any]", extra_nice: int,
-                   logging_setup: tuple[str, dict[str, str] | None] | None) -> None:
+                   logging_setup: tuple[str, dict[str, str] | None] | None, parent: int) -> None:
     from appliance.analysis.fitpool import die_with_parent
 
-    die_with_parent()
+    die_with_parent(parent=parent)
     try:
         os.nice(extra_nice)
     except OSError:
@@ -102,7 +102,8 @@ class ReplayRenderer:
         try:
             self._jobs, self._results = self._ctx.Queue(), self._ctx.Queue()
             # daemonic: it ends with the analysis process, whatever it was rendering
-            self._proc = self._ctx.Process(target=_renderer_main, args=(self._jobs, self._results, self.extra_nice, self.logging_setup),
+            self._proc = self._ctx.Process(target=_renderer_main, args=(self._jobs, self._results, self.extra_nice, self.logging_setup,
+                                                 os.getpid()),
                                            name="courtside-replay", daemon=True)
             self._proc.start()
         except (OSError, ValueError, RuntimeError, AssertionError) as exc:

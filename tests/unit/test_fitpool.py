@@ -147,3 +147,34 @@ def test_a_killed_worker_costs_one_call_its_pool_and_the_next_call_has_fresh_wor
         assert not (set(pool._executor._processes) & old)
     finally:
         pool.close()
+
+
+def _orphan_main(parent: int) -> None:
+    import time
+
+    from appliance.analysis.fitpool import die_with_parent
+
+    die_with_parent(parent=parent)
+    time.sleep(30)
+
+
+def test_a_worker_whose_parent_died_while_it_started_ends_at_once():
+    """A spawned worker imports for a while before it can watch its parent; a parent killed in
+    that time has left it to init, which it must not take for its parent."""
+    import os
+    import time
+
+    ctx = multiprocessing.get_context("spawn")
+    p = ctx.Process(target=_orphan_main, args=(os.getpid() + 1_000_000,))  # not the pid that started it
+    t0 = time.monotonic()
+    p.start()
+    p.join(20)
+    assert p.exitcode == 0 and time.monotonic() - t0 < 20
+    q = ctx.Process(target=_orphan_main, args=(os.getpid(),))  # the right parent: it stays
+    q.start()
+    try:
+        q.join(3)
+        assert q.is_alive()
+    finally:
+        q.terminate()
+        q.join(5)
