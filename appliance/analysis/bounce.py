@@ -110,7 +110,7 @@ class BounceFit:
     ci95_mm: tuple[float, float]
     v_in_mm_s: np.ndarray
     v_out_mm_s: np.ndarray
-    rms_px: float
+    rms_px: float  # of the residuals as weighted (Observations.weight): px of a typical centre
     n_in: int
     n_out: int
     outliers: list[int] = field(default_factory=list)  # frame numbers rejected
