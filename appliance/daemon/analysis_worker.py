@@ -7,6 +7,7 @@ in the supervisor, where it can be reported and a job cancelled); results come b
                                                     it may come after the job's "done")
     {"id", "stage": "replay_failed", "error", "hint"}  the clip could not be written
     {"id", "stage": "error", "error", "hint"}       the job failed; the worker goes on
+    {"id": -1, "stage": "restarted"}                a fresh process replaced a dead one
 """
 
 from __future__ import annotations
@@ -157,6 +158,7 @@ class AnalysisWorker:
         job = self.current
         self.restarts += 1
         self.start()
+        self._deliver({"id": -1, "stage": "restarted"})
         if job is not None:
             self._deliver({"id": job.id, "stage": "error", "error": f"the analysis process died (exit {code})",
                            "hint": "the next trigger is served by a fresh process; see the log"})

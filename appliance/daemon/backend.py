@@ -23,7 +23,8 @@ def recorder_line(r: dict[str, Any]) -> str:
 
 def analysis_line(a: dict[str, Any]) -> str:
     return (f"pid {a['pid']} {'alive' if a['alive'] else 'DOWN'}, busy {a['busy'] or '-'}, "
-            f"queue {a['queue']}/{a['queue_capacity']}, done {a['done']}, restarts {a['restarts']}")
+            f"queue {a['queue']}/{a['queue_capacity']}, done {a['done']}, restarts {a['restarts']}"
+            + (f", clips pending {a['clips_pending']}" if a.get("clips_pending") is not None else ""))
 
 
 def box_fields(box: dict[str, Any]) -> dict[str, Any]:

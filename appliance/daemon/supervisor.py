@@ -95,6 +95,7 @@ class Supervisor:
         self._started_mono = time.monotonic()
         self.recent = _RecentLog()
         self.rejected_triggers = 0
+        self._clips_pending: set[int] = set()  # verdicts out whose replay clip is still being rendered
         self._dropped: dict[str, int] = {}
         self.listeners: list[Callable[[str, dict[str, Any]], None]] = []  # (kind, payload) for tests/console
 
@@ -352,13 +353,18 @@ class Supervisor:
 
     def _on_analysis(self, msg: dict[str, Any]) -> None:
         """Runs on the worker's reader thread."""
+        stage = msg.get("stage")
+        if stage == "restarted":  # a fresh analysis process: the clips the old one had in hand are lost
+            self._clips_pending.clear()
+            return
         rec = self.triggers.get(int(msg.get("id", -1)))
         if rec is None:
             return
-        stage = msg.get("stage")
         if stage == "measured":
             result = msg["result"]
             rec.result = result
+            if result.get("replay"):
+                self._clips_pending.add(rec.id)
             if rec.state == "cancelled":
                 self._write_event(rec, {"kind": "verdict", **result, "cancelled": True})
                 return
@@ -368,10 +374,12 @@ class Supervisor:
             self._led(LED_FOR_VERDICT.get(str(result.get("verdict")), "idle"))
             self._emit("verdict", {"id": rec.id, **result})
         elif stage == "replay":
+            self._clips_pending.discard(rec.id)
             self.events.append({"kind": "replay", "id": rec.id, "path": msg.get("path"),
                                 "render_ms": msg.get("render_ms"), "frames": msg.get("frames")})
             self._emit("replay", {"id": rec.id, "path": msg.get("path")})
         elif stage == "replay_failed":  # the verdict stands; only its clip is missing
+            self._clips_pending.discard(rec.id)
             log_event(log, "replay_failed", logging.WARNING, id=rec.id, error=msg.get("error"), hint=msg.get("hint"))
             self.events.append({"kind": "replay_failed", "id": rec.id, "error": msg.get("error"), "hint": msg.get("hint")})
             self._emit("replay_failed", {"id": rec.id, "error": msg.get("error")})
@@ -473,6 +481,7 @@ class Supervisor:
                          "busy": self.worker.current.id if self.worker.current else None,
                          "queue": len(queue_ids), "queue_ids": queue_ids, "queue_capacity": self.cfg.analysis.max_queue,
                          "done": self.worker.done, "restarts": self.worker.restarts,
+                         "clips_pending": len(self._clips_pending),
                          "rejected": self.rejected_triggers},
             "last_verdict": self.last_verdict(),
             "events": str(self.events.path),

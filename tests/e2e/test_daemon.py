@@ -241,6 +241,8 @@ def test_ten_rallies_pressed_on_the_button_are_all_called_right(tmp_path: Path) 
         measured = [v for v in verdicts if v.get("distance_to_line_mm") is not None]
         rig.wait_kind("replay", len(measured), 60)
         st = rig.sup.status()
+    # the clips render after their verdicts, on their own process; status counts those not yet written
+    assert st["analysis"]["clips_pending"] == 0, st["analysis"]
     triggers = rig.payloads("trigger")
     assert [t["source"] for t in triggers] == ["button"] * RALLIES
     court = rig.cfg.court
