@@ -301,20 +301,13 @@ def _shading_terms(samples: tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray
     return terms.mean(axis=2)
 
 
-def _sphere_basis(xs: np.ndarray, ys: np.ndarray, u: float, v: float, r: float, bu: float, bv: float,
-                  step_px: float, order: int = 2, geom: OutlineGeometry = OutlineGeometry(),
-                  light: np.ndarray | None = None) -> np.ndarray:
-    """The model's basis at (u, v, r, blur): _shading_terms of _sphere_samples."""
-    one = [np.array([float(x)]) for x in (u, v, r, bu, bv)]
-    return _sphere_basis_many(xs, ys, *one, step_px, order, geom, light)[0]
-
-
 def _sphere_basis_many(xs: np.ndarray, ys: np.ndarray, u: np.ndarray, v: np.ndarray, r: np.ndarray, bu: np.ndarray,
                        bv: np.ndarray, step_px: float, order: int = 2, geom: OutlineGeometry = OutlineGeometry(),
                        light: np.ndarray | None = None) -> np.ndarray:
-    """_sphere_basis of m spheres at once (u … bv each (m,)): (m, terms, P). The finite-difference
-    Jacobian of a fit asks for the model at several nearby parameters together: one numpy pass
-    over them saves the per-call overhead of one pass each (the arithmetic itself stays).
+    """The model's basis of m spheres at once (u … bv each (m,)): (m, terms, P), the
+    _shading_terms of their _sphere_samples. The finite-difference Jacobian of a fit asks for the
+    model at several nearby parameters together: one numpy pass over them saves the per-call
+    overhead of one pass each (the arithmetic itself stays).
 
     Only the pixels the swept balls can cover are evaluated (the rest of the square patch is zero
     in every term): a third to a half of them, and the same basis, at a fraction of the cost."""
@@ -330,20 +323,26 @@ def _sphere_basis_many(xs: np.ndarray, ys: np.ndarray, u: np.ndarray, v: np.ndar
     px, py = px - t * bu[:, None], py - t * bv[:, None]
     # coverage is zero beyond ~0.5 px outside the outline: what no sphere reaches is zero in all terms
     near = (px * px + py * py <= ((a + 2.0) ** 2)[:, None]).any(axis=0)
-    ks = [_sample_count(b0, b1, step_px) for b0, b1 in zip(bu.tolist(), bv.tolist())]
+
+    every = bool(near.all())
+    x_in, y_in = (xs, ys) if every else (xs[near], ys[near])
+
+    def basis(sel: slice | np.ndarray, k: int) -> np.ndarray:
+        inner = _shading_terms(_sphere_samples_many(x_in, y_in, u[sel], v[sel], r[sel], bu[sel], bv[sel], k, geom),
+                               order, geom, light)
+        if every:
+            return inner
+        terms = np.zeros(inner.shape[:2] + (len(xs),))
+        terms[:, :, near] = inner
+        return terms
+
+    ks = np.array([_sample_count(b0, b1, step_px) for b0, b1 in zip(bu.tolist(), bv.tolist())])
+    if (ks == ks[0]).all():  # nearly always: the sets differ by finite-difference steps
+        return basis(slice(None), int(ks[0]))
     out: np.ndarray | None = None
-    for k in sorted(set(ks)):  # the sets that share a sample count go together (all of them, nearly always)
-        sel = np.flatnonzero(np.array(ks) == k) if len(set(ks)) > 1 else slice(None)
-        if near.all():
-            terms = _shading_terms(_sphere_samples_many(xs, ys, u[sel], v[sel], r[sel], bu[sel], bv[sel], k, geom),
-                                   order, geom, light)
-        else:
-            inner = _shading_terms(_sphere_samples_many(xs[near], ys[near], u[sel], v[sel], r[sel], bu[sel], bv[sel],
-                                                         k, geom), order, geom, light)
-            terms = np.zeros(inner.shape[:2] + (len(xs),))
-            terms[:, :, near] = inner
-        if isinstance(sel, slice):
-            return terms
+    for k in np.unique(ks):
+        sel = np.flatnonzero(ks == k)
+        terms = basis(sel, int(k))
         if out is None:
             out = np.empty((len(u),) + terms.shape[1:])
         out[sel] = terms
@@ -570,21 +569,19 @@ def fit_patch(job: FitJob) -> SphereFit:
     # The search runs on offsets from the start (du, dv): scipy's steps and tolerances are relative
     # to the parameters, and on absolute pixel coordinates (u ≈ 600) its finite-difference step
     # (1e-3 × 600 = 0.6 px) and stopping rule (steps below ~0.06 px) would swamp a 3 px ball.
-    def unpack(q: np.ndarray) -> tuple[float, float, float, float, float]:
-        r = r0 if fix_radius else q[2]
-        k = 2 if fix_radius else 3
-        b = (q[k], q[k + 1]) if fit_blur else (bu, bv)
-        return u0 + q[0], v0 + q[1], max(r, p.min_radius_px), b[0], b[1]
+    def unpack(Q: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """u, v, r, blur_u, blur_v, each (m,), of the m parameter sets Q (m, n)."""
+        m = len(Q)
+        r = np.maximum(np.full(m, r0) if fix_radius else Q[:, 2], p.min_radius_px)
+        kb = 2 if fix_radius else 3
+        b0, b1 = (Q[:, kb], Q[:, kb + 1]) if fit_blur else (np.full(m, bu), np.full(m, bv))
+        return u0 + Q[:, 0], v0 + Q[:, 1], r, b0, b1
 
     n_base = (2 if fix_radius else 3) + (2 if fit_blur else 0)
 
     def solve(Q: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Residuals (m, P) and shading coefficients of the m parameter sets Q (m, n) at once."""
-        m = len(Q)
-        u, v = u0 + Q[:, 0], v0 + Q[:, 1]
-        r = np.maximum(np.full(m, r0) if fix_radius else Q[:, 2], p.min_radius_px)
-        kb = 2 if fix_radius else 3
-        b0, b1 = (Q[:, kb], Q[:, kb + 1]) if fit_blur else (np.full(m, bu), np.full(m, bv))
+        u, v, r, b0, b1 = unpack(Q)
         A = _sphere_basis_many(xs, ys, u, v, r, b0, b1, p.time_step_px, p.shading_order, geom, light)
         target = d + A[:, 0] * bg  # I − B(1 − C)
         if shadow:
@@ -632,7 +629,7 @@ def fit_patch(job: FitJob) -> SphereFit:
     res_m, coef_m = solve(q[None])
     res, coef = res_m[0], coef_m[0]
     rms = float(np.sqrt(np.mean(res * res)))
-    u, v, r, b0, b1 = unpack(q)
+    u, v, r, b0, b1 = (float(x[0]) for x in unpack(q[None]))
     # What the ball explains: the squared residual of "no ball here" (I = B) minus the fit's, in
     # units of the noise; a fit that explains little has found nothing to measure.
     explained = float(np.sum(weights * d * d) - np.sum(res * res)) / (sigma * sigma)

@@ -4,7 +4,7 @@ import numpy as np
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from appliance.analysis.refine import OutlineGeometry, _shading_terms, _sphere_basis, _sphere_samples
+from appliance.analysis.refine import OutlineGeometry, _shading_terms, _sphere_basis_many, _sphere_samples
 
 
 @settings(max_examples=60, deadline=None)
@@ -18,7 +18,7 @@ def test_masked_basis_equals_the_full_one(r, bu, bv, du, dv, u_img, v_img, with_
     xs, ys = gx.ravel().astype(float), gy.ravel().astype(float)
     light = np.array([0.3, -0.8, -0.5]) / np.linalg.norm([0.3, -0.8, -0.5]) if with_light else None
     full = _shading_terms(_sphere_samples(xs, ys, du, dv, r, bu, bv, 1.0, geom), 2, geom, light)
-    fast = _sphere_basis(xs, ys, du, dv, r, bu, bv, 1.0, 2, geom, light)
+    fast = _sphere_basis_many(xs, ys, *(np.array([x]) for x in (du, dv, r, bu, bv)), 1.0, 2, geom, light)[0]
     assert full.shape == fast.shape
     np.testing.assert_allclose(fast, full, rtol=0, atol=1e-12)
     assert np.count_nonzero(full[0]) > 0
