@@ -119,7 +119,6 @@ def _choose_ball(tracks: list[Any], calibration: Calibration, params: BallisticP
 # A centre the sphere fit could not refine counts this much. On the dev bounces, this weight alone
 # (no radius term) gave a mean error of 2.86 mm, 0.5 gave 2.88, equal weights 2.99.
 UNREFINED_WEIGHT = 0.3
-CENTRE_SIGMA_REF_PX = 0.3 + 0.03 * 3.0**1.5  # the weights are relative to a refined 3 px ball's centre
 
 
 def centre_sigma_px(radius_px: float, refined: bool | None) -> float:
@@ -132,6 +131,9 @@ def centre_sigma_px(radius_px: float, refined: bool | None) -> float:
     if refined is None:
         return 1.15 * sigma
     return sigma if refined else sigma / UNREFINED_WEIGHT
+
+
+CENTRE_SIGMA_REF_PX = centre_sigma_px(3.0, True)  # the weights are relative to a refined 3 px ball's centre
 
 
 def centre_weights(points: Sequence[Any]) -> np.ndarray | None:

@@ -81,8 +81,7 @@ class ReplayRenderer:
         self._proc: Any = None
         self._jobs: Any = None
         self._results: Any = None
-        self._reader: threading.Thread | None = None
-        self._in_flight: dict[int, str] = {}  # job id -> path, for a renderer that dies
+        self._in_flight: set[int] = set()  # job ids sent and not answered, for a renderer that dies
         self._lock = threading.Lock()
         self._stop = threading.Event()
         self._inline = False  # the renderer process could not be started
@@ -102,9 +101,8 @@ class ReplayRenderer:
         try:
             self._jobs, self._results = self._ctx.Queue(), self._ctx.Queue()
             # daemonic: it ends with the analysis process, whatever it was rendering
-            self._proc = self._ctx.Process(target=_renderer_main, args=(self._jobs, self._results, self.extra_nice, self.logging_setup,
-                                                 os.getpid()),
-                                           name="courtside-replay", daemon=True)
+            args = (self._jobs, self._results, self.extra_nice, self.logging_setup, os.getpid())
+            self._proc = self._ctx.Process(target=_renderer_main, args=args, name="courtside-replay", daemon=True)
             self._proc.start()
         except (OSError, ValueError, RuntimeError, AssertionError) as exc:
             self._inline = True
@@ -112,16 +110,14 @@ class ReplayRenderer:
             log_event(log, "replay_renderer_unavailable", logging.WARNING, error=repr(exc),
                       fallback="clips are rendered in the analysis process, after each verdict")
             return
-        self._reader = threading.Thread(target=self._read, args=(self._proc, self._results), name="replay-results",
-                                        daemon=True)
-        self._reader.start()
+        threading.Thread(target=self._read, args=(self._proc, self._results), name="replay-results", daemon=True).start()
         log_event(log, "replay_renderer_started", pid=self._proc.pid, extra_nice=self.extra_nice)
 
     def submit(self, job_id: int, inp: Any, path: str, settings: Any) -> None:
         with self._lock:
             self._start_locked()
             if not self._inline:
-                self._in_flight[job_id] = path
+                self._in_flight.add(job_id)
                 self._jobs.put((job_id, inp, path, settings))
                 return
         self._deliver(render_message(job_id, inp, path, settings))
@@ -139,7 +135,7 @@ class ReplayRenderer:
                 self._lost(proc)
                 return
             with self._lock:
-                self._in_flight.pop(int(msg["id"]), None)
+                self._in_flight.discard(int(msg["id"]))
             self._deliver(msg)
 
     def _lost(self, proc: Any) -> None:
@@ -148,7 +144,7 @@ class ReplayRenderer:
         if self._stop.is_set():
             return
         with self._lock:
-            lost, self._in_flight = dict(self._in_flight), {}
+            lost, self._in_flight = sorted(self._in_flight), set()
             if self._proc is proc:
                 self._proc = None
         log_event(log, "replay_renderer_died", logging.ERROR, exitcode=proc.exitcode, clips=len(lost))
