@@ -76,10 +76,9 @@ class RecordingConfig:
     dir: str = _f("/var/lib/courtside/recordings", "where the TS segments and indexes go")
     segment_s: float = _f(60.0, "length of one TS segment file", minimum=2.0, maximum=3600.0)
     gop_s: float = _f(0.5, "keyframe interval (a window starts at the keyframe before it)", minimum=0.04, maximum=10.0)
-    # ultrafast + zerolatency + CRF 20: on 2 cores 1080p50 needs ~9 ms of CPU a frame with it
+    # ultrafast + zerolatency: on 2 cores 1080p50 needs ~9 ms of CPU a frame with it (CRF 20)
     # against ~14 (superfast) and ~17 (veryfast), the headroom that keeps 1080p50 at 2x real time
-    # and two 720p50 cameras in real time while an analysis runs; at CRF 20 it keeps more detail
-    # (PSNR ~41 dB on noisy test frames) than veryfast at CRF 18, for ~1.6x the bytes.
+    # and two 720p50 cameras in real time while an analysis runs.
     # zerolatency: no lookahead, so a frame is in the file as soon as it is encoded (kill -9
     # loses only the queue) and sliced threads let the reader decode a frame on both cores.
     preset: str = _f(
@@ -88,7 +87,13 @@ class RecordingConfig:
         choices=("ultrafast", "superfast", "veryfast", "faster", "fast", "medium", "slow"),
     )
     tune: str = _f("zerolatency", "x264 tune ('' = none)", choices=("", "zerolatency", "film", "grain", "fastdecode"))
-    crf: int = _f(20, "x264 constant rate factor (lower = better)", minimum=0, maximum=51)
+    # CRF 23: on a noisy picture (the begira world at 1/500 s, 720p50) ~31 Mbit/s against ~58 at
+    # CRF 20, so the disk holds twice the hours, the encoder needs ~27 % less CPU and every
+    # measurement half the decode CPU (3.9 against 7.3 ms a frame). What x264 drops is sensor
+    # noise: the accuracy bench held within its noise (dev seeds 2040-2159: mean 2.81 -> 2.51 mm;
+    # held out, 1000-1199: 2.40 -> 2.31 mm, median 1.57 -> 1.85, under 5 mm 91.5 -> 90.0 %),
+    # where CRF 26 lost accuracy (dev: 3.06 mm, under 5 mm 85.8 -> 81.7 %).
+    crf: int = _f(23, "x264 constant rate factor (lower = better)", minimum=0, maximum=51)
     # CAVLC: on a noisy picture (the begira world at 1/500 s: ~50 Mbit/s at 720p50, CRF 20) the
     # entropy coder is most of the work, and CABAC takes ~1.8x the encode CPU and ~2.5x the decode
     # CPU (the decode is the first stage of every measurement) for ~18 % fewer bytes; on a clean

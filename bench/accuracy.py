@@ -63,17 +63,20 @@ class CaseResult:
     seconds: float
 
 
-def _encode_decode(frames: list[np.ndarray], t_ns: list[int], fps: float) -> tuple[list[np.ndarray], list[int]]:
-    """H.264 at the recorder's defaults into an in-memory MPEG-TS, then decoded back (PTS times)."""
+def _encode_decode(frames: list[np.ndarray], t_ns: list[int], fps: float,
+                   crf: int | None = None) -> tuple[list[np.ndarray], list[int]]:
+    """H.264 at the recorder's defaults (or another CRF) into an in-memory MPEG-TS, then decoded
+    back (PTS times)."""
     import av
 
+    from appliance.config import RecordingConfig
     from appliance.recording.reader import luma
     from bench.h264 import write_gray_ts
 
     buf = io.BytesIO()
     h, w = frames[0].shape
     base = t_ns[0]
-    write_gray_ts(buf, frames, t_ns, fps, w, h)
+    write_gray_ts(buf, frames, t_ns, fps, w, h, RecordingConfig() if crf is None else RecordingConfig(crf=crf))
     buf.seek(0)
     dec, times = [], []
     with av.open(buf, "r", format="mpegts") as inp:
@@ -167,6 +170,7 @@ class CaseJob:
     encode: bool = True  # the H.264 round trip
     refine: bool = True  # refine_track on the ballistic method's track
     half_window: int | None = None  # refine only this many frames around the bounce
+    crf: int | None = None  # the recorder's CRF instead of its default
 
 
 def run_case(job: CaseJob) -> CaseResult:
@@ -196,7 +200,7 @@ def run_case(job: CaseJob) -> CaseResult:
 
         frames, _ = render_frames(world, t_ns)
         if encode:
-            frames, t_ns = _encode_decode(frames, t_ns, cfg.fps)
+            frames, t_ns = _encode_decode(frames, t_ns, cfg.fps, job.crf)
         detections = BallDetector().detect(frames)  # once: both methods measure the same detections
     else:
         points = oracle_points(world, t_ns, float(centres.split(":")[1]), rng)
@@ -305,6 +309,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--no-encode", action="store_true", help="skip the H.264 round trip")
     ap.add_argument("--no-refine-track", action="store_true", help="detector: leave the detector's centres (the daemon refines them, refine.refine_track)")
     ap.add_argument("--refine-half-window", type=int, default=None, help="refine only the points within N frames of the bounce (default: all, as the daemon)")
+    ap.add_argument("--crf", type=int, default=None, help="encode at this x264 CRF instead of the recorder's default")
     ap.add_argument("--seeds", help="comma-separated world seeds to run instead of --seed/--bounces")
     ap.add_argument("--out", help="also write the figures to this file")
     ap.add_argument("--no-doc", action="store_true", help="do not update docs/benchmarks.md")
@@ -312,7 +317,7 @@ def main(argv: list[str] | None = None) -> int:
     a = ap.parse_args(argv)
     n = 20 if a.quick else a.bounces
     seeds = [int(x) for x in a.seeds.split(",")] if a.seeds else [a.seed + i for i in range(n)]
-    jobs = [CaseJob(s, a.centres, not a.no_encode, not a.no_refine_track, a.refine_half_window) for s in seeds]
+    jobs = [CaseJob(s, a.centres, not a.no_encode, not a.no_refine_track, a.refine_half_window, a.crf) for s in seeds]
     t0 = time.perf_counter()
     import logging
 
@@ -332,7 +337,7 @@ def main(argv: list[str] | None = None) -> int:
     text = report(cases)
     refined = "" if a.no_refine_track or a.centres != "detector" else (
         " + refine_track" + (f" ±{a.refine_half_window} frames" if a.refine_half_window is not None else "") + " (ballistic)")
-    text += (f"\ncentres: {a.centres}{refined}; H.264: {'no' if a.no_encode or a.centres != 'detector' else 'the recorder defaults'}; "
+    text += (f"\ncentres: {a.centres}{refined}; H.264: {'no' if a.no_encode or a.centres != 'detector' else ('the recorder defaults' if a.crf is None else f'the recorder defaults at CRF {a.crf}')}; "
              f"seeds {seeds[0]}..{seeds[-1]}; {time.perf_counter() - t0:.0f} s wall, "
              f"{np.mean([c.seconds for c in cases]):.2f} s per bounce")
     print(text)
