@@ -56,6 +56,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         "when the clip has no .idx and no --exposure-us is given)")
     parser.add_argument("--json", action="store_true", help="print one JSON object")
     parser.add_argument("--report", help="write the report PNG here")
+    parser.add_argument("--replay", help="write the virtual replay clip of the bounce here (.mp4 or .ts; size and "
+                        "rate from the config's [outputs], else 1920x1080 at 50 fps), as the daemon makes for a trigger")
 
 
 def _config(args: argparse.Namespace):  # -> Config | None
@@ -155,6 +157,11 @@ def run(args: argparse.Namespace) -> int:
         line_touch=args.line_touch,
     )
     method = args.method or (cfg.analysis.method if cfg else "ballistic")
+    if args.replay and method != "ballistic":
+        raise UsageError(f"--replay needs the ballistic method, not {method}: paper 001's 2D method gives the contact "
+                         "point only, no flight to replay", hint="leave out --method, or pass --method ballistic")
+    if args.replay and Path(args.replay).suffix.lower() not in (".mp4", ".ts"):
+        raise UsageError(f"--replay {args.replay}: the clip is written as .mp4 or .ts", hint="name the file NAME.mp4 or NAME.ts")
     model = args.model or (cfg.analysis.model if cfg else None) or None
     threads = cfg.analysis.threads if cfg else 1
     cal = load_calibration(args.calibration)
@@ -183,15 +190,19 @@ def run(args: argparse.Namespace) -> int:
         from appliance.outputs.report import render_report
 
         render_report(m, frames, cal, court.line_width_mm, court.contact_radius_mm, court.ball_diameter_mm, args.report)
+    replay = _replay(args.replay, m, court, cfg, Path(args.clip).name, notes) if args.replay else None
     if args.json:
         doc = m.to_json()
         doc["exposure"] = {"source": exposure.source, "exposure_us": exposure.exposure_us,
                            "refined": "refine" in m.timings_ms}
         doc["notes"] = notes
+        doc["replay"] = str(replay.path) if replay is not None else None
         print(json.dumps(doc))
         return EXIT_OK
     for note in notes:
         print(f"note: {note}")
+    if replay is not None:
+        print(f"replay: {replay.path} ({replay.frames} frames, {replay.width}x{replay.height} at {replay.fps:g} fps)")
     if m.bounce is None:
         print(f"NO_BOUNCE: {m.reason}")
         return EXIT_OK
@@ -203,3 +214,18 @@ def run(args: argparse.Namespace) -> int:
         print(f"  earlier bounce: frame {other.frame}, x={other.x_mm:.0f} mm, {other.distance_to_line_mm:+.1f} mm")
     print("  timings: " + ", ".join(f"{k} {v:.0f} ms" for k, v in m.timings_ms.items()))
     return EXIT_OK
+
+
+def _replay(path: str, m: Any, court: Any, cfg: Any, clip_name: str, notes: list[str]) -> Any:
+    """The daemon's replay clip of the measured bounce (outputs.replay), or None with a note."""
+    if m.bounce is None:
+        notes.append(f"no replay written: no bounce measured ({m.reason})")
+        return None
+    from appliance.outputs.replay import ReplaySettings, render_replay, replay_input
+
+    b = m.bounce
+    inp = replay_input(b, m.verdict, b.distance_to_line_mm, b.ci95_mm, court.line_width_mm, court.ball_diameter_mm,
+                       court.contact_radius_mm, title=f"COURTSIDE REPLAY  {clip_name}")
+    settings = (ReplaySettings(width=cfg.outputs.replay_width, height=cfg.outputs.replay_height, fps=cfg.outputs.replay_fps)
+                if cfg is not None else ReplaySettings())
+    return render_replay(inp, path, settings)

@@ -22,7 +22,6 @@ from appliance.log import log_event
 
 log = logging.getLogger("courtside.daemon.pipeline")
 
-GRAVITY_MM_S2 = np.array([0.0, 0.0, -9810.0])
 RECORD_WAIT_EXTRA_S = 3.0  # beyond after_s: encoder lag, a reopening camera
 
 
@@ -93,19 +92,6 @@ def warm_up(cfg: Config) -> None:
     for w, h in sorted({(c.width, c.height) for c in cfg.cameras if c.calibration}):
         practice(detector, pool, w, h, refine=cfg.analysis.refine_track)
     log_event(log, "analysis_warm", ms=round((time.perf_counter() - t0) * 1e3, 1))
-
-
-def trajectory_samples(b: Any, ball_radius_mm: float, before_s: float = 0.6, after_s: float = 0.4,
-                       n: int = 201) -> tuple[np.ndarray, np.ndarray]:
-    """The fitted two-arc flight around the contact, sampled for the replay (no drag)."""
-    dt = np.linspace(-before_s, after_s, n)
-    c = np.array([b.x_mm, b.y_mm, ball_radius_mm])
-    v_in = np.asarray(b.v_in_mm_s, float)
-    v_out = np.asarray(b.v_out_mm_s, float)
-    d = dt[:, None]
-    pos = np.where(d < 0, c + v_in * d + 0.5 * GRAVITY_MM_S2 * d * d, c + v_out * d + 0.5 * GRAVITY_MM_S2 * d * d)
-    pos[:, 2] = np.maximum(pos[:, 2], ball_radius_mm)
-    return (int(b.t_ns) + (dt * 1e9).astype(np.int64)), pos
 
 
 def _measure_camera(cfg: Config, cam: CameraConfig, job: AnalysisJob, detector: Callable[[], Any]) -> dict[str, Any]:
@@ -272,21 +258,18 @@ def run_job(job: AnalysisJob, cfg: Config) -> Iterator[dict[str, Any]]:
             result["report_error"] = str(exc)
         result["timings_ms"]["report"] = round((time.perf_counter() - t1) * 1e3, 1)
     replay_path = out_dir / f"{stem}_replay.mp4"
-    want_replay = cfg.outputs.replay and m is not None and m.bounce is not None
+    from appliance.outputs.replay import ReplaySettings, has_flight, replay_input
+
+    want_replay = cfg.outputs.replay and m is not None and m.bounce is not None and has_flight(m.bounce)
     if want_replay:
         result["replay"] = str(replay_path)  # written next; the file appears complete or not at all
     result["timings_ms"]["trigger_to_verdict"] = round((time.perf_counter() - t0) * 1e3, 1)
     yield {"stage": "measured", "result": result}
     if want_replay:
-        from appliance.outputs.replay import ReplayInput, ReplaySettings
-
-        b = m.bounce
-        t_traj, xyz = trajectory_samples(b, cfg.court.ball_diameter_mm / 2)
-        d_mm, ci = float(result["distance_to_line_mm"]), result["ci95_mm"]  # the call, as announced
-        inp = ReplayInput(t_traj, xyz, int(b.t_ns), b.x_mm, b.y_mm, d_mm,
-                          (float(ci[0]), float(ci[1])), str(result["verdict"]), cfg.court.line_width_mm,
-                          cfg.court.ball_diameter_mm, cfg.court.contact_radius_mm,
-                          title=f"COURTSIDE REPLAY #{job.id}  {chosen.get('camera')}")
+        ci = result["ci95_mm"]
+        inp = replay_input(m.bounce, str(result["verdict"]), float(result["distance_to_line_mm"]), (ci[0], ci[1]),
+                           cfg.court.line_width_mm, cfg.court.ball_diameter_mm, cfg.court.contact_radius_mm,
+                           title=f"COURTSIDE REPLAY #{job.id}  {chosen.get('camera')}")  # the call, as announced
         s = ReplaySettings(width=cfg.outputs.replay_width, height=cfg.outputs.replay_height, fps=cfg.outputs.replay_fps)
         # What to render, not the rendering: the analysis process hands it to the replay renderer
         # (replay_worker) and serves the next trigger meanwhile.

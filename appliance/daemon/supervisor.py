@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import collections
 import dataclasses
+import datetime
 import logging
 import os
 import signal
@@ -217,9 +218,53 @@ class Supervisor:
             svc.stop()
         self.recorders.close()  # flushes encoders, closes segments and indexes
         self.worker.stop()
+        self._record_unfinished()
         self.socket.stop()
         logging.getLogger().removeHandler(self.recent)
         log_event(log, "daemon_stopped")
+
+    def _record_unfinished(self) -> None:
+        """At a stop, the triggers not measured and the clips not written go into events.jsonl,
+        each with the commands that make it by hand: the recording holds every window (its
+        segments were closed above), so a stop loses no call, it only postpones it."""
+        with self._lock:
+            unmeasured = [r for r in self.triggers.values() if r.state in ("queued", "analysing") and not r.event_written]
+            clips = sorted(self._clips_pending)
+            self._clips_pending.clear()
+        for rec in sorted(unmeasured, key=lambda r: r.id):
+            window = self._window_by_hand(rec)
+            log_event(log, "trigger_not_measured", logging.WARNING, id=rec.id, reason="daemon_stopped", until=window["until"])
+            self._write_event(rec, {"kind": "verdict", "verdict": "NOT_MEASURED", "reason": "daemon_stopped",
+                                    "window": window, "hint": "the daemon stopped before measuring it; " + window["commands"]})
+        for job_id in clips:
+            rec = self.triggers.get(job_id)
+            window = self._window_by_hand(rec) if rec is not None else None
+            log_event(log, "replay_failed", logging.WARNING, id=job_id, error="daemon_stopped")
+            try:
+                self.events.append({"kind": "replay_failed", "id": job_id,
+                                    "error": "the daemon stopped before the clip was written",
+                                    "hint": "make it again: " + (window["commands"] if window else
+                                                                "courtside clip, then courtside measure CLIP --replay OUT.mp4")})
+            except CourtsideError as exc:
+                log_event(log, "event_not_written", logging.ERROR, trigger=job_id, error=str(exc))
+
+    def _window_by_hand(self, rec: TriggerRecord) -> dict[str, Any]:
+        """The trigger's window as `courtside clip` takes it (wall clock: it also finds the
+        recording after a reboot), and the commands that cut and measure it."""
+        after_s, before_s = self.cfg.trigger.after_s, self.cfg.trigger.before_s
+        end_wall_s = time.time() - (monotonic_ns() - rec.t_ns) / 1e9 + after_s
+        until = datetime.datetime.fromtimestamp(end_wall_s).astimezone().isoformat(timespec="milliseconds")
+        last = f"{before_s + after_s:g}s"
+        out = Path(self.cfg.outputs.dir)
+        steps = []
+        for cam in self.cfg.cameras:
+            clip = out / f"trigger_{rec.id:06d}_{cam.name}.ts"
+            steps.append(f"courtside clip {cam.name} --until {until} --last {last} --out {clip}")
+            if cam.calibration:
+                steps.append(f"courtside measure {clip} --calibration {cam.calibration} --report {clip.with_suffix('.png')} "
+                             f"--replay {clip.with_suffix('.mp4')}")
+        return {"until": until, "last_s": before_s + after_s, "cameras": [c.name for c in self.cfg.cameras],
+                "commands": "; ".join(steps)}
 
     # ------------------------------------------------------------------ the loop
     def _tick(self) -> None:
@@ -381,7 +426,8 @@ class Supervisor:
         elif stage == "replay_failed":  # the verdict stands; only its clip is missing
             self._clips_pending.discard(rec.id)
             log_event(log, "replay_failed", logging.WARNING, id=rec.id, error=msg.get("error"), hint=msg.get("hint"))
-            self.events.append({"kind": "replay_failed", "id": rec.id, "error": msg.get("error"), "hint": msg.get("hint")})
+            self.events.append({"kind": "replay_failed", "id": rec.id, "error": msg.get("error"), "hint": msg.get("hint"),
+                                "remake": self._window_by_hand(rec)["commands"]})
             self._emit("replay_failed", {"id": rec.id, "error": msg.get("error")})
         elif stage == "error":
             rec.error = str(msg.get("error"))

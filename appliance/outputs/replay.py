@@ -13,6 +13,7 @@ import math
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Any
 
 import av
 import cv2
@@ -181,6 +182,42 @@ def _text(img: np.ndarray, text: str, org: tuple[int, int], size: float, color: 
           thick: int) -> None:
     cv2.putText(img, text, org, cv2.FONT_HERSHEY_SIMPLEX, size, (0, 0, 0), thick + 3, cv2.LINE_AA)
     cv2.putText(img, text, org, cv2.FONT_HERSHEY_SIMPLEX, size, color, thick, cv2.LINE_AA)
+
+
+# --------------------------------------------------------------------------- from a measurement
+GRAVITY_MM_S2 = np.array([0.0, 0.0, -9810.0])
+
+
+def has_flight(bounce: Any) -> bool:
+    """Whether a measured bounce carries a fitted flight to replay (the ballistic fit's two arcs;
+    paper 001's 2D method gives a contact point only)."""
+    return bool(np.any(np.asarray(bounce.v_in_mm_s, float)) or np.any(np.asarray(bounce.v_out_mm_s, float)))
+
+
+def flight_samples(bounce: Any, ball_radius_mm: float, before_s: float = 0.6, after_s: float = 0.4,
+                   n: int = 201) -> tuple[np.ndarray, np.ndarray]:
+    """The fitted two-arc flight around the contact, sampled for the replay (no drag): times (ns)
+    and ball centres (court mm)."""
+    dt = np.linspace(-before_s, after_s, n)
+    c = np.array([bounce.x_mm, bounce.y_mm, ball_radius_mm])
+    v_in = np.asarray(bounce.v_in_mm_s, float)
+    v_out = np.asarray(bounce.v_out_mm_s, float)
+    d = dt[:, None]
+    pos = np.where(d < 0, c + v_in * d + 0.5 * GRAVITY_MM_S2 * d * d, c + v_out * d + 0.5 * GRAVITY_MM_S2 * d * d)
+    pos[:, 2] = np.maximum(pos[:, 2], ball_radius_mm)
+    return (int(bounce.t_ns) + (dt * 1e9).astype(np.int64)), pos
+
+
+def replay_input(bounce: Any, verdict: str, distance_to_line_mm: float, ci95_mm: tuple[float, float],
+                 line_width_mm: float, ball_diameter_mm: float, contact_radius_mm: float, title: str = "") -> ReplayInput:
+    """What the replay of a measured bounce (analysis.bounce.Bounce) shows, with the call as announced."""
+    if not has_flight(bounce):
+        raise ReplayError("this bounce has no fitted flight to replay (paper 001's 2D method gives the contact only)",
+                          hint="measure with the ballistic method (--method ballistic) for a replay")
+    t_ns, xyz = flight_samples(bounce, ball_diameter_mm / 2.0)
+    return ReplayInput(t_ns, xyz, int(bounce.t_ns), float(bounce.x_mm), float(bounce.y_mm), float(distance_to_line_mm),
+                       (float(ci95_mm[0]), float(ci95_mm[1])), str(verdict), line_width_mm, ball_diameter_mm,
+                       contact_radius_mm, title=title)
 
 
 def verdict_text(verdict: str, distance_mm: float) -> str:

@@ -200,6 +200,33 @@ def test_controls_apply_live_and_sighup_reload_keeps_recording(tmp_path: Path) -
         assert request(d.sock, "status")["healthy"]
 
 
+def test_a_stop_records_the_triggers_it_did_not_measure_with_the_commands_that_measure_them(tmp_path: Path, capsys) -> None:
+    from appliance.cli import main
+
+    with Daemon(tmp_path) as d:
+        time.sleep(1.0)
+        ids = [request(d.sock, "trigger", source="cli")["id"] for _ in range(3)]  # #2 and #3 wait behind #1
+        # A clip that fails (as the replay renderer reports it) is logged with the way to make it again.
+        d.sup._on_analysis({"id": ids[0], "stage": "replay_failed", "error": "renderer died", "hint": "see the log"})
+        d.sup._clips_pending.add(ids[1])  # as if #2's clip were still rendering when the stop comes
+    failed = [e for e in read_events(tmp_path / "out") if e["kind"] == "replay_failed"]
+    assert [e["id"] for e in failed] == [ids[0], ids[1]]
+    assert "courtside clip a --until " in failed[0]["remake"]
+    assert "stopped" in failed[1]["error"] and "courtside clip a --until " in failed[1]["hint"]
+    events = {e["id"]: e for e in read_events(tmp_path / "out") if e["kind"] == "verdict"}
+    assert sorted(events) == ids  # every trigger has its line, measured or not
+    unmeasured = [e for e in events.values() if e["verdict"] == "NOT_MEASURED"]
+    assert unmeasured and all(e["reason"] == "daemon_stopped" for e in unmeasured), events
+    e = unmeasured[-1]
+    assert e["window"]["cameras"] == ["a"] and e["window"]["last_s"] == pytest.approx(0.8)
+    assert "courtside clip a --until " in e["hint"]
+    # The hint's own command cuts the window out of the recording the stop closed.
+    clip = tmp_path / "by_hand.ts"
+    assert main(["clip", "a", "--until", e["window"]["until"], "--last", "0.8s", "--out", str(clip),
+                 "--dir", str(tmp_path / "rec")]) == 0
+    assert "frames" in capsys.readouterr().out and clip.stat().st_size > 0
+
+
 @pytest.mark.skipif(shutil.which("ffprobe") is None, reason="ffprobe not installed")
 def test_stop_closes_every_segment_decodable(tmp_path: Path) -> None:
     with Daemon(tmp_path) as d:

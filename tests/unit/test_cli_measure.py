@@ -85,6 +85,30 @@ def test_measure_json_and_report(setup, capsys):
     assert "begira2d" in capsys.readouterr().out
 
 
+def test_measure_writes_the_replay_clip_of_the_bounce_and_refuses_one_without_a_flight(setup, capsys):
+    """The daemon's replay, remade from a clip (a clip the daemon could not finish, or one measured by hand)."""
+    clip = setup / "clip.ts"
+    _clip(clip, Shot(4000.0, -30.0, np.array([9000.0, 800.0, -5000.0]), np.array([7200.0, 640.0, 3000.0])))
+    cfg = setup / "c.toml"
+    cfg.write_text('[outputs]\nreplay_width = 320\nreplay_height = 180\nreplay_fps = 25.0\n')
+    out = setup / "again.mp4"
+    rc = main(["measure", str(clip), "--calibration", str(setup / "calib.json"), "--config", str(cfg), "--json",
+               "--replay", str(out), "--ball-diameter-mm", str(2 * BALL_R)])
+    assert rc == 0
+    doc = json.loads(capsys.readouterr().out)
+    assert doc["verdict"] == "IN" and doc["replay"] == str(out)
+    with av.open(str(out)) as c:
+        st = c.streams.video[0]
+        assert (st.codec_context.width, st.codec_context.height) == (320, 180)
+        assert sum(1 for _ in c.decode(st)) > 25
+    rc = main(["measure", str(clip), "--calibration", str(setup / "calib.json"), "--replay", str(setup / "b.mp4"),
+               "--method", "begira2d"])
+    err = capsys.readouterr().err
+    assert rc == 2 and "ballistic" in err and "Traceback" not in err and not (setup / "b.mp4").exists()
+    rc = main(["measure", str(clip), "--calibration", str(setup / "calib.json"), "--replay", str(setup / "c.png")])
+    assert rc == 2 and ".mp4 or .ts" in capsys.readouterr().err
+
+
 def test_measure_errors_never_a_traceback(setup, capsys):
     (setup / "bad.ts").write_bytes(b"not a video at all" * 100)
     rc = main(["measure", str(setup / "bad.ts"), "--calibration", str(setup / "calib.json")])
