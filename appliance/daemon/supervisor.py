@@ -236,15 +236,11 @@ class Supervisor:
             log_event(log, "trigger_not_measured", logging.WARNING, id=rec.id, reason="daemon_stopped", until=window["until"])
             self._write_event(rec, {"kind": "verdict", "verdict": "NOT_MEASURED", "reason": "daemon_stopped",
                                     "window": window, "hint": "the daemon stopped before measuring it; " + window["commands"]})
-        for job_id in clips:
-            rec = self.triggers.get(job_id)
-            window = self._window_by_hand(rec) if rec is not None else None
+        for job_id in clips:  # each announced with its trigger's verdict
             log_event(log, "replay_failed", logging.WARNING, id=job_id, error="daemon_stopped")
             try:
-                self.events.append({"kind": "replay_failed", "id": job_id,
-                                    "error": "the daemon stopped before the clip was written",
-                                    "hint": "make it again: " + (window["commands"] if window else
-                                                                "courtside clip, then courtside measure CLIP --replay OUT.mp4")})
+                self.events.append({"kind": "replay_failed", "id": job_id, "error": "the daemon stopped before the clip was written",
+                                    "hint": "make it again: " + self._window_by_hand(self.triggers[job_id])["commands"]})
             except CourtsideError as exc:
                 log_event(log, "event_not_written", logging.ERROR, trigger=job_id, error=str(exc))
 
