@@ -87,13 +87,15 @@ class RecordingConfig:
         choices=("ultrafast", "superfast", "veryfast", "faster", "fast", "medium", "slow"),
     )
     tune: str = _f("zerolatency", "x264 tune ('' = none)", choices=("", "zerolatency", "film", "grain", "fastdecode"))
-    # CRF 23: on a noisy picture (the begira world at 1/500 s, 720p50) ~31 Mbit/s against ~58 at
-    # CRF 20, so the disk holds twice the hours, the encoder needs ~27 % less CPU and every
-    # measurement half the decode CPU (3.9 against 7.3 ms a frame). What x264 drops is sensor
-    # noise: the accuracy bench held within its noise (dev seeds 2040-2159: mean 2.81 -> 2.51 mm;
-    # held out, 1000-1199: 2.40 -> 2.31 mm, median 1.57 -> 1.85, under 5 mm 91.5 -> 90.0 %),
-    # where CRF 26 lost accuracy (dev: 3.06 mm, under 5 mm 85.8 -> 81.7 %).
-    crf: int = _f(23, "x264 constant rate factor (lower = better)", minimum=0, maximum=51)
+    # CRF 20. CRF 23 was measured (2026-12-17): on a noisy picture (the begira world at 1/500 s,
+    # 720p50) ~31 Mbit/s against ~58, ~27 % less encode CPU and half the decode CPU of every
+    # measurement (3.9 against 7.3 ms a frame), and the accuracy bench held within its noise
+    # (dev seeds 2040-2159: mean 2.81 -> 2.51 mm; held out 1000-1199: 2.40 -> 2.31 mm, median
+    # 1.57 -> 1.85); but the centres of balls under 5 px lost 0.05 px RMS (detector +0.046 px,
+    # bootstrap 95 % +0.029..+0.062, on 32 dev bounces), and CRF 26 lost accuracy outright
+    # (dev: 3.06 mm). The call comes before the bytes: CRF 23 is for a box that
+    # must keep more hours on its disk (deployment.md).
+    crf: int = _f(20, "x264 constant rate factor (lower = better)", minimum=0, maximum=51)
     # CAVLC: on a noisy picture (the begira world at 1/500 s: ~50 Mbit/s at 720p50, CRF 20) the
     # entropy coder is most of the work, and CABAC takes ~1.8x the encode CPU and ~2.5x the decode
     # CPU (the decode is the first stage of every measurement) for ~18 % fewer bytes; on a clean

@@ -42,7 +42,7 @@ TIME_BASE = fractions.Fraction(1, 90_000)
 @dataclass(frozen=True)
 class EncoderSettings:
     preset: str = "ultrafast"
-    crf: int = 23  # RecordingConfig.crf says why
+    crf: int = 20  # RecordingConfig.crf says why
     bitrate_kbps: int = 0  # 0: constant quality (crf)
     gop_s: float = 0.5
     tune: str = "zerolatency"  # "" for none
