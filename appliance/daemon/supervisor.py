@@ -33,12 +33,16 @@ from appliance.daemon.watchdog import CaptureService, Opener, default_opener
 from appliance.errors import ConfigError, CourtsideError, UsageError
 from appliance.log import log_event
 from appliance.outputs.events import EventLog
+from appliance.recording.index import current_boot_id
 from drivers.base import monotonic_ns
 
 log = logging.getLogger("courtside.daemon")
 
 LED_FOR_VERDICT = {"IN": "in", "OUT": "out", "TOO_CLOSE_TO_CALL": "too_close"}
 READY_GRACE_S = 60.0  # READY=1 anyway after this, degraded, so one dead camera cannot block the rest
+
+
+MAX_RECOVERIES = 2  # starts that may try a trigger an earlier run journalled and did not measure
 
 
 @dataclass
@@ -51,6 +55,7 @@ class TriggerRecord:
     result: dict[str, Any] | None = None
     error: str | None = None
     event_written: bool = False
+    recovered: bool = False  # journalled by an earlier run of the daemon that did not measure it
 
 
 class _RecentLog(logging.Handler):
@@ -116,6 +121,7 @@ class Supervisor:
         self.socket.start()
         self._register_commands()
         self.worker.start()
+        self._recover_triggers()
         services = [self._make_capture(cam) for cam in self.cfg.cameras]
         for svc in services:  # every camera is made before the first one streams
             svc.start()
@@ -223,6 +229,63 @@ class Supervisor:
         logging.getLogger().removeHandler(self.recent)
         log_event(log, "daemon_stopped")
 
+    def _journal(self, rec: TriggerRecord) -> None:
+        """The trigger, durable before it is measured: a daemon that dies (or stops) before its
+        verdict leaves it in events.jsonl, and the next start measures it (_recover_triggers)."""
+        try:
+            self.events.append({"kind": "trigger", "id": rec.id, "source": rec.source, "t_trigger_ns": rec.t_ns,
+                                "t_received_ns": rec.t_received_ns, "wall_time": time.time(), "boot_id": current_boot_id().hex()})
+        except CourtsideError as exc:  # the call goes on; only a crash before its verdict would lose it
+            log_event(log, "event_not_written", logging.ERROR, trigger=rec.id, error=str(exc))
+
+    def _recover_triggers(self) -> None:
+        """Triggers journalled by an earlier run and never measured (a crash, a kill, a stop
+        before their turn) are measured now, in order, when their window was recorded on this
+        boot's clock; those of an earlier boot get NOT_MEASURED with the commands that measure
+        them by wall-clock time."""
+        journal: dict[int, dict[str, Any]] = {}
+        closed: set[int] = set()
+        tries: collections.Counter[int] = collections.Counter()
+        for ev in self.events.read():
+            if not isinstance(ev.get("id"), int):
+                continue
+            if ev.get("kind") == "trigger":
+                journal[ev["id"]] = ev
+            elif ev.get("kind") == "recovery":
+                tries[ev["id"]] += 1
+            elif ev.get("kind") == "verdict" and not (ev.get("verdict") == "NOT_MEASURED" and ev.get("reason") == "daemon_stopped"):
+                closed.add(ev["id"])
+        boot = current_boot_id().hex()
+        for tid in sorted(set(journal) - closed):
+            ev = journal[tid]
+            rec = TriggerRecord(tid, int(ev["t_trigger_ns"]), str(ev.get("source", "?")),
+                                t_received_ns=int(ev.get("t_received_ns", ev["t_trigger_ns"])), recovered=True)
+            with self._lock:
+                self.triggers[tid] = rec
+            if ev.get("boot_id") == boot and tries[tid] < MAX_RECOVERIES:
+                try:  # counted, so that a trigger whose measurement brings the daemon down is tried only so often
+                    self.events.append({"kind": "recovery", "id": tid, "attempt": tries[tid] + 1})
+                except CourtsideError as exc:
+                    log_event(log, "event_not_written", logging.ERROR, trigger=tid, error=str(exc))
+                    continue
+                with self._lock:
+                    self.pending.append(tid)
+                log_event(log, "trigger_recovered", id=tid, source=rec.source, t_ns=rec.t_ns, attempt=tries[tid] + 1)
+                continue
+            if ev.get("boot_id") == boot:
+                window = self._window_by_hand(rec)
+                log_event(log, "trigger_not_measured", logging.WARNING, id=tid, reason="recovery_failed")
+                self._write_event(rec, {"kind": "verdict", "verdict": "NOT_MEASURED", "reason": "recovery_failed",
+                                        "window": window, "hint": f"{MAX_RECOVERIES} restarts did not measure it (see the "
+                                        "log); by hand: " + window["commands"]})
+                continue
+            # Another boot: this clock's t_ns cannot find it; the wall clock can.
+            press_wall_s = float(ev.get("wall_time", 0.0)) - (rec.t_received_ns - rec.t_ns) / 1e9
+            window = self._window_by_hand(rec, press_wall_s=press_wall_s)
+            log_event(log, "trigger_not_measured", logging.WARNING, id=tid, reason="recorded_before_reboot")
+            self._write_event(rec, {"kind": "verdict", "verdict": "NOT_MEASURED", "reason": "recorded_before_reboot",
+                                    "window": window, "hint": "the daemon restarted after a reboot; " + window["commands"]})
+
     def _record_unfinished(self) -> None:
         """At a stop, the triggers not measured and the clips not written go into events.jsonl,
         each with the commands that make it by hand: the recording holds every window (its
@@ -235,7 +298,8 @@ class Supervisor:
             window = self._window_by_hand(rec)
             log_event(log, "trigger_not_measured", logging.WARNING, id=rec.id, reason="daemon_stopped", until=window["until"])
             self._write_event(rec, {"kind": "verdict", "verdict": "NOT_MEASURED", "reason": "daemon_stopped",
-                                    "window": window, "hint": "the daemon stopped before measuring it; " + window["commands"]})
+                                    "window": window, "hint": "the daemon stopped before measuring it; it measures it when "
+                                    "it starts again on this boot, or by hand: " + window["commands"]})
         for job_id in clips:  # each announced with its trigger's verdict
             log_event(log, "replay_failed", logging.WARNING, id=job_id, error="daemon_stopped")
             try:
@@ -244,11 +308,14 @@ class Supervisor:
             except CourtsideError as exc:
                 log_event(log, "event_not_written", logging.ERROR, trigger=job_id, error=str(exc))
 
-    def _window_by_hand(self, rec: TriggerRecord) -> dict[str, Any]:
+    def _window_by_hand(self, rec: TriggerRecord, press_wall_s: float | None = None) -> dict[str, Any]:
         """The trigger's window as `courtside clip` takes it (wall clock: it also finds the
-        recording after a reboot), and the commands that cut and measure it."""
+        recording after a reboot), and the commands that cut and measure it. `press_wall_s`: the
+        press on the wall clock, for a trigger of another boot (default: from this boot's clock)."""
         after_s, before_s = self.cfg.trigger.after_s, self.cfg.trigger.before_s
-        end_wall_s = time.time() - (monotonic_ns() - rec.t_ns) / 1e9 + after_s
+        if press_wall_s is None:
+            press_wall_s = time.time() - (monotonic_ns() - rec.t_ns) / 1e9
+        end_wall_s = press_wall_s + after_s
         until = datetime.datetime.fromtimestamp(end_wall_s).astimezone().isoformat(timespec="milliseconds")
         last = f"{before_s + after_s:g}s"
         out = Path(self.cfg.outputs.dir)
@@ -353,6 +420,7 @@ class Supervisor:
             position = len(self.pending) + (1 if self.worker.busy else 0)
         log_event(log, "trigger", id=rec.id, source=source, t_ns=rec.t_ns, queue=len(self.pending),
                   **(meta or {}))
+        self._journal(rec)
         self._led("measuring")
         self._emit("trigger", {"id": rec.id, "source": source, "position": position})
         self._wake.set()
@@ -411,7 +479,7 @@ class Supervisor:
                 return
             rec.state = "done"
             self._write_event(rec, {"kind": "verdict", **result})  # durable before it is announced
-            self._announce(_verdict_line(rec.id, result))
+            self._announce(_verdict_line(rec.id, result) + (" (pressed before the daemon restarted)" if rec.recovered else ""))
             self._led(LED_FOR_VERDICT.get(str(result.get("verdict")), "idle"))
             self._emit("verdict", {"id": rec.id, **result})
         elif stage == "replay":
@@ -442,6 +510,8 @@ class Supervisor:
             return
         event = {"id": rec.id, "source": rec.source, "t_trigger_ns": rec.t_ns,
                  "t_received_ns": rec.t_received_ns, "wall_time": time.time(), **body}
+        if rec.recovered:
+            event["recovered"] = True  # measured by a later run of the daemon than the one that got it
         try:
             self.events.append(event)
             rec.event_written = True
@@ -483,11 +553,9 @@ class Supervisor:
 
     def verdict(self, n: int) -> dict[str, Any] | None:
         r = self.triggers.get(n)
-        if r is None:
-            for ev in self.events.read():
-                if ev.get("id") == n and ev.get("kind") == "verdict":
-                    return ev
-            return None
+        if r is None:  # an earlier run's: its last verdict line (a recovered trigger's supersedes its NOT_MEASURED)
+            found = [ev for ev in self.events.read() if ev.get("id") == n and ev.get("kind") == "verdict"]
+            return found[-1] if found else None
         return {"id": r.id, "state": r.state, "error": r.error, **(r.result or {})}
 
     def set_control(self, camera: str, name: str, value: float) -> float:

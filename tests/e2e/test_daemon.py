@@ -227,6 +227,48 @@ def test_a_stop_records_the_triggers_it_did_not_measure_with_the_commands_that_m
     assert "frames" in capsys.readouterr().out and clip.stat().st_size > 0
 
 
+def test_the_next_start_measures_the_triggers_a_stop_or_a_crash_left_unmeasured(tmp_path: Path) -> None:
+    from appliance.outputs.events import EventLog
+    from appliance.recording.index import current_boot_id
+
+    with Daemon(tmp_path) as d:
+        time.sleep(1.5)
+        ids = [request(d.sock, "trigger", source="cli")["id"] for _ in range(3)]
+    first = list(read_events(tmp_path / "out"))
+    stopped = [e["id"] for e in first if e["kind"] == "verdict" and e["verdict"] == "NOT_MEASURED"]
+    assert stopped and set(stopped) <= set(ids)
+    assert sorted(e["id"] for e in first if e["kind"] == "trigger") == ids  # each journalled when it came
+    # What a kill -9 leaves: a journalled trigger without a verdict (this boot, inside the recording),
+    # and one journalled on an earlier boot.
+    t_press = next(e for e in first if e["kind"] == "trigger")["t_trigger_ns"] - 300_000_000
+    log = EventLog(tmp_path / "out")
+    log.append({"kind": "trigger", "id": 10, "source": "button", "t_trigger_ns": t_press, "t_received_ns": t_press,
+                "wall_time": time.time() - 5.0, "boot_id": current_boot_id().hex()})
+    log.append({"kind": "trigger", "id": 11, "source": "button", "t_trigger_ns": 5, "t_received_ns": 5,
+                "wall_time": time.time() - 86400.0, "boot_id": "00" * 16})
+    # ... and one that two starts already tried (its measurement took the daemon down each time).
+    log.append({"kind": "trigger", "id": 12, "source": "button", "t_trigger_ns": t_press, "t_received_ns": t_press,
+                "wall_time": time.time() - 5.0, "boot_id": current_boot_id().hex()})
+    for attempt in (1, 2):
+        log.append({"kind": "recovery", "id": 12, "attempt": attempt})
+    with Daemon(tmp_path) as d2:
+        got = d2.wait_kind("verdict", len(stopped) + 1, timeout=60.0)
+        assert sorted(v["id"] for v in got) == sorted(stopped + [10])
+        assert request(d2.sock, "trigger")["id"] == 13  # ids go on after the journal's
+    last = {}
+    for e in read_events(tmp_path / "out"):
+        if e["kind"] == "verdict":
+            last[e["id"]] = e  # a later line for the same id supersedes the NOT_MEASURED of the stop
+    for tid in stopped + [10]:
+        e = last[tid]
+        assert e["recovered"] is True and e["verdict"] != "NOT_MEASURED", e
+        assert e["cameras"][0]["frames"] > 5  # its window came out of the earlier run's recording
+    assert last[11]["verdict"] == "NOT_MEASURED" and last[11]["reason"] == "recorded_before_reboot"
+    assert "courtside clip a --until " in last[11]["hint"]
+    assert last[12]["verdict"] == "NOT_MEASURED" and last[12]["reason"] == "recovery_failed"
+    assert [e["attempt"] for e in read_events(tmp_path / "out") if e["kind"] == "recovery" and e["id"] == 10] == [1]
+
+
 @pytest.mark.skipif(shutil.which("ffprobe") is None, reason="ffprobe not installed")
 def test_stop_closes_every_segment_decodable(tmp_path: Path) -> None:
     with Daemon(tmp_path) as d:
