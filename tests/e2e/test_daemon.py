@@ -176,7 +176,7 @@ def test_unplugged_camera_is_reopened_into_a_new_segment_and_the_next_trigger_wo
         assert rec["segments_started"] == 2
         request(d.sock, "trigger")
         (v,) = d.wait_kind("verdict", 1)
-        ev = next(e for e in read_events(tmp_path / "out") if e.get("id") == v["id"])
+        ev = next(e for e in read_events(tmp_path / "out") if e.get("id") == v["id"] and e["kind"] == "verdict")
         assert ev["cameras"][0]["frames"] > 10
 
 

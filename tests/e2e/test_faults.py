@@ -83,7 +83,7 @@ def test_a_camera_unplugged_mid_rally_is_reopened_and_the_next_trigger_is_right(
         st = request(rig.sock, "status")
     cam_a = next(c for c in st["cameras"] if c["name"] == "a")
     assert cam_a["recorder"]["segments_started"] == 2  # recording went on in a new segment
-    ev = next(e for e in read_events(tmp_path / "out") if e.get("id") == v["id"])
+    ev = next(e for e in read_events(tmp_path / "out") if e.get("id") == v["id"] and e["kind"] == "verdict")
     assert {c["camera"]: c["frames"] > 0 for c in ev["cameras"]} == {"a": True, "b": True}
     _assert_right(rig, v, b)
 
