@@ -118,10 +118,10 @@ class Supervisor:
         logging.getLogger().addHandler(self.recent)
         Path(self.cfg.outputs.dir).mkdir(parents=True, exist_ok=True)
         self._check_recordings_dir()
-        self.socket.start()
-        self._register_commands()
-        self.worker.start()
+        self._register_commands()  # before the socket listens: a client that connects at once gets answers
+        self.socket.start()  # refuses a second daemon on the same socket: only then is the journal ours
         self._recover_triggers()
+        self.worker.start()
         services = [self._make_capture(cam) for cam in self.cfg.cameras]
         for svc in services:  # every camera is made before the first one streams
             svc.start()
