@@ -56,6 +56,7 @@ def _child_main(cfg: Config, jobs: "mp.Queue[Any]", results: "mp.Queue[Any]", ni
 
     renderer = ReplayRenderer(results.put, logging_setup=(cfg.logging.level, cfg.logging.modules))
     renderer.start()
+    renderer.resume(cfg.outputs.dir)  # the clips a stop left unwritten, below the triggers' priority
     warm_up(cfg)  # the first trigger must not pay for loading the model
 
     while True:

@@ -13,16 +13,25 @@ Messages go back through `deliver` (from a reader thread), as the analysis worke
 
 If the renderer process cannot be started (no /dev/shm, a sandbox), clips are rendered in the
 calling process, as before, and the log says so.
+
+Each clip handed to the renderer is also kept on disk beside it (NNNNNN_replay.job.json) until it
+is written or has failed: a clip that a stop (or a kill) abandoned is rendered by the next start
+(`resume`). A clip whose renderer died under it is not kept: it may be what killed it.
 """
 
 from __future__ import annotations
 
+import dataclasses
+import json
 import logging
 import multiprocessing as mp
 import os
 import queue
 import threading
+from pathlib import Path
 from typing import Any, Callable
+
+import numpy as np
 
 from appliance.log import log_event
 
@@ -47,6 +56,51 @@ def render_message(job_id: int, inp: Any, path: str, settings: Any) -> dict[str,
             "frames": res.frames}
 
 
+JOB_SUFFIX = ".job.json"
+
+
+def job_path(clip_path: str | Path) -> Path:
+    """Where a clip's job is kept until the clip is written: NNNNNN_replay.mp4 -> NNNNNN_replay.job.json."""
+    return Path(clip_path).with_suffix(JOB_SUFFIX)
+
+
+def save_job(job_id: int, inp: Any, path: str, settings: Any) -> None:
+    """Keep what the clip needs on disk (written whole, then renamed into place)."""
+    doc = {"id": job_id, "path": str(path), "settings": dataclasses.asdict(settings),
+           "input": {k: (v.tolist() if isinstance(v, np.ndarray) else v) for k, v in dataclasses.asdict(inp).items()}}
+    target = job_path(path)
+    tmp = target.with_name(target.name + ".tmp")
+    tmp.write_text(json.dumps(doc))
+    os.replace(tmp, target)
+
+
+def load_jobs(out_dir: str | Path) -> list[tuple[int, Any, str, Any]]:
+    """The clips a stop left unwritten, oldest first, as (id, ReplayInput, path, ReplaySettings);
+    a job file that cannot be read is logged and removed."""
+    from appliance.outputs.replay import ReplayInput, ReplaySettings
+
+    jobs = []
+    for f in sorted(Path(out_dir).glob("*" + JOB_SUFFIX)):
+        try:
+            doc = json.loads(f.read_text())
+            raw = dict(doc["input"])
+            raw["t_ns"] = np.asarray(raw["t_ns"], np.int64)
+            raw["xyz_mm"] = np.asarray(raw["xyz_mm"], float)
+            raw["ci95_mm"] = tuple(raw["ci95_mm"])
+            jobs.append((int(doc["id"]), ReplayInput(**raw), str(doc["path"]), ReplaySettings(**doc["settings"])))
+        except (OSError, ValueError, KeyError, TypeError) as exc:
+            log_event(log, "replay_job_unreadable", logging.WARNING, path=str(f), error=repr(exc))
+            f.unlink(missing_ok=True)
+    return jobs
+
+
+def _drop_job(path: str) -> None:
+    try:
+        job_path(path).unlink(missing_ok=True)
+    except OSError as exc:
+        log_event(log, "replay_job_not_removed", logging.WARNING, path=path, error=str(exc))
+
+
 def _renderer_main(jobs: "mp.Queue[Any]", results: "mp.Queue[Any]", extra_nice: int,
                    logging_setup: tuple[str, dict[str, str] | None] | None, parent: int) -> None:
     from appliance.analysis.fitpool import die_with_parent
@@ -67,6 +121,7 @@ def _renderer_main(jobs: "mp.Queue[Any]", results: "mp.Queue[Any]", extra_nice: 
         if item is None:
             return
         results.put(render_message(*item))
+        _drop_job(item[2])  # written or failed: nothing left to resume
 
 
 class ReplayRenderer:
@@ -81,7 +136,7 @@ class ReplayRenderer:
         self._proc: Any = None
         self._jobs: Any = None
         self._results: Any = None
-        self._in_flight: set[int] = set()  # job ids sent and not answered, for a renderer that dies
+        self._in_flight: dict[int, str] = {}  # job id -> clip path, sent and not answered, for a renderer that dies
         self._lock = threading.Lock()
         self._stop = threading.Event()
         self._inline = False  # the renderer process could not be started
@@ -117,10 +172,23 @@ class ReplayRenderer:
         with self._lock:
             self._start_locked()
             if not self._inline:
-                self._in_flight.add(job_id)
+                try:
+                    save_job(job_id, inp, path, settings)
+                except OSError as exc:  # the clip is still made; only a stop before it would lose it
+                    log_event(log, "replay_job_not_saved", logging.WARNING, id=job_id, error=str(exc))
+                self._in_flight[job_id] = path
                 self._jobs.put((job_id, inp, path, settings))
                 return
         self._deliver(render_message(job_id, inp, path, settings))
+
+    def resume(self, out_dir: str | Path) -> list[int]:
+        """Render the clips an earlier run handed over and did not finish (their job files);
+        returns their ids. Their messages come as any clip's."""
+        jobs = load_jobs(out_dir)
+        for job_id, inp, path, settings in jobs:
+            log_event(log, "replay_resumed", id=job_id, path=path)
+            self.submit(job_id, inp, path, settings)
+        return [j[0] for j in jobs]
 
     def _read(self, proc: Any, results: Any) -> None:
         while not self._stop.is_set():
@@ -135,7 +203,7 @@ class ReplayRenderer:
                 self._lost(proc)
                 return
             with self._lock:
-                self._in_flight.discard(int(msg["id"]))
+                self._in_flight.pop(int(msg["id"]), None)
             self._deliver(msg)
 
     def _lost(self, proc: Any) -> None:
@@ -144,16 +212,18 @@ class ReplayRenderer:
         if self._stop.is_set():
             return
         with self._lock:
-            lost, self._in_flight = sorted(self._in_flight), set()
+            lost, self._in_flight = dict(sorted(self._in_flight.items())), {}
             if self._proc is proc:
                 self._proc = None
         log_event(log, "replay_renderer_died", logging.ERROR, exitcode=proc.exitcode, clips=len(lost))
-        for job_id in lost:
+        for job_id, path in lost.items():
+            _drop_job(path)  # not tried again at the next start: it may be what killed the renderer
             self._deliver({"id": job_id, "stage": "replay_failed", "error": f"the replay renderer died (exit {proc.exitcode})",
                            "hint": "the next clip gets a fresh renderer; see the log"})
 
     def close(self, timeout_s: float = 1.0) -> None:
-        """Stop the renderer: a clip being rendered is abandoned (its .part file stays behind)."""
+        """Stop the renderer: a clip being rendered, or waiting, is abandoned; its job file stays
+        for `resume` at the next start."""
         self._stop.set()
         with self._lock:
             proc = self._proc

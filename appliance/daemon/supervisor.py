@@ -304,7 +304,8 @@ class Supervisor:
             log_event(log, "replay_failed", logging.WARNING, id=job_id, error="daemon_stopped")
             try:
                 self.events.append({"kind": "replay_failed", "id": job_id, "error": "the daemon stopped before the clip was written",
-                                    "hint": "make it again: " + self._window_by_hand(self.triggers[job_id])["commands"]})
+                                    "hint": "the next start renders it; or by hand: "
+                                    + self._window_by_hand(self.triggers[job_id])["commands"]})
             except CourtsideError as exc:
                 log_event(log, "event_not_written", logging.ERROR, trigger=job_id, error=str(exc))
 
@@ -468,6 +469,8 @@ class Supervisor:
             return
         rec = self.triggers.get(int(msg.get("id", -1)))
         if rec is None:
+            if stage in ("replay", "replay_failed"):  # a clip an earlier run left unwritten (replay_worker.resume)
+                self._earlier_clip(int(msg["id"]), msg)
             return
         if stage == "measured":
             result = msg["result"]
@@ -504,6 +507,17 @@ class Supervisor:
             self._emit("error", {"id": rec.id, "error": rec.error})
         elif stage == "done":
             self._wake.set()
+
+    def _earlier_clip(self, job_id: int, msg: dict[str, Any]) -> None:
+        stage = str(msg.get("stage"))
+        body = ({"path": msg.get("path"), "render_ms": msg.get("render_ms"), "frames": msg.get("frames")} if stage == "replay"
+                else {"error": msg.get("error"), "hint": msg.get("hint")})
+        log_event(log, stage, logging.INFO if stage == "replay" else logging.WARNING, id=job_id, resumed=True)
+        try:
+            self.events.append({"kind": stage, "id": job_id, "resumed": True, **body})
+        except CourtsideError as exc:
+            log_event(log, "event_not_written", logging.ERROR, trigger=job_id, error=str(exc))
+        self._emit(stage, {"id": job_id, **body})
 
     def _write_event(self, rec: TriggerRecord, body: dict[str, Any]) -> None:
         if rec.event_written and body.get("kind") == "verdict":

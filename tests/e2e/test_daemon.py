@@ -251,10 +251,20 @@ def test_the_next_start_measures_the_triggers_a_stop_or_a_crash_left_unmeasured(
                 "wall_time": time.time() - 5.0, "boot_id": current_boot_id().hex()})
     for attempt in (1, 2):
         log.append({"kind": "recovery", "id": 12, "attempt": attempt})
+    # ... and a replay clip the stop left unwritten (its job file beside the events).
+    from appliance.daemon.replay_worker import save_job
+    from appliance.outputs.replay import ReplaySettings
+    from tests.unit.test_replay import _rally
+
+    clip = tmp_path / "out" / "000009_replay.mp4"  # of a call the first run made (no trigger of its own here)
+    save_job(9, _rally(20.0, "OUT"), str(clip), ReplaySettings(width=160, height=90, fps=25.0))
     with Daemon(tmp_path) as d2:
         got = d2.wait_kind("verdict", len(stopped) + 1, timeout=60.0)
         assert sorted(v["id"] for v in got) == sorted(stopped + [10])
         assert request(d2.sock, "trigger")["id"] == 13  # ids go on after the journal's
+        (clip_msg,) = d2.wait_kind("replay", 1, timeout=60.0)
+    assert clip_msg["path"] == str(clip) and clip.stat().st_size > 0
+    assert [e["resumed"] for e in read_events(tmp_path / "out") if e["kind"] == "replay" and e["id"] == 9] == [True]
     last = {}
     for e in read_events(tmp_path / "out"):
         if e["kind"] == "verdict":

@@ -74,6 +74,7 @@ def test_a_renderer_that_dies_reports_its_clip_and_the_next_clip_gets_a_fresh_on
         got = _collect(box, 1)
         assert [(m["id"], m["stage"]) for m in got] == [(1, "replay_failed")]
         assert "died" in got[0]["error"]
+        assert not list(tmp_path.glob("*.job.json"))  # not tried again at a later start: it may be what killed it
         r.submit(2, _rally(10.0, "OUT"), str(tmp_path / "2.mp4"), SMALL)
         got = _collect(box, 1)
         assert [(m["id"], m["stage"]) for m in got] == [(2, "replay")]
@@ -97,3 +98,24 @@ def test_without_a_renderer_process_the_clip_is_rendered_in_the_caller(tmp_path:
     m = box.get_nowait()  # delivered before submit returned
     assert (m["id"], m["stage"], m["path"]) == (3, "replay", str(tmp_path / "3.mp4"))
     assert (tmp_path / "3.mp4").stat().st_size > 0 and r.pid is None
+
+
+def test_clips_a_stop_abandoned_are_rendered_by_the_next_start(tmp_path: Path) -> None:
+    box: "queue.Queue[dict]" = queue.Queue()
+    r = ReplayRenderer(box.put)
+    r.start()
+    r.submit(1, _rally(10.0, "OUT"), str(tmp_path / "000001_replay.mp4"), SMALL)
+    r.submit(2, _rally(-20.0, "IN"), str(tmp_path / "000002_replay.mp4"), SMALL)
+    r.close(timeout_s=0.0)  # the stop comes before the renderer is through (it has barely started)
+    assert sorted(p.name for p in tmp_path.glob("*.job.json")) == ["000001_replay.job.json", "000002_replay.job.json"]
+    (tmp_path / "000009_replay.job.json").write_text("{torn")  # a job file a power cut cut short
+    box2: "queue.Queue[dict]" = queue.Queue()
+    r2 = ReplayRenderer(box2.put)
+    try:
+        assert r2.resume(tmp_path) == [1, 2]
+        got = _collect(box2, 2)
+    finally:
+        r2.close()
+    assert [(m["id"], m["stage"]) for m in got] == [(1, "replay"), (2, "replay")]
+    assert all(Path(m["path"]).stat().st_size > 0 for m in got)
+    assert not list(tmp_path.glob("*.job.json"))  # each written clip's job is gone, the torn one too
