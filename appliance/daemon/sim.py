@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import logging
 import threading
+import zlib
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -125,12 +126,19 @@ def truth_bounces(worlds: dict[str, Any], world_t0_ns: int, t0_ns: int, t1_ns: i
     return sorted(out, key=lambda b: b.t_ns)
 
 
+def calibration_rng(cam: CameraConfig, seed: int = 0) -> np.random.Generator:
+    """The installer's clicks and lab-board errors for one camera: each camera its own draws (with
+    one stream for all, two cameras of a rally had the same focal and k1 errors, which no two real
+    calibrations share and which the fusion of their calls then could not average out)."""
+    return np.random.default_rng([cam.sim.seed, seed, 0xCA1, zlib.crc32(cam.name.encode())])
+
+
 def write_sim_calibration(cam: CameraConfig, path: str | Path, seed: int = 0, world: Any = None) -> Any:
     """Calibrate a mock camera as an installer would and save calib.json; returns the Calibration."""
     from appliance.analysis.calibration import calibrate_from_marks, marks_from_json
 
     world = world or sim_world(cam)
-    rng = np.random.default_rng([cam.sim.seed, seed, 0xCA1])
+    rng = calibration_rng(cam, seed)
     doc = world.marks(CLICK_NOISE_PX, rng, include_intrinsics=True)
     K = np.array(doc["intrinsics"]["K"], float)
     aspect = K[1, 1] / K[0, 0]

@@ -40,6 +40,14 @@ def test_calibration_is_estimated_from_noisy_marks_not_copied_from_the_true_pose
     assert not np.allclose(other.tvec, cal.tvec)
 
 
+def test_each_camera_of_a_rally_gets_its_own_calibration_errors() -> None:
+    from appliance.daemon.sim import calibration_rng
+
+    a, b = calibration_rng(_cam("a")).normal(size=8), calibration_rng(_cam("b")).normal(size=8)
+    assert not np.allclose(a, b)  # independent clicks and board errors, as two real calibrations
+    assert np.allclose(a, calibration_rng(_cam("a")).normal(size=8))  # and the same ones on every run
+
+
 def test_one_mock_camera_per_name_across_reopens_on_one_world_clock() -> None:
     sim = SimCameras(world_t0_ns=123_000_000_000, buffers=8)
     a1 = sim.opener(_cam("a"))
