@@ -483,7 +483,8 @@ class Supervisor:
             rec.state = "done"
             self._write_event(rec, {"kind": "verdict", **result})  # durable before it is announced
             self._announce(_verdict_line(rec.id, result) + (" (pressed before the daemon restarted)" if rec.recovered else ""))
-            self._led(LED_FOR_VERDICT.get(str(result.get("verdict")), "idle"))
+            if not rec.recovered:  # the box's lights answer the press just made, not one from before a restart
+                self._led(LED_FOR_VERDICT.get(str(result.get("verdict")), "idle"))
             self._emit("verdict", {"id": rec.id, **result})
         elif stage == "replay":
             self._clips_pending.discard(rec.id)
