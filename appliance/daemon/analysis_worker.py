@@ -8,6 +8,8 @@ in the supervisor, where it can be reported and a job cancelled); results come b
     {"id", "stage": "replay_failed", "error", "hint"}  the clip could not be written
     {"id", "stage": "error", "error", "hint"}       the job failed; the worker goes on
     {"id": -1, "stage": "restarted"}                a fresh process replaced a dead one
+    {"id": -1, "stage": "clips_resumed", "ids": [...]}  clips an earlier process left unwritten,
+                                                    rendering now (replay_worker.resume)
 """
 
 from __future__ import annotations
@@ -56,7 +58,9 @@ def _child_main(cfg: Config, jobs: "mp.Queue[Any]", results: "mp.Queue[Any]", ni
 
     renderer = ReplayRenderer(results.put, logging_setup=(cfg.logging.level, cfg.logging.modules))
     renderer.start()
-    renderer.resume(cfg.outputs.dir)  # the clips a stop left unwritten, below the triggers' priority
+    resumed = renderer.resume(cfg.outputs.dir)  # the clips a stop left unwritten, below the triggers' priority
+    if resumed:
+        results.put({"id": -1, "stage": "clips_resumed", "ids": resumed})
     warm_up(cfg)  # the first trigger must not pay for loading the model
 
     while True:

@@ -300,12 +300,13 @@ class Supervisor:
             self._write_event(rec, {"kind": "verdict", "verdict": "NOT_MEASURED", "reason": "daemon_stopped",
                                     "window": window, "hint": "the daemon stopped before measuring it; it measures it when "
                                     "it starts again on this boot, or by hand: " + window["commands"]})
-        for job_id in clips:  # each announced with its trigger's verdict
+        for job_id in clips:
             log_event(log, "replay_failed", logging.WARNING, id=job_id, error="daemon_stopped")
+            rec = self.triggers.get(job_id)  # None: a clip of an earlier run's call, resumed by this one
+            by_hand = self._window_by_hand(rec)["commands"] if rec is not None else "see its trigger's replay_failed line"
             try:
                 self.events.append({"kind": "replay_failed", "id": job_id, "error": "the daemon stopped before the clip was written",
-                                    "hint": "the next start renders it; or by hand: "
-                                    + self._window_by_hand(self.triggers[job_id])["commands"]})
+                                    "hint": "the next start renders it; or by hand: " + by_hand})
             except CourtsideError as exc:
                 log_event(log, "event_not_written", logging.ERROR, trigger=job_id, error=str(exc))
 
@@ -467,6 +468,10 @@ class Supervisor:
         if stage == "restarted":  # a fresh analysis process: the clips the old one had in hand are lost
             self._clips_pending.clear()
             return
+        if stage == "clips_resumed":  # ... unless it left their jobs on disk: it renders them now
+            with self._lock:
+                self._clips_pending.update(int(i) for i in msg.get("ids") or [])
+            return
         rec = self.triggers.get(int(msg.get("id", -1)))
         if rec is None:
             if stage in ("replay", "replay_failed"):  # a clip an earlier run left unwritten (replay_worker.resume)
@@ -511,6 +516,7 @@ class Supervisor:
 
     def _earlier_clip(self, job_id: int, msg: dict[str, Any]) -> None:
         stage = str(msg.get("stage"))
+        self._clips_pending.discard(job_id)
         body = ({"path": msg.get("path"), "render_ms": msg.get("render_ms"), "frames": msg.get("frames")} if stage == "replay"
                 else {"error": msg.get("error"), "hint": msg.get("hint")})
         log_event(log, stage, logging.INFO if stage == "replay" else logging.WARNING, id=job_id, resumed=True)

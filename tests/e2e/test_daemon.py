@@ -263,6 +263,7 @@ def test_the_next_start_measures_the_triggers_a_stop_or_a_crash_left_unmeasured(
         assert sorted(v["id"] for v in got) == sorted(stopped + [10])
         assert request(d2.sock, "trigger")["id"] == 13  # ids go on after the journal's
         (clip_msg,) = d2.wait_kind("replay", 1, timeout=60.0)
+        assert request(d2.sock, "status")["analysis"]["clips_pending"] == 0  # none left pending once it is written
     assert clip_msg["path"] == str(clip) and clip.stat().st_size > 0
     assert [e["resumed"] for e in read_events(tmp_path / "out") if e["kind"] == "replay" and e["id"] == 9] == [True]
     last = {}
