@@ -1,0 +1,116 @@
+"""Re-measure a daemon run's rally windows against the synthetic truth, camera by camera.
+
+    .venv/bin/python -m pytest tests/e2e/test_daemon.py -k ten_rallies --basetemp=/tmp/r10
+    .venv/bin/python -m bench.rally_windows /tmp/r10/test_ten_rallies_pressed_on_th0
+
+For every verdict in the run's events.jsonl and every camera, the press's window is cut out of the
+run's recording (as `courtside clip` does), measured as the daemon measured it (the same
+calibration, the index's exposures; the result matches the live one), and set beside the truth:
+the bounce's distance, the centres' error on each tracked frame (the world's silhouette centre),
+and the same fit on the true centres of the same frames (what the calibration alone leaves). It
+says whether a miss comes from the centres, the calibration or the frames the camera saw.
+"""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import sys
+import tempfile
+from pathlib import Path
+
+import numpy as np
+
+
+def _row(e: dict, cam, cfg, court, det, clip_dir: Path, run: Path) -> str:
+    from appliance.analysis.bounce import BallisticParams
+    from appliance.analysis.calibration import load_calibration
+    from appliance.analysis.cli_measure import index_exposures
+    from appliance.analysis.measure import DETECTOR_CENTRE_SHARE, _choose_ball, decode_clip, measure_track
+    from appliance.analysis.refine import refine_track
+    from appliance.analysis.tracker import TrackerParams, TrackPoint, candidate_tracks
+    from appliance.daemon import sim
+    from appliance.recording.clip import write_clip
+    from appliance.recording.index import read_index
+
+    world, t0 = sim.sim_world(cam), int(cam.sim.world_t0_ns)
+    t_from = e["t_trigger_ns"] - int(cfg.trigger.before_s * 1e9)
+    t_to = e["t_trigger_ns"] + int(cfg.trigger.after_s * 1e9)
+    clip = clip_dir / f"{e['id']:06d}_{cam.name}.ts"
+    rec_dir = run / "rec" if (run / "rec").is_dir() else Path(cfg.recording.dir)  # a run dir copied elsewhere
+    write_clip(rec_dir, cam.name, t_from, t_to, clip)
+    frames, t_pts = decode_clip(clip)
+    exposure = index_exposures(clip.with_suffix(".idx"), t_pts)
+    t_ns = np.asarray(read_index(clip.with_suffix(".idx")).records["t_ns"], np.int64)  # the sensor clock
+    if len(t_ns) != len(frames):
+        return f"#{e['id']} {cam.name}: {len(frames)} frames decoded, {len(t_ns)} indexed; skipped"
+    truth = sim.truth_bounces({cam.name: world}, t0, int(t_ns[0]), int(t_ns[-1]))
+    truth_mm = truth[0].distance_to_line_mm if truth else None
+    live = next((c for c in e.get("cameras") or [] if c.get("camera") == cam.name), {})
+    live_mm = (live.get("bounce") or {}).get("distance_to_line_mm")
+    local = run / Path(cam.calibration).name
+    cal = load_calibration(local if local.is_file() else cam.calibration)
+    tracks = candidate_tracks(det.detect(frames), list(t_ns), TrackerParams(image_size=cal.image_size))
+    if not tracks:
+        return f"#{e['id']} {cam.name}: no track (live {live_mm}), truth {truth_mm}"
+    radius_mm = court.ball_diameter_mm / 2
+    ball, _ = _choose_ball(tracks, cal, BallisticParams(ball_radius_mm=radius_mm))
+    K = np.asarray(cal.K, float)
+    ref = refine_track(frames, ball, exposure, float(K[0, 0]), (float(K[0, 2]), float(K[1, 2])),
+                       detector_share=DETECTOR_CENTRE_SHARE)
+    m = measure_track(ref.points, cal, court, "ballistic")
+    errs, true_pts = [], []
+    for q in ref.points:
+        ft = world.frame_truth(q.t_ns - t0)
+        if ft.center_mm is None:
+            continue
+        tu = world.camera.silhouette_center_px(np.array([ft.center_mm]), world.config.ball.radius_mm)[0]
+        errs.append((q.u - tu[0], q.v - tu[1]))
+        true_pts.append(TrackPoint(q.frame, q.t_ns, float(tu[0]), float(tu[1]), q.radius_px, 0.9))
+    oracle = measure_track(true_pts, cal, court, "ballistic")
+    er = np.array(errs) if errs else np.zeros((0, 2))
+
+    def mm(x) -> str:
+        return "   --  " if x is None else f"{x:+7.1f}"
+
+    b = m.bounce
+    ci = f"[{b.ci95_mm[0]:+.0f}, {b.ci95_mm[1]:+.0f}]" if b else ""
+    sides = f"in {b.n_in} out {b.n_out}" if b else ""
+    return (f"#{e['id']:<3d} {cam.name}  truth {mm(truth_mm)}  live {mm(live_mm)}  again {mm(b.distance_to_line_mm if b else None)} "
+            f"{ci:14s} {sides:13s} true centres {mm(oracle.bounce.distance_to_line_mm if oracle.bounce else None)}  "
+            f"centres: {len(er)} pts, RMS {np.sqrt((er ** 2).sum(1).mean()) if len(er) else float('nan'):.2f} px, "
+            f"mean ({er[:, 0].mean() if len(er) else float('nan'):+.2f}, {er[:, 1].mean() if len(er) else float('nan'):+.2f}) px")
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("run_dir", help="a daemon run's directory: courtside.toml, its recordings and out/events.jsonl")
+    ap.add_argument("--ids", help="comma-separated trigger ids (default: every verdict)")
+    a = ap.parse_args(argv)
+    logging.disable(logging.WARNING)
+    from appliance.analysis.detector import BallDetector
+    from appliance.analysis.measure import CourtGeometry
+    from appliance.config import load_config
+    from appliance.outputs.events import read_events
+
+    run = Path(a.run_dir)
+    cfg = load_config(run / "courtside.toml")
+    if any(c.driver != "mock" for c in cfg.cameras):
+        print("rally_windows: needs a run on mock cameras (their world is the truth)", file=sys.stderr)
+        return 2
+    court = CourtGeometry.from_config(cfg.court)
+    det = BallDetector()
+    want = {int(x) for x in a.ids.split(",")} if a.ids else None
+    verdicts = [e for e in read_events(run / "out") if e.get("kind") == "verdict" and e.get("t_trigger_ns")]
+    print("distances in mm from the line's outer edge; live = the daemon's call for the camera, again = re-measured "
+          "here, true centres = the same fit on the world's centres of the same frames")
+    with tempfile.TemporaryDirectory() as d:
+        for e in verdicts:
+            if want is None or e["id"] in want:
+                for cam in cfg.cameras:
+                    print(_row(e, cam, cfg, court, det, Path(d), run), flush=True)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
