@@ -82,6 +82,7 @@ class Supervisor:
         self._bridge_factory = bridge_factory
         self._console_factory = console_factory
         self.events = EventLog(cfg.outputs.dir)
+        self._boot_id = current_boot_id().hex()  # the journal's triggers of this boot are measurable
         self.recorders = RecorderBank(cfg.recording)
         self.captures: dict[str, CaptureService] = {}
         self.worker = AnalysisWorker(cfg, self._on_analysis)
@@ -232,11 +233,25 @@ class Supervisor:
     def _journal(self, rec: TriggerRecord) -> None:
         """The trigger, durable before it is measured: a daemon that dies (or stops) before its
         verdict leaves it in events.jsonl, and the next start measures it (_recover_triggers)."""
+        # if it cannot be written the call goes on; only a crash before its verdict would lose it
+        self._append_event({"kind": "trigger", "id": rec.id, "source": rec.source, "t_trigger_ns": rec.t_ns,
+                            "t_received_ns": rec.t_received_ns, "wall_time": time.time(), "boot_id": self._boot_id})
+
+    def _append_event(self, event: dict[str, Any]) -> bool:
+        """One line into events.jsonl; one that cannot be written is logged, and False."""
         try:
-            self.events.append({"kind": "trigger", "id": rec.id, "source": rec.source, "t_trigger_ns": rec.t_ns,
-                                "t_received_ns": rec.t_received_ns, "wall_time": time.time(), "boot_id": current_boot_id().hex()})
-        except CourtsideError as exc:  # the call goes on; only a crash before its verdict would lose it
-            log_event(log, "event_not_written", logging.ERROR, trigger=rec.id, error=str(exc))
+            self.events.append(event)
+        except CourtsideError as exc:
+            log_event(log, "event_not_written", logging.ERROR, trigger=event.get("id"), error=str(exc))
+            return False
+        return True
+
+    def _not_measured(self, rec: TriggerRecord, reason: str, why: str, window: dict[str, Any] | None = None) -> None:
+        """A trigger's NOT_MEASURED line, with the commands that measure it by hand."""
+        window = window or self._window_by_hand(rec)
+        log_event(log, "trigger_not_measured", logging.WARNING, id=rec.id, reason=reason, until=window["until"])
+        self._write_event(rec, {"kind": "verdict", "verdict": "NOT_MEASURED", "reason": reason, "window": window,
+                                "hint": f"{why}; by hand: " + window["commands"]})
 
     def _recover_triggers(self) -> None:
         """Triggers journalled by an earlier run and never measured (a crash, a kill, a stop
@@ -255,36 +270,24 @@ class Supervisor:
                 tries[ev["id"]] += 1
             elif ev.get("kind") == "verdict" and not (ev.get("verdict") == "NOT_MEASURED" and ev.get("reason") == "daemon_stopped"):
                 closed.add(ev["id"])
-        boot = current_boot_id().hex()
         for tid in sorted(set(journal) - closed):
             ev = journal[tid]
             rec = TriggerRecord(tid, int(ev["t_trigger_ns"]), str(ev.get("source", "?")),
                                 t_received_ns=int(ev.get("t_received_ns", ev["t_trigger_ns"])), recovered=True)
             with self._lock:
                 self.triggers[tid] = rec
-            if ev.get("boot_id") == boot and tries[tid] < MAX_RECOVERIES:
-                try:  # counted, so that a trigger whose measurement brings the daemon down is tried only so often
-                    self.events.append({"kind": "recovery", "id": tid, "attempt": tries[tid] + 1})
-                except CourtsideError as exc:
-                    log_event(log, "event_not_written", logging.ERROR, trigger=tid, error=str(exc))
-                    continue
-                with self._lock:
-                    self.pending.append(tid)
-                log_event(log, "trigger_recovered", id=tid, source=rec.source, t_ns=rec.t_ns, attempt=tries[tid] + 1)
-                continue
-            if ev.get("boot_id") == boot:
-                window = self._window_by_hand(rec)
-                log_event(log, "trigger_not_measured", logging.WARNING, id=tid, reason="recovery_failed")
-                self._write_event(rec, {"kind": "verdict", "verdict": "NOT_MEASURED", "reason": "recovery_failed",
-                                        "window": window, "hint": f"{MAX_RECOVERIES} restarts did not measure it (see the "
-                                        "log); by hand: " + window["commands"]})
-                continue
-            # Another boot: this clock's t_ns cannot find it; the wall clock can.
-            press_wall_s = float(ev.get("wall_time", 0.0)) - (rec.t_received_ns - rec.t_ns) / 1e9
-            window = self._window_by_hand(rec, press_wall_s=press_wall_s)
-            log_event(log, "trigger_not_measured", logging.WARNING, id=tid, reason="recorded_before_reboot")
-            self._write_event(rec, {"kind": "verdict", "verdict": "NOT_MEASURED", "reason": "recorded_before_reboot",
-                                    "window": window, "hint": "the daemon restarted after a reboot; " + window["commands"]})
+            if ev.get("boot_id") == self._boot_id and tries[tid] < MAX_RECOVERIES:
+                # counted, so that a trigger whose measurement brings the daemon down is tried only so often
+                if self._append_event({"kind": "recovery", "id": tid, "attempt": tries[tid] + 1}):
+                    with self._lock:
+                        self.pending.append(tid)
+                    log_event(log, "trigger_recovered", id=tid, source=rec.source, t_ns=rec.t_ns, attempt=tries[tid] + 1)
+            elif ev.get("boot_id") == self._boot_id:
+                self._not_measured(rec, "recovery_failed", f"{MAX_RECOVERIES} restarts did not measure it (see the log)")
+            else:  # another boot: this clock's t_ns cannot find it; the wall clock can
+                press_wall_s = float(ev.get("wall_time", 0.0)) - (rec.t_received_ns - rec.t_ns) / 1e9
+                self._not_measured(rec, "recorded_before_reboot", "the daemon restarted after a reboot",
+                                   self._window_by_hand(rec, press_wall_s=press_wall_s))
 
     def _record_unfinished(self) -> None:
         """At a stop, the triggers not measured and the clips not written go into events.jsonl,
@@ -295,20 +298,14 @@ class Supervisor:
             clips = sorted(self._clips_pending)
             self._clips_pending.clear()
         for rec in sorted(unmeasured, key=lambda r: r.id):
-            window = self._window_by_hand(rec)
-            log_event(log, "trigger_not_measured", logging.WARNING, id=rec.id, reason="daemon_stopped", until=window["until"])
-            self._write_event(rec, {"kind": "verdict", "verdict": "NOT_MEASURED", "reason": "daemon_stopped",
-                                    "window": window, "hint": "the daemon stopped before measuring it; it measures it when "
-                                    "it starts again on this boot, or by hand: " + window["commands"]})
+            self._not_measured(rec, "daemon_stopped", "the daemon stopped before measuring it; it measures it when it "
+                               "starts again on this boot")
         for job_id in clips:
             log_event(log, "replay_failed", logging.WARNING, id=job_id, error="daemon_stopped")
             rec = self.triggers.get(job_id)  # None: a clip of an earlier run's call, resumed by this one
             by_hand = self._window_by_hand(rec)["commands"] if rec is not None else "see its trigger's replay_failed line"
-            try:
-                self.events.append({"kind": "replay_failed", "id": job_id, "error": "the daemon stopped before the clip was written",
-                                    "hint": "the next start renders it; or by hand: " + by_hand})
-            except CourtsideError as exc:
-                log_event(log, "event_not_written", logging.ERROR, trigger=job_id, error=str(exc))
+            self._append_event({"kind": "replay_failed", "id": job_id, "error": "the daemon stopped before the clip was written",
+                                "hint": "the next start renders it; or by hand: " + by_hand})
 
     def _window_by_hand(self, rec: TriggerRecord, press_wall_s: float | None = None) -> dict[str, Any]:
         """The trigger's window as `courtside clip` takes it (wall clock: it also finds the
@@ -473,9 +470,10 @@ class Supervisor:
                 self._clips_pending.update(int(i) for i in msg.get("ids") or [])
             return
         rec = self.triggers.get(int(msg.get("id", -1)))
+        if stage in ("replay", "replay_failed"):
+            self._on_clip(int(msg["id"]), rec, msg)
+            return
         if rec is None:
-            if stage in ("replay", "replay_failed"):  # a clip an earlier run left unwritten (replay_worker.resume)
-                self._earlier_clip(int(msg["id"]), msg)
             return
         if stage == "measured":
             result = msg["result"]
@@ -491,17 +489,6 @@ class Supervisor:
             if not rec.recovered:  # the box's lights answer the press just made, not one from before a restart
                 self._led(LED_FOR_VERDICT.get(str(result.get("verdict")), "idle"))
             self._emit("verdict", {"id": rec.id, **result})
-        elif stage == "replay":
-            self._clips_pending.discard(rec.id)
-            self.events.append({"kind": "replay", "id": rec.id, "path": msg.get("path"),
-                                "render_ms": msg.get("render_ms"), "frames": msg.get("frames")})
-            self._emit("replay", {"id": rec.id, "path": msg.get("path")})
-        elif stage == "replay_failed":  # the verdict stands; only its clip is missing
-            self._clips_pending.discard(rec.id)
-            log_event(log, "replay_failed", logging.WARNING, id=rec.id, error=msg.get("error"), hint=msg.get("hint"))
-            self.events.append({"kind": "replay_failed", "id": rec.id, "error": msg.get("error"), "hint": msg.get("hint"),
-                                "remake": self._window_by_hand(rec)["commands"]})
-            self._emit("replay_failed", {"id": rec.id, "error": msg.get("error")})
         elif stage == "error":
             rec.error = str(msg.get("error"))
             if rec.state != "cancelled":
@@ -514,16 +501,21 @@ class Supervisor:
         elif stage == "done":
             self._wake.set()
 
-    def _earlier_clip(self, job_id: int, msg: dict[str, Any]) -> None:
+    def _on_clip(self, job_id: int, rec: TriggerRecord | None, msg: dict[str, Any]) -> None:
+        """A replay clip written or failed (the verdict stands either way). `rec` None: a clip of
+        an earlier run's call that this run's analysis process resumed (replay_worker.resume)."""
         stage = str(msg.get("stage"))
         self._clips_pending.discard(job_id)
-        body = ({"path": msg.get("path"), "render_ms": msg.get("render_ms"), "frames": msg.get("frames")} if stage == "replay"
-                else {"error": msg.get("error"), "hint": msg.get("hint")})
-        log_event(log, stage, logging.INFO if stage == "replay" else logging.WARNING, id=job_id, resumed=True)
-        try:
-            self.events.append({"kind": stage, "id": job_id, "resumed": True, **body})
-        except CourtsideError as exc:
-            log_event(log, "event_not_written", logging.ERROR, trigger=job_id, error=str(exc))
+        if stage == "replay":
+            body = {"path": msg.get("path"), "render_ms": msg.get("render_ms"), "frames": msg.get("frames")}
+        else:
+            log_event(log, "replay_failed", logging.WARNING, id=job_id, error=msg.get("error"), hint=msg.get("hint"))
+            body = {"error": msg.get("error"), "hint": msg.get("hint")}
+            if rec is not None:
+                body["remake"] = self._window_by_hand(rec)["commands"]
+        if rec is None:
+            body["resumed"] = True
+        self._append_event({"kind": stage, "id": job_id, **body})
         self._emit(stage, {"id": job_id, **body})
 
     def _write_event(self, rec: TriggerRecord, body: dict[str, Any]) -> None:
@@ -533,11 +525,8 @@ class Supervisor:
                  "t_received_ns": rec.t_received_ns, "wall_time": time.time(), **body}
         if rec.recovered:
             event["recovered"] = True  # measured by a later run of the daemon than the one that got it
-        try:
-            self.events.append(event)
+        if self._append_event(event):
             rec.event_written = True
-        except CourtsideError as exc:
-            log_event(log, "event_not_written", logging.ERROR, trigger=rec.id, error=str(exc))
 
     def _announce(self, line: str) -> None:
         log_event(log, "announce", text=line)
