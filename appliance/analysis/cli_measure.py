@@ -226,6 +226,4 @@ def _replay(path: str, m: Any, court: Any, cfg: Any, clip_name: str, notes: list
     b = m.bounce
     inp = replay_input(b, m.verdict, b.distance_to_line_mm, b.ci95_mm, court.line_width_mm, court.ball_diameter_mm,
                        court.contact_radius_mm, title=f"COURTSIDE REPLAY  {clip_name}")
-    settings = (ReplaySettings(width=cfg.outputs.replay_width, height=cfg.outputs.replay_height, fps=cfg.outputs.replay_fps)
-                if cfg is not None else ReplaySettings())
-    return render_replay(inp, path, settings)
+    return render_replay(inp, path, ReplaySettings.from_outputs(cfg.outputs if cfg is not None else None))

@@ -270,7 +270,7 @@ def run_job(job: AnalysisJob, cfg: Config) -> Iterator[dict[str, Any]]:
         inp = replay_input(m.bounce, str(result["verdict"]), float(result["distance_to_line_mm"]), (ci[0], ci[1]),
                            cfg.court.line_width_mm, cfg.court.ball_diameter_mm, cfg.court.contact_radius_mm,
                            title=f"COURTSIDE REPLAY #{job.id}  {chosen.get('camera')}")  # the call, as announced
-        s = ReplaySettings(width=cfg.outputs.replay_width, height=cfg.outputs.replay_height, fps=cfg.outputs.replay_fps)
+        s = ReplaySettings.from_outputs(cfg.outputs)
         # What to render, not the rendering: the analysis process hands it to the replay renderer
         # (replay_worker) and serves the next trigger meanwhile.
         yield {"stage": "replay_request", "input": inp, "path": str(replay_path), "settings": s}

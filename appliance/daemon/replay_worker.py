@@ -168,12 +168,14 @@ class ReplayRenderer:
         threading.Thread(target=self._read, args=(self._proc, self._results), name="replay-results", daemon=True).start()
         log_event(log, "replay_renderer_started", pid=self._proc.pid, extra_nice=self.extra_nice)
 
-    def submit(self, job_id: int, inp: Any, path: str, settings: Any) -> None:
+    def submit(self, job_id: int, inp: Any, path: str, settings: Any, saved: bool = False) -> None:
+        """Hand a clip to the renderer; `saved`: its job file is on disk already (resume)."""
         with self._lock:
             self._start_locked()
             if not self._inline:
                 try:
-                    save_job(job_id, inp, path, settings)
+                    if not saved:
+                        save_job(job_id, inp, path, settings)
                 except OSError as exc:  # the clip is still made; only a stop before it would lose it
                     log_event(log, "replay_job_not_saved", logging.WARNING, id=job_id, error=str(exc))
                 self._in_flight[job_id] = path
@@ -187,7 +189,7 @@ class ReplayRenderer:
         jobs = load_jobs(out_dir)
         for job_id, inp, path, settings in jobs:
             log_event(log, "replay_resumed", id=job_id, path=path)
-            self.submit(job_id, inp, path, settings)
+            self.submit(job_id, inp, path, settings, saved=True)
         return [j[0] for j in jobs]
 
     def _read(self, proc: Any, results: Any) -> None:

@@ -59,6 +59,13 @@ class ReplaySettings:
     crf: int = 20
     preset: str = "veryfast"
 
+    @classmethod
+    def from_outputs(cls, outputs: Any) -> "ReplaySettings":
+        """The clip the config's [outputs] asks for (config.OutputsConfig); None: the defaults."""
+        if outputs is None:
+            return cls()
+        return cls(width=outputs.replay_width, height=outputs.replay_height, fps=outputs.replay_fps)
+
 
 @dataclass
 class ReplayResult:
