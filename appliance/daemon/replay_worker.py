@@ -181,7 +181,9 @@ class ReplayRenderer:
                 self._in_flight[job_id] = path
                 self._jobs.put((job_id, inp, path, settings))
                 return
-        self._deliver(render_message(job_id, inp, path, settings))
+        msg = render_message(job_id, inp, path, settings)
+        _drop_job(path)  # a resumed clip rendered here: its job file must not bring it back at every start
+        self._deliver(msg)
 
     def resume(self, out_dir: str | Path) -> list[int]:
         """Render the clips an earlier run handed over and did not finish (their job files);

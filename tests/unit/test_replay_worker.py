@@ -9,7 +9,7 @@ from pathlib import Path
 
 import numpy as np
 
-from appliance.daemon.replay_worker import ReplayRenderer
+from appliance.daemon.replay_worker import ReplayRenderer, save_job
 from appliance.outputs.replay import ReplayInput, ReplaySettings
 from tests.unit.test_replay import _rally
 
@@ -98,6 +98,9 @@ def test_without_a_renderer_process_the_clip_is_rendered_in_the_caller(tmp_path:
     m = box.get_nowait()  # delivered before submit returned
     assert (m["id"], m["stage"], m["path"]) == (3, "replay", str(tmp_path / "3.mp4"))
     assert (tmp_path / "3.mp4").stat().st_size > 0 and r.pid is None
+    save_job(4, _rally(5.0, "IN"), str(tmp_path / "000004_replay.mp4"), SMALL)  # an earlier run's, resumed here
+    assert r.resume(tmp_path) == [4] and box.get_nowait()["stage"] == "replay"
+    assert not list(tmp_path.glob("*.job.json"))  # rendered in place, and not again at the next start
 
 
 def test_clips_a_stop_abandoned_are_rendered_by_the_next_start(tmp_path: Path) -> None:
