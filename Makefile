@@ -19,6 +19,7 @@ bench: setup
 
 bench-accuracy: setup
 	@$(PY) -m bench.accuracy
+	@$(PY) -m bench.accuracy_pair
 
 # Training only: torch (CPU) from local disk; not part of make test.
 model: setup

@@ -144,6 +144,9 @@ class AnalysisConfig:
     refine_track: bool = _f(True, "refine the ball's track with a moving-sphere fit (needs each frame's exposure)")
     fit_processes: int = _f(0, "processes for the refinement's per-point fits (0: one per CPU core; 1: in the analysis process)",
                             minimum=0, maximum=64)
+    joint_fit: bool = _f(True, "fit one flight to the centres of every camera that saw the bounce (false: average the cameras' own calls)")
+    camera_sync_ms: float = _f(1.0, "how far apart the cameras' frame clocks may be; the joint fit allows an offset this size",
+                               minimum=0.01, maximum=20.0)
 
 
 @dataclass

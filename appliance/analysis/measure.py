@@ -63,6 +63,7 @@ class Measurement:
     track_uv: np.ndarray | None = None  # (n, 2) the ball's track, for the report
     track_frames: np.ndarray | None = None
     margin_mm: float | None = None
+    observations: Observations | None = None  # the centres the fits saw (a joint fit of several cameras reuses them)
 
     def to_json(self) -> dict[str, Any]:
         return {
@@ -244,7 +245,8 @@ def measure_track(
     v = decide(last.distance_to_line_mm, last.ci95_mm, court.line_width_mm, court.contact_radius_mm, court.line_touch)
     timings["verdict"] = (time.perf_counter() - t1) * 1e3
     log_event(log, "measured", verdict=v.call, distance_mm=round(last.distance_to_line_mm, 2), ci95=f"{last.ci95_mm[0]:.1f}..{last.ci95_mm[1]:.1f}", method=method)
-    return Measurement(verdict=v.call, bounce=last, bounces=fits, reason=None, timings_ms=timings, margin_mm=v.margin_mm, **extra)
+    return Measurement(verdict=v.call, bounce=last, bounces=fits, reason=None, timings_ms=timings, margin_mm=v.margin_mm,
+                       observations=obs, **extra)
 
 
 def _detector(detector: Any, model_path: str | None, threads: int) -> Any:

@@ -1,7 +1,8 @@
 """One call from the cameras that watch a line: each measured the bounce on its own.
 
 Cameras that agree (their 95 % intervals overlap) are combined by inverse-variance weighting, which
-narrows the interval. Cameras that contradict each other (disjoint intervals: at least one of them
+narrows the interval; where the daemon could fit one flight to all their centres
+(analysis.joint_fit), that fit makes the call instead (joint_call). Cameras that contradict each other (disjoint intervals: at least one of them
 is wrong, and nothing here says which) give no confident call: TOO_CLOSE_TO_CALL over the hull of
 their intervals, with the reason — a wrong IN/OUT is worse than sending it to the umpire.
 """
@@ -54,3 +55,11 @@ def fuse(bounces: dict[str, dict[str, Any]], line_width_mm: float, contact_radiu
     ci = (d - half, d + half)
     v = decide(d, ci, line_width_mm, contact_radius_mm, line_touch)
     return FusedCall(v.call, d, ci, [n for n, _ in same], per_camera=dist)
+
+
+def joint_call(fit: Any, fused: FusedCall, line_width_mm: float, contact_radius_mm: float, line_touch: str) -> FusedCall:
+    """The call of a bounce fitted to the centres of the cameras `fused` rests on (a BounceFit of
+    analysis.joint): its distance and interval, the cameras' own distances kept beside it."""
+    v = decide(fit.distance_to_line_mm, fit.ci95_mm, line_width_mm, contact_radius_mm, line_touch)
+    return FusedCall(v.call, float(fit.distance_to_line_mm), (float(fit.ci95_mm[0]), float(fit.ci95_mm[1])),
+                     list(fused.cameras), per_camera=dict(fused.per_camera))

@@ -16,7 +16,7 @@ import numpy as np
 
 from appliance.config import CameraConfig, Config
 from appliance.daemon.analysis_worker import AnalysisJob
-from appliance.daemon.fusion import fuse
+from appliance.daemon.fusion import fuse, joint_call
 from appliance.errors import CourtsideError
 from appliance.log import log_event
 
@@ -191,6 +191,32 @@ def _usable_exposures(exposure_us: list[float]) -> list[float] | None:
     return np.where(ok, e, float(np.median(e[ok]))).tolist()
 
 
+def _joint_fit(per_camera: list[dict[str, Any]], fused: Any, cfg: Config, job_id: int) -> tuple[Any, str | None]:
+    """The bounce fitted to the centres of every camera the fused call rests on, or None (one
+    camera, cameras that contradict each other, or a joint fit that fails: the calls are then
+    averaged as before), and why a joint fit of two cameras' bounces was refused."""
+    from appliance.analysis.bounce import BallisticParams, BounceError
+    from appliance.analysis.joint import View, fit_joint
+
+    if len(fused.cameras) < 2:
+        return None, None
+    if fused.reason is not None:
+        return None, "cameras_contradict"
+    views = []
+    for r in per_camera:
+        m = r.get("_m")
+        if r.get("camera") in fused.cameras and m is not None and m.bounce is not None and m.observations is not None:
+            views.append(View(r["camera"], m.observations, r["_cal"], m.bounce))
+    if len(views) < 2:
+        return None, None
+    try:
+        return fit_joint(views, BallisticParams(ball_radius_mm=cfg.court.ball_diameter_mm / 2.0),
+                         sync_s=cfg.analysis.camera_sync_ms * 1e-3), None
+    except BounceError as exc:
+        log_event(log, "joint_fit_refused", logging.WARNING, id=job_id, reason=exc.reason, error=str(exc))
+        return None, f"{exc.reason}: {exc.message}"
+
+
 def _pick(per_camera: list[dict[str, Any]]) -> dict[str, Any] | None:
     """The camera whose call is most certain: a bounce with the narrowest interval."""
     with_bounce = [r for r in per_camera if r.get("bounce")]
@@ -230,6 +256,9 @@ def run_job(job: AnalysisJob, cfg: Config) -> Iterator[dict[str, Any]]:
     stem = f"{job.id:06d}"
     fused = fuse({r["camera"]: r["bounce"] for r in per_camera if r.get("bounce")}, cfg.court.line_width_mm,
                  cfg.court.contact_radius_mm, cfg.court.line_touch)
+    joint, joint_refused = _joint_fit(per_camera, fused, cfg, job.id) if fused is not None and cfg.analysis.joint_fit else (None, None)
+    if joint is not None:
+        fused = joint_call(joint, fused, cfg.court.line_width_mm, cfg.court.contact_radius_mm, cfg.court.line_touch)
     result: dict[str, Any] = {
         "verdict": fused.verdict if fused else chosen.get("verdict"),
         "camera": chosen.get("camera"),  # the most certain camera: its report and trajectory are shown
@@ -238,6 +267,8 @@ def run_job(job: AnalysisJob, cfg: Config) -> Iterator[dict[str, Any]]:
         "bounce": chosen.get("bounce"),
         "distance_to_line_mm": round(fused.distance_to_line_mm, 2) if fused else None,
         "ci95_mm": [round(fused.ci95_mm[0], 2), round(fused.ci95_mm[1], 2)] if fused else None,
+        "joint": joint is not None,  # one flight fitted to every camera's centres (else their calls averaged)
+        "joint_refused": joint_refused,  # why two cameras' calls were averaged instead
         "cameras": [{k: v for k, v in r.items() if not k.startswith("_")} for r in per_camera],
         "timings_ms": dict(chosen.get("timings_ms") or {}),
         "report": None,
@@ -260,16 +291,18 @@ def run_job(job: AnalysisJob, cfg: Config) -> Iterator[dict[str, Any]]:
     replay_path = out_dir / f"{stem}_replay.mp4"
     from appliance.outputs.replay import ReplaySettings, has_flight, replay_input
 
-    want_replay = cfg.outputs.replay and m is not None and m.bounce is not None and has_flight(m.bounce)
+    flight = joint if joint is not None else (m.bounce if m is not None else None)  # the joint flight is the surer
+    want_replay = cfg.outputs.replay and flight is not None and has_flight(flight)
     if want_replay:
         result["replay"] = str(replay_path)  # written next; the file appears complete or not at all
     result["timings_ms"]["trigger_to_verdict"] = round((time.perf_counter() - t0) * 1e3, 1)
     yield {"stage": "measured", "result": result}
     if want_replay:
         ci = result["ci95_mm"]
-        inp = replay_input(m.bounce, str(result["verdict"]), float(result["distance_to_line_mm"]), (ci[0], ci[1]),
+        seen_by = "+".join(result["called_by"]) if joint is not None else chosen.get("camera")
+        inp = replay_input(flight, str(result["verdict"]), float(result["distance_to_line_mm"]), (ci[0], ci[1]),
                            cfg.court.line_width_mm, cfg.court.ball_diameter_mm, cfg.court.contact_radius_mm,
-                           title=f"COURTSIDE REPLAY #{job.id}  {chosen.get('camera')}")  # the call, as announced
+                           title=f"COURTSIDE REPLAY #{job.id}  {seen_by}")  # the call, as announced
         s = ReplaySettings.from_outputs(cfg.outputs)
         # What to render, not the rendering: the analysis process hands it to the replay renderer
         # (replay_worker) and serves the next trigger meanwhile.

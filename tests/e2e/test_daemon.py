@@ -339,7 +339,8 @@ def test_ten_rallies_pressed_on_the_button_are_all_called_right(tmp_path: Path) 
             continue
         lo, hi = v["ci95_mm"]
         ok_call = v["verdict"] == want or (v["verdict"] == TOO_CLOSE and lo <= truth.distance_to_line_mm <= hi)
-        rows.append(f"#{v['id']}: {v['verdict']} {d:+.1f} mm by {v['camera']}, truth {want} {truth.distance_to_line_mm:+.1f} mm "
+        by = "+".join(v["called_by"]) + " joint" if v.get("joint") else v["camera"]
+        rows.append(f"#{v['id']}: {v['verdict']} {d:+.1f} mm by {by}, truth {want} {truth.distance_to_line_mm:+.1f} mm "
                     f"at x={truth.x_mm:.0f}: error {d - truth.distance_to_line_mm:+.1f} mm ({per_cam})")
         if not ok_call or abs(d - truth.distance_to_line_mm) > TOLERANCE_MM:
             problems.append(f"#{v['id']}: {v['verdict']} {d:+.1f} mm [{lo:+.1f}, {hi:+.1f}] by {v['camera']}; "
@@ -364,6 +365,11 @@ def test_ten_rallies_pressed_on_the_button_are_all_called_right(tmp_path: Path) 
         if e.get("distance_to_line_mm") is not None:
             assert e["ci95_mm"] and Path(e["report"]).stat().st_size > 0 and e["replay"], e
         assert {c["camera"] for c in e["cameras"]} == {"a", "b"}
+        assert isinstance(e.get("joint"), bool)
+    # shots both cameras measured are called from one flight fitted to both cameras' centres
+    both = [e for e in by_kind["verdict"] if sum(bool(c.get("bounce")) for c in e["cameras"]) == 2]
+    assert not both or any(e["joint"] and set(e["called_by"]) == {"a", "b"} for e in both), \
+        [(e["id"], e.get("called_by"), e.get("joint")) for e in both]
     assert sorted(e["id"] for e in by_kind["replay"]) == [e["id"] for e in by_kind["verdict"] if e.get("replay")]
     assert all(Path(e["path"]).stat().st_size > 0 for e in by_kind["replay"])
     assert not dropped, "\n".join(dropped)

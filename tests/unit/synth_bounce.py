@@ -17,9 +17,12 @@ DIST_TRUE = np.array([-0.05, 0.02, 0, 0, 0])
 BALL_R = 31.5
 
 
-def true_camera() -> Calibration:
-    rv, tv = pose_look_at([-1500.0, 2500.0, 3000.0], [4500.0, 0.0, 0.0])
+def true_camera(eye: tuple[float, float, float] = (-1500.0, 2500.0, 3000.0)) -> Calibration:
+    rv, tv = pose_look_at(list(eye), [4500.0, 0.0, 0.0])
     return Calibration(K_TRUE, DIST_TRUE, rv, tv, (W, H), 0.0, 0.0)
+
+
+OTHER_END = (10500.0, 2300.0, 3200.0)  # a second camera at the far end of the stretch, looking back
 
 
 def court_marks(cam: Calibration, rng: np.random.Generator, noise_px: float = 0.5) -> Marks:
@@ -30,8 +33,8 @@ def court_marks(cam: Calibration, rng: np.random.Generator, noise_px: float = 0.
     return Marks((W, H), court[ok], uv[ok] + rng.normal(0.0, noise_px, (int(ok.sum()), 2)))
 
 
-def calibrated(rng: np.random.Generator) -> Calibration:
-    return calibrate_from_marks(court_marks(true_camera(), rng))
+def calibrated(rng: np.random.Generator, eye: tuple[float, float, float] | None = None) -> Calibration:
+    return calibrate_from_marks(court_marks(true_camera() if eye is None else true_camera(eye), rng))
 
 
 @dataclass
@@ -64,12 +67,15 @@ def random_shot(rng: np.random.Generator) -> Shot:
 
 
 def observe(shot: Shot, rng: np.random.Generator, noise_px: float = 0.3, n_side: int = 12, fps: float = 50.0,
-            t0_ns: int = 5_000_000_000, drop: tuple[int, ...] = ()) -> Observations:
-    cam = true_camera()
+            t0_ns: int = 5_000_000_000, drop: tuple[int, ...] = (), eye: tuple[float, float, float] | None = None,
+            clock_offset_ns: int = 0) -> Observations:
+    """`eye`: the camera's position (default true_camera's); `clock_offset_ns`: added to the frame
+    times the camera reports (a camera whose clock runs ahead)."""
+    cam = true_camera() if eye is None else true_camera(eye)
     idx = np.arange(-n_side, n_side)
     t_s = (idx + rng.uniform(0.05, 0.95)) / fps
     uv = silhouette_px(cam, centres(shot, t_s)) + rng.normal(0.0, noise_px, (len(t_s), 2))
     keep = np.array([i not in drop for i in range(len(idx))])
     frames = idx - idx[0]
     r = cam.K[0, 0] * BALL_R / np.linalg.norm(centres(shot, t_s) @ cam.R.T + cam.tvec, axis=1)
-    return Observations(frames[keep], (t0_ns + np.round(t_s * 1e9)).astype(np.int64)[keep], uv[keep], r[keep])
+    return Observations(frames[keep], (t0_ns + clock_offset_ns + np.round(t_s * 1e9)).astype(np.int64)[keep], uv[keep], r[keep])

@@ -1,0 +1,166 @@
+"""Two cameras on one line: each camera's own call, their average, and one flight fitted to both.
+
+The daemon's set-up of the demo and the end-to-end tests: the `rally` preset's two cameras, one at
+each end of the stretch (viewpoints a and b), 640x360 at 50 fps by default, each calibrated as an
+installer does it (court marks and board corners clicked with 0.5 px noise, intrinsics from a lab
+board; bench.accuracy.calibrate_case) and independently of the other. For every shot of a rally
+that bounces within 40 cm of the line, each camera's frames around the bounce (at its own random
+phase of the frame clock) are rendered, H.264-encoded at the recorder's defaults, and measured as
+the daemon does (detector, tracker, track refinement, ballistic fit). The shots that both cameras
+measured are then called three ways:
+
+- `a`, `b`: each camera alone;
+- `average`: the inverse-variance average of the two calls (daemon.fusion.fuse: analysis.joint_fit = false);
+- `joint`: one flight fitted to both cameras' centres (analysis.joint; the daemon's default), or
+  the average where the joint fit refuses.
+
+    python -m bench.accuracy_pair [--rallies 20] [--size 640x360] [--workers 2]
+
+Errors in mm against the synthetic truth; the paired bootstrap of average − joint says whether the
+joint fit's gain is more than the shots' noise. Figures go to stdout and to docs/benchmarks.md.
+"""
+
+from __future__ import annotations
+
+import argparse
+import multiprocessing as mp
+import time
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+
+PERIOD_S = 2.5  # the e2e rig's rally period
+SHOTS = 12  # shots per rally (30 s)
+NEAR_LINE_MM = 400.0  # shots whose bounce matters for the line
+HALF_WINDOW_S = 0.5
+LINE_WIDTH_MM, CONTACT_RADIUS_MM, LINE_TOUCH = 50.0, 12.0, "in"
+WAYS = ("a", "b", "average", "joint")
+
+
+@dataclass
+class Shot:
+    seed: int
+    shot: int
+    truth_mm: float
+    x_mm: float
+    calls: dict[str, tuple[float, float, float]] = field(default_factory=dict)  # way -> (distance, lo, hi)
+    joint_refused: str | None = None
+
+
+def run_shot(job: tuple[int, int, int, int]) -> Shot | None:
+    seed, k, width, height = job
+    import bench.accuracy as A
+    from appliance.analysis.bounce import BallisticParams, BounceError
+    from appliance.analysis.detector import BallDetector
+    from appliance.analysis.joint import View, fit_joint
+    from appliance.analysis.measure import CourtGeometry, bounce_json, measure_frames
+    from appliance.daemon.fusion import fuse
+    from hw_mocks.presets import make_world
+    from hw_mocks.render import render_frames
+
+    worlds = {n: make_world("rally", seed, camera=n, period_s=PERIOD_S, width=width, height=height) for n in "ab"}
+    bounces = [b for b in worlds["a"].bounces(int(k * PERIOD_S * 1e9), int((k + 1) * PERIOD_S * 1e9)) if abs(b.y_mm) < NEAR_LINE_MM]
+    if not bounces:
+        return None
+    truth = bounces[0]
+    cfg = worlds["a"].config
+    court = CourtGeometry(line_width_mm=LINE_WIDTH_MM, ball_diameter_mm=cfg.ball.diameter_mm,
+                          contact_radius_mm=CONTACT_RADIUS_MM, line_touch=LINE_TOUCH)
+    period_ns = int(round(1e9 / cfg.fps))
+    phase = np.random.default_rng([seed, k, 5])
+    detector = BallDetector()
+    views = []
+    out = Shot(seed, k, truth.distance_to_line_mm, truth.x_mm)
+    for n, world in worlds.items():
+        cal = A.calibrate_case(world, np.random.default_rng([seed, k, ord(n)]))
+        t0 = truth.t_ns - int(HALF_WINDOW_S * 1e9) + int(phase.integers(0, period_ns))
+        t_ns = [t0 + i * period_ns for i in range(int(2 * HALF_WINDOW_S * cfg.fps))]
+        frames, _ = render_frames(world, t_ns)
+        frames, t_ns = A._encode_decode(frames, t_ns, cfg.fps, None)
+        m = measure_frames(frames, t_ns, cal, court, "ballistic", detector=detector, exposure_us=cfg.exposure_us)
+        near = [b for b in m.bounces if abs(b.t_ns - truth.t_ns) < 0.06e9]
+        if not near or m.observations is None:
+            continue
+        b = min(near, key=lambda q: abs(q.t_ns - truth.t_ns))
+        out.calls[n] = (b.distance_to_line_mm, b.ci95_mm[0], b.ci95_mm[1])
+        views.append(View(n, m.observations, cal, b))
+    if len(views) == 2:
+        avg = fuse({v.name: bounce_json(v.fit) for v in views}, LINE_WIDTH_MM, CONTACT_RADIUS_MM, LINE_TOUCH)
+        out.calls["average"] = (avg.distance_to_line_mm, avg.ci95_mm[0], avg.ci95_mm[1])
+        out.calls["joint"] = out.calls["average"]  # the daemon's fallback
+        if avg.reason is None:
+            try:
+                j = fit_joint(views, BallisticParams(ball_radius_mm=cfg.ball.radius_mm))
+                out.calls["joint"] = (j.distance_to_line_mm, j.ci95_mm[0], j.ci95_mm[1])
+            except BounceError as exc:
+                out.joint_refused = exc.reason
+        else:
+            out.joint_refused = "cameras_contradict"
+    return out
+
+
+def report(shots: list[Shot]) -> str:
+    from appliance.analysis.verdict import TOO_CLOSE, decide, true_call
+
+    both = [s for s in shots if "joint" in s.calls]
+    lines = [f"{len(shots)} shots near the line, {len(both)} measured by both cameras; errors in mm (both-camera shots for every row)",
+             "way          n   mean median    P95    max   <5mm  <10mm CI95cov  width  right close WRONG"]
+    for way in WAYS:
+        rows = [(s.calls[way], s.truth_mm) for s in both]
+        e = np.array([abs(c[0] - t) for c, t in rows])
+        cov = np.mean([c[1] <= t <= c[2] for c, t in rows])
+        width = np.median([c[2] - c[1] for c, _ in rows])
+        right = close = wrong = 0
+        for (d, lo, hi), t in rows:
+            call = decide(d, (lo, hi), LINE_WIDTH_MM, CONTACT_RADIUS_MM, LINE_TOUCH).call
+            want = true_call(t, LINE_WIDTH_MM, CONTACT_RADIUS_MM, LINE_TOUCH)
+            right += call == want
+            close += call == TOO_CLOSE and call != want
+            wrong += call not in (want, TOO_CLOSE)
+        lines.append(f"{way:<10} {len(e):3d} {e.mean():6.2f} {np.median(e):6.2f} {np.percentile(e, 95):6.1f} {e.max():6.1f} "
+                     f"{100 * np.mean(e < 5):5.1f}% {100 * np.mean(e < 10):5.1f}% {100 * cov:6.1f}% {width:6.1f} "
+                     f"{100 * right / len(e):5.1f}% {close:5d} {wrong:5d}")
+    ea = np.array([abs(s.calls["average"][0] - s.truth_mm) for s in both])
+    ej = np.array([abs(s.calls["joint"][0] - s.truth_mm) for s in both])
+    d = ea - ej
+    boot = np.random.default_rng(0).choice(d, (5000, len(d))).mean(axis=1)
+    lo, hi = np.percentile(boot, [2.5, 97.5])
+    refused: dict[str, int] = {}
+    for s in both:
+        if s.joint_refused:
+            refused[s.joint_refused] = refused.get(s.joint_refused, 0) + 1
+    lines.append(f"gain of the joint fit over the average (mean |error|): {d.mean():+.2f} mm, 95 % bootstrap {lo:+.2f}..{hi:+.2f}; "
+                 f"better on {int(np.sum(d > 0.01))} shots, worse on {int(np.sum(d < -0.01))}; ratio joint / average (mean) {ej.mean() / ea.mean():.2f}")
+    lines.append("joint fit refused (the average called): " + (", ".join(f"{k} {v}" for k, v in sorted(refused.items())) or "none"))
+    return "\n".join(lines)
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--rallies", type=int, default=20, help="rally seeds (12 shots each)")
+    ap.add_argument("--seed", type=int, default=100, help="first rally seed (3-22 served while the joint fit was built)")
+    ap.add_argument("--size", default="640x360", help="camera size WxH (the e2e rig's is 640x360)")
+    ap.add_argument("--workers", type=int, default=2)
+    ap.add_argument("--no-doc", action="store_true", help="do not update docs/benchmarks.md")
+    a = ap.parse_args(argv)
+    width, height = (int(x) for x in a.size.lower().split("x"))
+    jobs = [(s, k, width, height) for s in range(a.seed, a.seed + a.rallies) for k in range(SHOTS)]
+    import logging
+
+    logging.disable(logging.WARNING)
+    t0 = time.perf_counter()
+    with mp.get_context("fork").Pool(a.workers) as pool:
+        shots = [s for s in pool.map(run_shot, jobs, chunksize=1) if s is not None]
+    text = report(shots) + (f"\nrally preset, two cameras {width}x{height} at 50 fps, recorder's H.264; rally seeds "
+                            f"{a.seed}..{a.seed + a.rallies - 1}; {time.perf_counter() - t0:.0f} s wall")
+    print(text)
+    if not a.no_doc and a.rallies >= 20:  # only full runs are kept in the docs
+        from bench.run_all import update_doc
+
+        update_doc(f"accuracy_pair_{width}x{height}", text)
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -1,0 +1,96 @@
+import numpy as np
+import pytest
+
+from appliance.analysis.bounce import BallisticParams, BounceError, fit_bounce
+from appliance.analysis.joint import JointError, View, fit_joint
+from appliance.analysis.measure import bounce_json
+from appliance.daemon.fusion import fuse
+from synth_bounce import BALL_R, OTHER_END, Shot, calibrated, observe, random_shot, true_camera
+
+PARAMS = BallisticParams(ball_radius_mm=BALL_R, ci_inflation=1.0)  # white noise: the interval alone must hold
+
+
+@pytest.fixture(scope="module")
+def cals():
+    return calibrated(np.random.default_rng(21)), calibrated(np.random.default_rng(22), OTHER_END)
+
+
+def _views(shot, rng, cals, noise_px=0.3, offset_ns=0):
+    out = []
+    for name, cal, eye, off in (("a", cals[0], None, 0), ("b", cals[1], OTHER_END, offset_ns)):
+        obs = observe(shot, rng, noise_px=noise_px, eye=eye, clock_offset_ns=off)
+        out.append(View(name, obs, cal, fit_bounce(obs, cal, PARAMS)))
+    return out
+
+
+def test_one_flight_through_both_cameras_beats_averaging_their_calls(cals):
+    rng = np.random.default_rng(23)
+    e_avg, e_joint, inside = [], [], []
+    while len(e_joint) < 24:
+        shot = random_shot(rng)
+        try:
+            views = _views(shot, rng, cals)
+        except BounceError:  # a camera that cannot measure the shot alone takes no part in a joint fit
+            continue
+        avg = fuse({v.name: bounce_json(v.fit) for v in views}, 50.0, 12.0, "in")
+        joint = fit_joint(views, PARAMS)
+        assert joint.method == "joint" and joint.n_in + joint.n_out > max(v.fit.n_in + v.fit.n_out for v in views)
+        e_avg.append(avg.distance_to_line_mm - shot.y_mm)
+        e_joint.append(joint.distance_to_line_mm - shot.y_mm)
+        inside.append(joint.ci95_mm[0] <= shot.y_mm <= joint.ci95_mm[1])
+    rms_avg, rms_joint = np.sqrt(np.mean(np.square(e_avg))), np.sqrt(np.mean(np.square(e_joint)))
+    # the linearised information of this geometry says ~0.6-0.75 of the averaged calls' error
+    assert rms_joint < 0.85 * rms_avg, (rms_joint, rms_avg)
+    assert np.mean(inside) >= 0.8
+
+
+def test_exact_centres_give_the_exact_bounce_despite_a_clock_offset():
+    cams = true_camera(), true_camera(OTHER_END)  # no calibration error: only the offset could move it
+    rng = np.random.default_rng(24)
+    shot = Shot(5200.0, -35.0, np.array([12000.0, 1500.0, -5500.0]), np.array([9600.0, 1200.0, 3300.0]))
+    for offset_ns in (0, 600_000):  # camera b's clock 0.6 ms ahead: inside the 1 ms prior
+        fit = fit_joint(_views(shot, rng, cams, noise_px=0.0, offset_ns=offset_ns), PARAMS)
+        assert abs(fit.distance_to_line_mm - shot.y_mm) < 0.5
+        assert abs(fit.t_ns - 5_000_000_000) < 100_000
+
+
+def test_cameras_that_do_not_see_one_flight_are_refused(cals):
+    rng = np.random.default_rng(25)
+    shot = Shot(5200.0, -35.0, np.array([12000.0, 1500.0, -5500.0]), np.array([9600.0, 1200.0, 3300.0]))
+    views = _views(shot, rng, cals, offset_ns=25_000_000)  # b's clock more than a frame off
+    with pytest.raises(JointError) as exc:
+        fit_joint(views, PARAMS)
+    assert exc.value.reason == "cameras_disagree" and "clocks" in (exc.value.hint or "")
+    with pytest.raises(JointError):
+        fit_joint(views[:1], PARAMS)
+
+
+def test_the_daemon_calls_two_cameras_from_their_joint_flight_and_says_why_not(cals):
+    from types import SimpleNamespace
+
+    from appliance.config import parse_config
+    from appliance.daemon.fusion import joint_call
+    from appliance.daemon.pipeline import _joint_fit
+
+    cfg = parse_config({"court": {"ball_diameter_mm": 2 * BALL_R}})
+    shot = Shot(5200.0, 30.0, np.array([12000.0, 1500.0, -5500.0]), np.array([9600.0, 1200.0, 3300.0]))
+
+    def per_camera(views):
+        return [{"camera": v.name, "bounce": bounce_json(v.fit), "_cal": v.cal,
+                 "_m": SimpleNamespace(bounce=v.fit, observations=v.obs)} for v in views]
+
+    rows = per_camera(_views(shot, np.random.default_rng(26), cals))
+    fused = fuse({r["camera"]: r["bounce"] for r in rows}, 50.0, 12.0, "in")
+    joint, why = _joint_fit(rows, fused, cfg, 1)
+    assert joint is not None and why is None and joint.method == "joint"
+    call = joint_call(joint, fused, 50.0, 12.0, "in")
+    assert call.distance_to_line_mm == joint.distance_to_line_mm and call.cameras == fused.cameras
+    assert call.per_camera == fused.per_camera  # each camera's own distance stays in the event
+    assert abs(joint.distance_to_line_mm - shot.y_mm) < 15.0
+    # one camera: nothing to fit jointly, nothing to explain
+    one = fuse({"a": rows[0]["bounce"]}, 50.0, 12.0, "in")
+    assert _joint_fit(rows[:1], one, cfg, 2) == (None, None)
+    # a camera whose clock is a frame off: refused, and the event says why
+    late = per_camera(_views(shot, np.random.default_rng(26), cals, offset_ns=25_000_000))
+    joint, why = _joint_fit(late, fuse({r["camera"]: r["bounce"] for r in late}, 50.0, 12.0, "in"), cfg, 3)
+    assert joint is None and why.startswith("cameras_disagree: ") and "ms off camera a" in why
