@@ -217,6 +217,26 @@ def _joint_fit(per_camera: list[dict[str, Any]], fused: Any, cfg: Config, job_id
         return None, f"{exc.reason}: {exc.message}"
 
 
+def _as_called(m: Any, joint: Any, fused: Any) -> Any:
+    """The shown camera's measurement with the call the console announces: the joint bounce (at
+    this camera's frame nearest its contact), or the averaged distance and interval of several
+    cameras; one camera's own measurement is shown as it is."""
+    import dataclasses
+
+    if m.bounce is None or fused is None:
+        return m
+    if joint is not None:
+        b = joint
+        if m.observations is not None and len(m.observations):
+            b = dataclasses.replace(joint, frame=int(m.observations.frame[int(np.argmin(np.abs(m.observations.t_ns - joint.t_ns)))]))
+    elif len(fused.cameras) > 1:
+        b = dataclasses.replace(m.bounce, y_mm=fused.distance_to_line_mm, distance_to_line_mm=fused.distance_to_line_mm,
+                                ci95_mm=fused.ci95_mm, method="average")
+    else:
+        return m
+    return dataclasses.replace(m, bounce=b, verdict=fused.verdict)
+
+
 def _pick(per_camera: list[dict[str, Any]]) -> dict[str, Any] | None:
     """The camera whose call is most certain: a bounce with the narrowest interval."""
     with_bounce = [r for r in per_camera if r.get("bounce")]
@@ -281,8 +301,8 @@ def run_job(job: AnalysisJob, cfg: Config) -> Iterator[dict[str, Any]]:
         t1 = time.perf_counter()
         path = out_dir / f"{stem}_report.png"
         try:
-            render_report(m, chosen["_frames"], chosen["_cal"], cfg.court.line_width_mm, cfg.court.contact_radius_mm,
-                          cfg.court.ball_diameter_mm, out_path=path)
+            render_report(_as_called(m, joint, fused), chosen["_frames"], chosen["_cal"], cfg.court.line_width_mm,
+                          cfg.court.contact_radius_mm, cfg.court.ball_diameter_mm, out_path=path)
             result["report"] = str(path)
         except Exception as exc:  # the verdict matters more than its picture
             log.warning("report_failed", exc_info=True, extra={"id_": job.id})

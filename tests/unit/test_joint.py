@@ -87,6 +87,17 @@ def test_the_daemon_calls_two_cameras_from_their_joint_flight_and_says_why_not(c
     assert call.distance_to_line_mm == joint.distance_to_line_mm and call.cameras == fused.cameras
     assert call.per_camera == fused.per_camera  # each camera's own distance stays in the event
     assert abs(joint.distance_to_line_mm - shot.y_mm) < 15.0
+    # the report shows the call as announced, on the shown camera's frame nearest the contact
+    from appliance.analysis.measure import Measurement
+    from appliance.daemon.pipeline import _as_called
+
+    b_view = rows[1]["_m"]
+    shown = _as_called(Measurement("IN", b_view.bounce, observations=b_view.observations), joint, call)
+    assert shown.verdict == call.verdict and shown.bounce.method == "joint"
+    assert shown.bounce.distance_to_line_mm == joint.distance_to_line_mm
+    assert abs(int(b_view.observations.t_ns[list(b_view.observations.frame).index(shown.bounce.frame)]) - joint.t_ns) <= 10_000_000
+    averaged = _as_called(Measurement("IN", b_view.bounce, observations=b_view.observations), None, fused)
+    assert averaged.bounce.method == "average" and averaged.bounce.ci95_mm == fused.ci95_mm
     # one camera: nothing to fit jointly, nothing to explain
     one = fuse({"a": rows[0]["bounce"]}, 50.0, 12.0, "in")
     assert _joint_fit(rows[:1], one, cfg, 2) == (None, None)
