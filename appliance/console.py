@@ -170,7 +170,8 @@ def format_verdict(v: dict[str, Any]) -> str:
         parts.append(f"[interval {_num(interval[0], '{:+.0f}')}..{_num(interval[1], '{:+.0f}')} mm]")
     for key in ("camera", "time"):
         if v.get(key):
-            parts.append(f"{key} {v[key]}")
+            label = "cameras" if key == "camera" and "+" in str(v[key]) else key  # a call resting on several
+            parts.append(f"{label} {v[key]}")
     return " ".join(p for p in parts if p)
 
 

@@ -181,7 +181,10 @@ def main() -> int:
               f"(bounce at x = {truth.x_mm / 1000:.2f} m along the line)")
         if d is not None:
             lo, hi = v["ci95_mm"]
-            print(f"verdict: {v['verdict']} {d:+.1f} mm, 95% {lo:+.1f}..{hi:+.1f} mm, camera {v['camera']}; "
+            by = v.get("called_by") or []
+            how = (f"cameras {'+'.join(by)}, " + ("one flight fitted to both" if v.get("joint") else "their calls averaged")
+                   if len(by) > 1 else f"camera {v['camera']}")
+            print(f"verdict: {v['verdict']} {d:+.1f} mm, 95% {lo:+.1f}..{hi:+.1f} mm, {how}; "
                   f"error {d - truth.distance_to_line_mm:+.1f} mm")
         else:
             print(f"verdict: {v.get('verdict') or v.get('state')} ({v.get('reason') or v.get('error')})")

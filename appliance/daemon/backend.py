@@ -84,5 +84,7 @@ class SupervisorBackend:
         if v.get("distance_to_line_mm") is None:  # NO_BOUNCE and the like: no distance to show
             return {"n": v["id"], "call": str(v.get("verdict") or v.get("state")), "camera": v.get("camera")}
         call = "TOO_CLOSE" if v.get("verdict") == "TOO_CLOSE_TO_CALL" else str(v.get("verdict"))
+        by = v.get("called_by") or []
         return {"n": v["id"], "call": call, "distance_mm": float(v["distance_to_line_mm"]),
-                "interval_mm": list(v.get("ci95_mm") or [0.0, 0.0]), "camera": v.get("camera")}
+                "interval_mm": list(v.get("ci95_mm") or [0.0, 0.0]),
+                "camera": "+".join(by) if len(by) > 1 else v.get("camera")}  # the cameras the call rests on

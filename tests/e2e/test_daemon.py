@@ -343,7 +343,7 @@ def test_ten_rallies_pressed_on_the_button_are_all_called_right(tmp_path: Path) 
         rows.append(f"#{v['id']}: {v['verdict']} {d:+.1f} mm by {by}, truth {want} {truth.distance_to_line_mm:+.1f} mm "
                     f"at x={truth.x_mm:.0f}: error {d - truth.distance_to_line_mm:+.1f} mm ({per_cam})")
         if not ok_call or abs(d - truth.distance_to_line_mm) > TOLERANCE_MM:
-            problems.append(f"#{v['id']}: {v['verdict']} {d:+.1f} mm [{lo:+.1f}, {hi:+.1f}] by {v['camera']}; "
+            problems.append(f"#{v['id']}: {v['verdict']} {d:+.1f} mm [{lo:+.1f}, {hi:+.1f}] by {by}; "
                             f"truth {want} {truth.distance_to_line_mm:+.1f} mm at x={truth.x_mm:.0f} seen by {truth.seen_by} ({per_cam})")
     print("\n".join(rows))
     # No frame dropped by capture, none by the recorders (reported with the accuracy, last: either
