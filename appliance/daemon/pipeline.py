@@ -215,6 +215,9 @@ def _joint_fit(per_camera: list[dict[str, Any]], fused: Any, cfg: Config, job_id
     except BounceError as exc:
         log_event(log, "joint_fit_refused", logging.WARNING, id=job_id, reason=exc.reason, error=str(exc))
         return None, f"{exc.reason}: {exc.message}"
+    except Exception as exc:  # a failure of the refinement must not cost the call: the average stands
+        log.error("joint_fit_failed", exc_info=True, extra={"id_": job_id})
+        return None, f"joint_fit_failed: {exc}"
 
 
 def _as_called(m: Any, joint: Any, fused: Any) -> Any:

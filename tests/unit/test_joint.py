@@ -105,3 +105,22 @@ def test_the_daemon_calls_two_cameras_from_their_joint_flight_and_says_why_not(c
     late = per_camera(_views(shot, np.random.default_rng(26), cals, offset_ns=25_000_000))
     joint, why = _joint_fit(late, fuse({r["camera"]: r["bounce"] for r in late}, 50.0, 12.0, "in"), cfg, 3)
     assert joint is None and why.startswith("cameras_disagree: ") and "ms off camera a" in why
+
+
+def test_a_joint_fit_that_breaks_leaves_the_averaged_call(cals, monkeypatch):
+    from types import SimpleNamespace
+
+    import appliance.analysis.joint as joint_mod
+    from appliance.config import parse_config
+    from appliance.daemon.pipeline import _joint_fit
+
+    shot = Shot(5200.0, 30.0, np.array([12000.0, 1500.0, -5500.0]), np.array([9600.0, 1200.0, 3300.0]))
+    rows = [{"camera": v.name, "bounce": bounce_json(v.fit), "_cal": v.cal, "_m": SimpleNamespace(bounce=v.fit, observations=v.obs)}
+            for v in _views(shot, np.random.default_rng(27), cals)]
+    fused = fuse({r["camera"]: r["bounce"] for r in rows}, 50.0, 12.0, "in")
+
+    def broken(*a, **k):
+        raise np.linalg.LinAlgError("singular matrix")
+
+    monkeypatch.setattr(joint_mod, "fit_joint", broken)
+    assert _joint_fit(rows, fused, parse_config({}), 4) == (None, "joint_fit_failed: singular matrix")
