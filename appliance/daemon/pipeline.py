@@ -250,6 +250,7 @@ def _pick(per_camera: list[dict[str, Any]]) -> dict[str, Any] | None:
 
 def run_job(job: AnalysisJob, cfg: Config) -> Iterator[dict[str, Any]]:
     from appliance.analysis.detector import ModelError
+    from appliance.analysis.measure import bounce_json
 
     t0 = time.perf_counter()
     cams = [c for c in cfg.cameras if c.name in job.cameras]
@@ -287,7 +288,7 @@ def run_job(job: AnalysisJob, cfg: Config) -> Iterator[dict[str, Any]]:
         "camera": chosen.get("camera"),  # the most certain camera: its report and trajectory are shown
         "called_by": fused.cameras if fused else [],
         "reason": fused.reason if fused else chosen.get("reason"),
-        "bounce": chosen.get("bounce"),
+        "bounce": bounce_json(joint) if joint is not None else chosen.get("bounce"),  # each camera's own: in "cameras"
         "distance_to_line_mm": round(fused.distance_to_line_mm, 2) if fused else None,
         "ci95_mm": [round(fused.ci95_mm[0], 2), round(fused.ci95_mm[1], 2)] if fused else None,
         "joint": joint is not None,  # one flight fitted to every camera's centres (else their calls averaged)

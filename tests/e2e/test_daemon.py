@@ -366,6 +366,8 @@ def test_ten_rallies_pressed_on_the_button_are_all_called_right(tmp_path: Path) 
             assert e["ci95_mm"] and Path(e["report"]).stat().st_size > 0 and e["replay"], e
         assert {c["camera"] for c in e["cameras"]} == {"a", "b"}
         assert isinstance(e.get("joint"), bool)
+        if e["joint"]:  # the event's bounce is the joint one; each camera's own stays in "cameras"
+            assert e["bounce"]["method"] == "joint" and e["bounce"]["distance_to_line_mm"] == e["distance_to_line_mm"], e
     # shots both cameras measured are called from one flight fitted to both cameras' centres
     both = [e for e in by_kind["verdict"] if sum(bool(c.get("bounce")) for c in e["cameras"]) == 2]
     assert not both or any(e["joint"] and set(e["called_by"]) == {"a", "b"} for e in both), \
