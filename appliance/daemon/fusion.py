@@ -9,11 +9,18 @@ their intervals, with the reason — a wrong IN/OUT is worse than sending it to 
 
 from __future__ import annotations
 
+import dataclasses
+import logging
 import math
 from dataclasses import dataclass, field
 from typing import Any, Sequence
 
+import numpy as np
+
 from appliance.analysis.verdict import TOO_CLOSE, decide
+from appliance.log import log_event
+
+log = logging.getLogger("courtside.daemon.fusion")
 
 Z95 = 1.959964
 SAME_BOUNCE_NS = 60_000_000  # two cameras' contact times this close are the same bounce
@@ -63,3 +70,57 @@ def joint_call(fit: Any, fused: FusedCall, line_width_mm: float, contact_radius_
     v = decide(fit.distance_to_line_mm, fit.ci95_mm, line_width_mm, contact_radius_mm, line_touch)
     return FusedCall(v.call, float(fit.distance_to_line_mm), (float(fit.ci95_mm[0]), float(fit.ci95_mm[1])),
                      list(fused.cameras), per_camera=dict(fused.per_camera))
+
+
+@dataclass(frozen=True)
+class CameraBounce:
+    """One camera's measurement of the window (analysis.measure.Measurement) and its calibration."""
+
+    name: str
+    measurement: Any
+    calibration: Any
+
+
+def joint_fit(cameras: Sequence[CameraBounce], fused: FusedCall, ball_radius_mm: float, sync_s: float,
+              **log_fields: Any) -> tuple[Any, str | None]:
+    """The bounce fitted to the centres of every camera `fused` rests on (analysis.joint), or None
+    (one camera, cameras that contradict each other, or a joint fit that fails: the calls are then
+    averaged), and why a joint fit of several cameras' bounces was refused."""
+    from appliance.analysis.bounce import BallisticParams, BounceError
+    from appliance.analysis.joint import View, fit_joint
+
+    if len(fused.cameras) < 2:
+        return None, None
+    if fused.reason is not None:
+        return None, "cameras_contradict"
+    views = [View(c.name, c.measurement.observations, c.calibration, c.measurement.bounce) for c in cameras
+             if c.name in fused.cameras and c.measurement.bounce is not None and c.measurement.observations is not None]
+    if len(views) < 2:
+        return None, None
+    try:
+        return fit_joint(views, BallisticParams(ball_radius_mm=ball_radius_mm), sync_s=sync_s), None
+    except BounceError as exc:
+        log_event(log, "joint_fit_refused", logging.WARNING, reason=exc.reason, error=str(exc), **log_fields)
+        return None, f"{exc.reason}: {exc.message}"
+    except Exception as exc:  # a failure of the refinement must not cost the call: the average stands
+        log.error("joint_fit_failed", exc_info=True, extra={k + "_": v for k, v in log_fields.items()})
+        return None, f"joint_fit_failed: {exc}"
+
+
+def as_called(m: Any, joint: Any, fused: FusedCall | None) -> Any:
+    """A camera's measurement carrying the call as announced, for its report: the joint bounce (at
+    this camera's frame nearest the contact), or the averaged distance and interval of several
+    cameras; one camera's own measurement is returned as it is."""
+    if m.bounce is None or fused is None:
+        return m
+    if joint is not None:
+        b = joint
+        obs = m.observations
+        if obs is not None and len(obs):
+            b = dataclasses.replace(joint, frame=int(obs.frame[int(np.argmin(np.abs(obs.t_ns - joint.t_ns)))]))
+    elif len(fused.cameras) > 1:
+        b = dataclasses.replace(m.bounce, y_mm=fused.distance_to_line_mm, distance_to_line_mm=fused.distance_to_line_mm,
+                                ci95_mm=fused.ci95_mm, method="average")
+    else:
+        return m
+    return dataclasses.replace(m, bounce=b, verdict=fused.verdict)

@@ -16,7 +16,7 @@ import numpy as np
 
 from appliance.config import CameraConfig, Config
 from appliance.daemon.analysis_worker import AnalysisJob
-from appliance.daemon.fusion import fuse, joint_call
+from appliance.daemon.fusion import CameraBounce, as_called, fuse, joint_call, joint_fit
 from appliance.errors import CourtsideError
 from appliance.log import log_event
 
@@ -191,55 +191,6 @@ def _usable_exposures(exposure_us: list[float]) -> list[float] | None:
     return np.where(ok, e, float(np.median(e[ok]))).tolist()
 
 
-def _joint_fit(per_camera: list[dict[str, Any]], fused: Any, cfg: Config, job_id: int) -> tuple[Any, str | None]:
-    """The bounce fitted to the centres of every camera the fused call rests on, or None (one
-    camera, cameras that contradict each other, or a joint fit that fails: the calls are then
-    averaged as before), and why a joint fit of two cameras' bounces was refused."""
-    from appliance.analysis.bounce import BallisticParams, BounceError
-    from appliance.analysis.joint import View, fit_joint
-
-    if len(fused.cameras) < 2:
-        return None, None
-    if fused.reason is not None:
-        return None, "cameras_contradict"
-    views = []
-    for r in per_camera:
-        m = r.get("_m")
-        if r.get("camera") in fused.cameras and m is not None and m.bounce is not None and m.observations is not None:
-            views.append(View(r["camera"], m.observations, r["_cal"], m.bounce))
-    if len(views) < 2:
-        return None, None
-    try:
-        return fit_joint(views, BallisticParams(ball_radius_mm=cfg.court.ball_diameter_mm / 2.0),
-                         sync_s=cfg.analysis.camera_sync_ms * 1e-3), None
-    except BounceError as exc:
-        log_event(log, "joint_fit_refused", logging.WARNING, id=job_id, reason=exc.reason, error=str(exc))
-        return None, f"{exc.reason}: {exc.message}"
-    except Exception as exc:  # a failure of the refinement must not cost the call: the average stands
-        log.error("joint_fit_failed", exc_info=True, extra={"id_": job_id})
-        return None, f"joint_fit_failed: {exc}"
-
-
-def _as_called(m: Any, joint: Any, fused: Any) -> Any:
-    """The shown camera's measurement with the call the console announces: the joint bounce (at
-    this camera's frame nearest its contact), or the averaged distance and interval of several
-    cameras; one camera's own measurement is shown as it is."""
-    import dataclasses
-
-    if m.bounce is None or fused is None:
-        return m
-    if joint is not None:
-        b = joint
-        if m.observations is not None and len(m.observations):
-            b = dataclasses.replace(joint, frame=int(m.observations.frame[int(np.argmin(np.abs(m.observations.t_ns - joint.t_ns)))]))
-    elif len(fused.cameras) > 1:
-        b = dataclasses.replace(m.bounce, y_mm=fused.distance_to_line_mm, distance_to_line_mm=fused.distance_to_line_mm,
-                                ci95_mm=fused.ci95_mm, method="average")
-    else:
-        return m
-    return dataclasses.replace(m, bounce=b, verdict=fused.verdict)
-
-
 def _pick(per_camera: list[dict[str, Any]]) -> dict[str, Any] | None:
     """The camera whose call is most certain: a bounce with the narrowest interval."""
     with_bounce = [r for r in per_camera if r.get("bounce")]
@@ -280,7 +231,10 @@ def run_job(job: AnalysisJob, cfg: Config) -> Iterator[dict[str, Any]]:
     stem = f"{job.id:06d}"
     fused = fuse({r["camera"]: r["bounce"] for r in per_camera if r.get("bounce")}, cfg.court.line_width_mm,
                  cfg.court.contact_radius_mm, cfg.court.line_touch)
-    joint, joint_refused = _joint_fit(per_camera, fused, cfg, job.id) if fused is not None and cfg.analysis.joint_fit else (None, None)
+    joint, joint_refused = None, None
+    if fused is not None and cfg.analysis.joint_fit:
+        joint, joint_refused = joint_fit([CameraBounce(r["camera"], r["_m"], r["_cal"]) for r in per_camera if r.get("_m") is not None],
+                                         fused, cfg.court.ball_diameter_mm / 2.0, cfg.analysis.camera_sync_ms * 1e-3, id=job.id)
     if joint is not None:
         fused = joint_call(joint, fused, cfg.court.line_width_mm, cfg.court.contact_radius_mm, cfg.court.line_touch)
     result: dict[str, Any] = {
@@ -305,7 +259,7 @@ def run_job(job: AnalysisJob, cfg: Config) -> Iterator[dict[str, Any]]:
         t1 = time.perf_counter()
         path = out_dir / f"{stem}_report.png"
         try:
-            render_report(_as_called(m, joint, fused), chosen["_frames"], chosen["_cal"], cfg.court.line_width_mm,
+            render_report(as_called(m, joint, fused), chosen["_frames"], chosen["_cal"], cfg.court.line_width_mm,
                           cfg.court.contact_radius_mm, cfg.court.ball_diameter_mm, out_path=path)
             result["report"] = str(path)
         except Exception as exc:  # the verdict matters more than its picture

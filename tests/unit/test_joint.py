@@ -65,62 +65,54 @@ def test_cameras_that_do_not_see_one_flight_are_refused(cals):
         fit_joint(views[:1], PARAMS)
 
 
+def _cameras(views):
+    from appliance.analysis.measure import Measurement
+    from appliance.daemon.fusion import CameraBounce
+
+    return [CameraBounce(v.name, Measurement("IN", v.fit, observations=v.obs), v.cal) for v in views]
+
+
 def test_the_daemon_calls_two_cameras_from_their_joint_flight_and_says_why_not(cals):
-    from types import SimpleNamespace
+    from appliance.daemon.fusion import as_called, joint_call, joint_fit
 
-    from appliance.config import parse_config
-    from appliance.daemon.fusion import joint_call
-    from appliance.daemon.pipeline import _joint_fit
-
-    cfg = parse_config({"court": {"ball_diameter_mm": 2 * BALL_R}})
     shot = Shot(5200.0, 30.0, np.array([12000.0, 1500.0, -5500.0]), np.array([9600.0, 1200.0, 3300.0]))
-
-    def per_camera(views):
-        return [{"camera": v.name, "bounce": bounce_json(v.fit), "_cal": v.cal,
-                 "_m": SimpleNamespace(bounce=v.fit, observations=v.obs)} for v in views]
-
-    rows = per_camera(_views(shot, np.random.default_rng(26), cals))
-    fused = fuse({r["camera"]: r["bounce"] for r in rows}, 50.0, 12.0, "in")
-    joint, why = _joint_fit(rows, fused, cfg, 1)
+    views = _views(shot, np.random.default_rng(26), cals)
+    cams = _cameras(views)
+    fused = fuse({v.name: bounce_json(v.fit) for v in views}, 50.0, 12.0, "in")
+    joint, why = joint_fit(cams, fused, BALL_R, 0.001, id=1)
     assert joint is not None and why is None and joint.method == "joint"
     call = joint_call(joint, fused, 50.0, 12.0, "in")
     assert call.distance_to_line_mm == joint.distance_to_line_mm and call.cameras == fused.cameras
     assert call.per_camera == fused.per_camera  # each camera's own distance stays in the event
     assert abs(joint.distance_to_line_mm - shot.y_mm) < 15.0
     # the report shows the call as announced, on the shown camera's frame nearest the contact
-    from appliance.analysis.measure import Measurement
-    from appliance.daemon.pipeline import _as_called
-
-    b_view = rows[1]["_m"]
-    shown = _as_called(Measurement("IN", b_view.bounce, observations=b_view.observations), joint, call)
+    b_cam = cams[1].measurement
+    shown = as_called(b_cam, joint, call)
     assert shown.verdict == call.verdict and shown.bounce.method == "joint"
     assert shown.bounce.distance_to_line_mm == joint.distance_to_line_mm
-    assert abs(int(b_view.observations.t_ns[list(b_view.observations.frame).index(shown.bounce.frame)]) - joint.t_ns) <= 10_000_000
-    averaged = _as_called(Measurement("IN", b_view.bounce, observations=b_view.observations), None, fused)
+    frames = list(b_cam.observations.frame)
+    assert abs(int(b_cam.observations.t_ns[frames.index(shown.bounce.frame)]) - joint.t_ns) <= 10_000_000
+    averaged = as_called(b_cam, None, fused)
     assert averaged.bounce.method == "average" and averaged.bounce.ci95_mm == fused.ci95_mm
     # one camera: nothing to fit jointly, nothing to explain
-    one = fuse({"a": rows[0]["bounce"]}, 50.0, 12.0, "in")
-    assert _joint_fit(rows[:1], one, cfg, 2) == (None, None)
+    one = fuse({"a": bounce_json(views[0].fit)}, 50.0, 12.0, "in")
+    assert joint_fit(cams[:1], one, BALL_R, 0.001) == (None, None)
     # a camera whose clock is a frame off: refused, and the event says why
-    late = per_camera(_views(shot, np.random.default_rng(26), cals, offset_ns=25_000_000))
-    joint, why = _joint_fit(late, fuse({r["camera"]: r["bounce"] for r in late}, 50.0, 12.0, "in"), cfg, 3)
+    late = _views(shot, np.random.default_rng(26), cals, offset_ns=25_000_000)
+    joint, why = joint_fit(_cameras(late), fuse({v.name: bounce_json(v.fit) for v in late}, 50.0, 12.0, "in"), BALL_R, 0.001)
     assert joint is None and why.startswith("cameras_disagree: ") and "ms off camera a" in why
 
 
 def test_a_joint_fit_that_breaks_leaves_the_averaged_call(cals, monkeypatch):
-    from types import SimpleNamespace
-
     import appliance.analysis.joint as joint_mod
-    from appliance.config import parse_config
-    from appliance.daemon.pipeline import _joint_fit
+    from appliance.daemon.fusion import joint_fit
 
     shot = Shot(5200.0, 30.0, np.array([12000.0, 1500.0, -5500.0]), np.array([9600.0, 1200.0, 3300.0]))
-    rows = [{"camera": v.name, "bounce": bounce_json(v.fit), "_cal": v.cal, "_m": SimpleNamespace(bounce=v.fit, observations=v.obs)}
-            for v in _views(shot, np.random.default_rng(27), cals)]
-    fused = fuse({r["camera"]: r["bounce"] for r in rows}, 50.0, 12.0, "in")
+    views = _views(shot, np.random.default_rng(27), cals)
+    fused = fuse({v.name: bounce_json(v.fit) for v in views}, 50.0, 12.0, "in")
 
     def broken(*a, **k):
         raise np.linalg.LinAlgError("singular matrix")
 
     monkeypatch.setattr(joint_mod, "fit_joint", broken)
-    assert _joint_fit(rows, fused, parse_config({}), 4) == (None, "joint_fit_failed: singular matrix")
+    assert joint_fit(_cameras(views), fused, BALL_R, 0.001, id=4) == (None, "joint_fit_failed: singular matrix")
