@@ -1,5 +1,10 @@
 """`courtside measure CLIP.ts --calibration calib.json`: the last bounce in a clip, IN or OUT.
 
+Several clips of the same moment, one per camera (`courtside measure A.ts B.ts --calibration
+a.json --calibration b.json`), are measured each and called together as the daemon calls its
+cameras: one flight fitted to both cameras' centres (analysis.joint_fit), else their calls
+averaged (daemon.fusion).
+
 Exit 0 with a verdict (NO_BOUNCE included, with its reason); typed errors (corrupt clip,
 calibration for another image size, …) exit non-zero with a hint, never a traceback.
 
@@ -12,6 +17,7 @@ the output says so.
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import logging
 from dataclasses import dataclass, field
@@ -41,8 +47,10 @@ class ExposureSource:
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("clip", help="a TS clip (courtside clip cuts one from the recording)")
-    parser.add_argument("--calibration", required=True, help="calibration JSON from courtside calibrate")
+    parser.add_argument("clip", nargs="+", help="a TS clip (courtside clip cuts one from the recording); several: one "
+                        "camera's each, of the same moment, called together as the daemon calls its cameras")
+    parser.add_argument("--calibration", required=True, action="append",
+                        help="calibration JSON from courtside calibrate (once per clip, in the clips' order)")
     parser.add_argument("--config", dest="measure_config", help="configuration file for court and analysis settings")
     parser.add_argument("--ball-diameter-mm", type=float)
     parser.add_argument("--line-width-mm", type=float)
@@ -164,15 +172,23 @@ def run(args: argparse.Namespace) -> int:
         raise UsageError(f"--replay {args.replay}: the clip is written as .mp4 or .ts", hint="name the file NAME.mp4 or NAME.ts")
     model = args.model or (cfg.analysis.model if cfg else None) or None
     threads = cfg.analysis.threads if cfg else 1
-    cal = load_calibration(args.calibration)
+    if len(args.calibration) != len(args.clip):
+        raise UsageError(f"{len(args.clip)} clips and {len(args.calibration)} calibrations",
+                         hint="give one --calibration per clip, in the clips' order")
+    if len(args.clip) > 1 and args.camera:
+        raise UsageError("--camera names one camera, and these clips are several cameras'",
+                         hint="measure clips cut by courtside clip (their .idx has the exposure), or pass --exposure-us")
+    if len(set(args.clip)) != len(args.clip):
+        raise UsageError("the same clip is given twice", hint="give each camera's clip once")
+    cals = [load_calibration(c) for c in args.calibration]
     if args.camera and cfg is None:
         raise UsageError("--camera needs a configuration", hint="pass --config FILE, or --exposure-us")
-    exposure = exposure_source(args.clip, args.exposure_us, cfg, args.camera)
+    exposures = [exposure_source(c, args.exposure_us, cfg, args.camera) for c in args.clip]
     if cfg is not None and not cfg.analysis.refine_track:
-        exposure = ExposureSource("off", None, notes=["track refinement off (analysis.refine_track = false)"])
+        exposures = [ExposureSource("off", None, notes=["track refinement off (analysis.refine_track = false)"])] * len(args.clip)
     fit_processes = cfg.analysis.fit_processes if cfg else 0
     pool = None
-    if fit_processes != 1 and exposure.value is not None:
+    if fit_processes != 1 and any(e.value is not None for e in exposures):
         import threading
 
         from appliance.analysis.fitpool import FitPool
@@ -180,50 +196,132 @@ def run(args: argparse.Namespace) -> int:
         pool = FitPool(fit_processes)
         threading.Thread(target=pool.warm_up, name="fit-pool-start", daemon=True).start()  # while the clip decodes
     try:
-        m, frames = measure_clip(args.clip, cal, court, method=method, model_path=model, threads=threads,
-                                 exposure_us=exposure.value, pool=pool)
+        measured = [measure_clip(c, cal, court, method=method, model_path=model, threads=threads, exposure_us=e.value, pool=pool)
+                    for c, cal, e in zip(args.clip, cals, exposures)]
     finally:
         if pool is not None:
             pool.close()
+    if len(args.clip) > 1:
+        return _run_several(args, cfg, court, measured, cals, exposures)
+    (m, frames), cal, exposure = measured[0], cals[0], exposures[0]
     notes = list(exposure.notes)
     if args.report:
         from appliance.outputs.report import render_report
 
         render_report(m, frames, cal, court.line_width_mm, court.contact_radius_mm, court.ball_diameter_mm, args.report)
-    replay = _replay(args.replay, m, court, cfg, Path(args.clip).name, notes) if args.replay else None
+    replay = _replay(args.replay, m.bounce, m.verdict, m.reason, court, cfg, Path(args.clip[0]).name, notes) if args.replay else None
     if args.json:
         doc = m.to_json()
-        doc["exposure"] = {"source": exposure.source, "exposure_us": exposure.exposure_us,
-                           "refined": "refine" in m.timings_ms}
+        doc["exposure"] = _exposure_json(exposure, m)
         doc["notes"] = notes
         doc["replay"] = str(replay.path) if replay is not None else None
         print(json.dumps(doc))
         return EXIT_OK
-    for note in notes:
-        print(f"note: {note}")
-    if replay is not None:
-        print(f"replay: {replay.path} ({replay.frames} frames, {replay.width}x{replay.height} at {replay.fps:g} fps)")
+    _print_notes(notes, replay)
     if m.bounce is None:
         print(f"NO_BOUNCE: {m.reason}")
         return EXIT_OK
-    b = m.bounce
-    side = "outside" if b.distance_to_line_mm > 0 else "inside"
-    print(f"{m.verdict}: contact {abs(b.distance_to_line_mm):.1f} mm {side} the line's outer edge "
-          f"(95 %: {b.ci95_mm[0]:+.1f} .. {b.ci95_mm[1]:+.1f} mm), x={b.x_mm:.0f} mm, frame {b.frame}, {b.method}")
+    print(_call_line(m.verdict, m.bounce) + f", frame {m.bounce.frame}, {m.bounce.method}")
     for other in m.bounces[:-1]:
         print(f"  earlier bounce: frame {other.frame}, x={other.x_mm:.0f} mm, {other.distance_to_line_mm:+.1f} mm")
     print("  timings: " + ", ".join(f"{k} {v:.0f} ms" for k, v in m.timings_ms.items()))
     return EXIT_OK
 
 
-def _replay(path: str, m: Any, court: Any, cfg: Any, clip_name: str, notes: list[str]) -> Any:
-    """The daemon's replay clip of the measured bounce (outputs.replay), or None with a note."""
-    if m.bounce is None:
-        notes.append(f"no replay written: no bounce measured ({m.reason})")
+def _exposure_json(exposure: ExposureSource, m: Any) -> dict[str, Any]:
+    return {"source": exposure.source, "exposure_us": exposure.exposure_us, "refined": "refine" in m.timings_ms}
+
+
+def _print_notes(notes: list[str], replay: Any) -> None:
+    for note in notes:
+        print(f"note: {note}")
+    if replay is not None:
+        print(f"replay: {replay.path} ({replay.frames} frames, {replay.width}x{replay.height} at {replay.fps:g} fps)")
+
+
+def _call_line(verdict: str, b: Any) -> str:
+    side = "outside" if b.distance_to_line_mm > 0 else "inside"
+    return (f"{verdict}: contact {abs(b.distance_to_line_mm):.1f} mm {side} the line's outer edge "
+            f"(95 %: {b.ci95_mm[0]:+.1f} .. {b.ci95_mm[1]:+.1f} mm), x={b.x_mm:.0f} mm")
+
+
+def _run_several(args: argparse.Namespace, cfg: Any, court: Any, measured: list[tuple[Any, list[np.ndarray]]],
+                 cals: list[Any], exposures: list[ExposureSource]) -> int:
+    """Several cameras' clips of one moment, called together as the daemon calls its cameras."""
+    from appliance.analysis.measure import bounce_json
+    from appliance.daemon.fusion import CameraBounce, as_called, fuse, joint_call, joint_fit
+
+    names = [Path(c).name for c in args.clip]
+    fused = fuse({n: bounce_json(m.bounce) for n, (m, _) in zip(names, measured) if m.bounce is not None},
+                 court.line_width_mm, court.contact_radius_mm, court.line_touch)
+    joint, refused = None, None
+    if fused is not None and (cfg is None or cfg.analysis.joint_fit):
+        sync_s = (cfg.analysis.camera_sync_ms if cfg else 1.0) * 1e-3
+        joint, refused = joint_fit([CameraBounce(n, m, cal) for n, (m, _), cal in zip(names, measured, cals)], fused,
+                                   court.ball_diameter_mm / 2.0, sync_s)
+        if joint is not None:
+            fused = joint_call(joint, fused, court.line_width_mm, court.contact_radius_mm, court.line_touch)
+    # the report and the replay: the most certain clip's frames, with the call as made
+    with_bounce = [i for i, (m, _) in enumerate(measured) if m.bounce is not None]
+    shown = min(with_bounce, key=lambda i: measured[i][0].bounce.sigma_mm) if with_bounce else 0
+    m_shown, frames = measured[shown]
+    notes = [f"{names[i]}: {note}" for i, e in enumerate(exposures) for note in e.notes]
+    if args.report:
+        from appliance.outputs.report import render_report
+
+        render_report(as_called(m_shown, joint, fused), frames, cals[shown], court.line_width_mm, court.contact_radius_mm,
+                      court.ball_diameter_mm, args.report)
+    verdict = fused.verdict if fused is not None else m_shown.verdict
+    flight = joint if joint is not None else m_shown.bounce
+    replay = (_replay(args.replay, flight, verdict, m_shown.reason, court, cfg, " + ".join(names), notes,
+                      distance_mm=fused.distance_to_line_mm if fused else None, ci95_mm=fused.ci95_mm if fused else None)
+              if args.replay else None)
+    how = "joint" if joint is not None else ("average" if fused is not None and len(fused.cameras) > 1 else "one clip")
+    if args.json:
+        doc: dict[str, Any] = {
+            "verdict": verdict,
+            "bounce": None if fused is None else (bounce_json(joint) if joint is not None else
+                                                  dict(bounce_json(m_shown.bounce), distance_to_line_mm=round(fused.distance_to_line_mm, 2),
+                                                       ci95_mm=[round(fused.ci95_mm[0], 2), round(fused.ci95_mm[1], 2)],
+                                                       method=how if how == "average" else m_shown.bounce.method)),
+            "bounces": [],
+            "reason": fused.reason if fused is not None else m_shown.reason,
+            "called_by": fused.cameras if fused is not None else [],
+            "joint": joint is not None,
+            "joint_refused": refused,
+            "clips": [dict(m.to_json(), clip=str(c), calibration=str(cp), exposure=_exposure_json(e, m))
+                      for c, cp, (m, _), e in zip(args.clip, args.calibration, measured, exposures)],
+            "notes": notes,
+            "replay": str(replay.path) if replay is not None else None,
+        }
+        print(json.dumps(doc))
+        return EXIT_OK
+    _print_notes(notes, replay)
+    for n, (m, _) in zip(names, measured):
+        own = _call_line(m.verdict, m.bounce) if m.bounce is not None else f"NO_BOUNCE: {m.reason}"
+        print(f"  {n}: {own}")
+    if fused is None:
+        print(f"NO_BOUNCE: no clip shows a bounce ({'; '.join(f'{n}: {m.reason}' for n, (m, _) in zip(names, measured))})")
+        return EXIT_OK
+    b = joint if joint is not None else dataclasses.replace(m_shown.bounce, distance_to_line_mm=fused.distance_to_line_mm,
+                                                            ci95_mm=fused.ci95_mm)
+    line = _call_line(fused.verdict, b) + f", called by {' + '.join(fused.cameras)}: "
+    line += {"joint": "one flight fitted to all their centres", "average": "their calls averaged"}.get(how, "one clip")
+    print(line + (f" ({refused})" if refused else "") + (f": {fused.reason}" if fused.reason else ""))
+    return EXIT_OK
+
+
+def _replay(path: str, b: Any, verdict: str, reason: str | None, court: Any, cfg: Any, clip_name: str, notes: list[str],
+            distance_mm: float | None = None, ci95_mm: tuple[float, float] | None = None) -> Any:
+    """The daemon's replay clip of the measured bounce `b` (outputs.replay), or None with a note;
+    the distance and interval written on it are the call's (default: the bounce's own)."""
+    if b is None:
+        notes.append(f"no replay written: no bounce measured ({reason})")
         return None
     from appliance.outputs.replay import ReplaySettings, render_replay, replay_input
 
-    b = m.bounce
-    inp = replay_input(b, m.verdict, b.distance_to_line_mm, b.ci95_mm, court.line_width_mm, court.ball_diameter_mm,
+    d = b.distance_to_line_mm if distance_mm is None else distance_mm
+    ci = b.ci95_mm if ci95_mm is None else ci95_mm
+    inp = replay_input(b, verdict, d, ci, court.line_width_mm, court.ball_diameter_mm,
                        court.contact_radius_mm, title=f"COURTSIDE REPLAY  {clip_name}")
     return render_replay(inp, path, ReplaySettings.from_outputs(cfg.outputs if cfg is not None else None))

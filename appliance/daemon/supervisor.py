@@ -318,13 +318,17 @@ class Supervisor:
         until = datetime.datetime.fromtimestamp(end_wall_s).astimezone().isoformat(timespec="milliseconds")
         last = f"{before_s + after_s:g}s"
         out = Path(self.cfg.outputs.dir)
-        steps = []
+        steps, measured = [], []
         for cam in self.cfg.cameras:
             clip = out / f"trigger_{rec.id:06d}_{cam.name}.ts"
             steps.append(f"courtside clip {cam.name} --until {until} --last {last} --out {clip}")
             if cam.calibration:
-                steps.append(f"courtside measure {clip} --calibration {cam.calibration} --report {clip.with_suffix('.png')} "
-                             f"--replay {clip.with_suffix('.mp4')}")
+                measured.append((clip, cam.calibration))
+        if measured:  # the calibrated cameras' clips measured together, as the daemon calls them
+            stem = measured[0][0] if len(measured) == 1 else out / f"trigger_{rec.id:06d}.ts"
+            steps.append("courtside measure " + " ".join(str(c) for c, _ in measured)
+                         + "".join(f" --calibration {cal}" for _, cal in measured)
+                         + f" --report {stem.with_suffix('.png')} --replay {stem.with_suffix('.mp4')}")
         return {"until": until, "last_s": before_s + after_s, "cameras": [c.name for c in self.cfg.cameras],
                 "commands": "; ".join(steps)}
 

@@ -11,7 +11,7 @@ import pytest
 
 from appliance.analysis.detector import Detection
 from appliance.cli import main
-from synth_bounce import BALL_R, H, W, Shot, calibrated, centres, silhouette_px, true_camera
+from synth_bounce import BALL_R, H, W, OTHER_END, Shot, calibrated, centres, silhouette_px, true_camera
 
 
 class BlobDetector:
@@ -36,20 +36,21 @@ class BlobDetector:
         return out
 
 
-def _clip(path, shot, n=24):
-    cam = true_camera()
-    t_s = (np.arange(-n // 2, n // 2) + 0.37) / 50.0
+def _clip(path, shot, n=24, eye=None, phase=0.37, clock_offset_s=0.0):
+    cam = true_camera() if eye is None else true_camera(eye)
+    t_s = (np.arange(-n // 2, n // 2) + phase) / 50.0
     uv = silhouette_px(cam, centres(shot, t_s))
     r = cam.K[0, 0] * BALL_R / np.linalg.norm(centres(shot, t_s) @ cam.R.T + cam.tvec, axis=1)
     with av.open(str(path), "w", format="mpegts") as out:
         st = out.add_stream("libx264", rate=50)
         st.width, st.height, st.pix_fmt = W, H, "yuv420p"
+        st.time_base = st.codec_context.time_base = Fraction(1, 90000)  # as the recorder: frame times to the tick, not the frame
         st.codec_context.options = {"preset": "ultrafast", "crf": "18"}
         for k, (p, rad) in enumerate(zip(uv, r)):
             img = np.full((H, W), 50, np.uint8)
             cv2.circle(img, (int(round(p[0] * 16)), int(round(p[1] * 16))), int(round(rad * 16)), 230, -1, cv2.LINE_AA, shift=4)
             f = av.VideoFrame.from_ndarray(img, format="gray").reformat(format="yuv420p")
-            f.pts, f.time_base = int(round((t_s[k] - t_s[0] + 1.0) * 90000)), Fraction(1, 90000)
+            f.pts, f.time_base = int(round((t_s[k] + 1.0 + clock_offset_s) * 90000)), Fraction(1, 90000)  # one clock for all
             for pk in st.encode(f):
                 out.mux(pk)
         for pk in st.encode():
@@ -210,3 +211,31 @@ def test_measure_takes_the_exposure_from_the_index_option_or_config_and_says_whe
     rc = main(["measure", str(setup / "clip.ts"), "--calibration", str(setup / "calib.json"), "--exposure-us", "fast"])
     err = capsys.readouterr().err
     assert rc == 2 and "1/500" in err and "Traceback" not in err
+
+
+def test_two_cameras_clips_are_called_together_as_the_daemon_calls_them(setup, capsys):
+    shot = Shot(4500.0, 35.0, np.array([9000.0, 800.0, -5000.0]), np.array([7200.0, 640.0, 3000.0]))
+    _clip(setup / "a.ts", shot)
+    _clip(setup / "b.ts", shot, eye=OTHER_END, phase=0.71)
+    calibrated(np.random.default_rng(32), OTHER_END).save(setup / "calib_b.json")
+    args = ["measure", str(setup / "a.ts"), str(setup / "b.ts"), "--calibration", str(setup / "calib.json"),
+            "--calibration", str(setup / "calib_b.json"), "--ball-diameter-mm", str(2 * BALL_R)]
+    assert main(args + ["--json", "--report", str(setup / "r.png")]) == 0
+    doc = json.loads(capsys.readouterr().out)
+    assert doc["joint"] is True and doc["joint_refused"] is None, doc["joint_refused"]
+    assert sorted(doc["called_by"]) == ["a.ts", "b.ts"] and doc["bounce"]["method"] == "joint"
+    assert abs(doc["bounce"]["distance_to_line_mm"] - 35.0) < 10.0
+    assert [c["clip"] for c in doc["clips"]] == [str(setup / "a.ts"), str(setup / "b.ts")]
+    assert all(c["bounce"]["method"] == "ballistic" for c in doc["clips"])  # each camera's own call beside it
+    assert (setup / "r.png").stat().st_size > 0
+    # the same clip with its clock 6 ms off: the cameras are called by their averaged calls, saying why
+    _clip(setup / "late.ts", shot, eye=OTHER_END, phase=0.71, clock_offset_s=0.006)
+    assert main([args[0], args[1], str(setup / "late.ts")] + args[3:] + ["--json"]) == 0
+    late = json.loads(capsys.readouterr().out)
+    assert late["joint"] is False and "clock" in late["joint_refused"] and late["bounce"]["method"] == "average"
+    assert main(args) == 0
+    text = capsys.readouterr().out
+    assert "a.ts: " in text and "b.ts: " in text and "one flight fitted to all their centres" in text
+    # a clip without its calibration is refused, saying what to give
+    assert main(args[:5] + ["--ball-diameter-mm", str(2 * BALL_R)]) == 2
+    assert "one --calibration per clip" in capsys.readouterr().err

@@ -100,3 +100,24 @@ def test_the_call_is_on_the_last_bounce_before_the_press(monkeypatch, second_fin
         assert m.bounce is first and m.verdict == "OUT" and "remeasure" in m.timings_ms and "detect" in m.timings_ms
     else:
         assert m.bounce is later  # nothing better before the press: the measurement's own call stands
+
+
+def test_the_by_hand_commands_measure_the_calibrated_cameras_together(tmp_path: Path) -> None:
+    import shlex
+    from types import SimpleNamespace
+
+    from appliance.cli import build_parser
+    from appliance.config import parse_config
+    from appliance.daemon.supervisor import Supervisor, TriggerRecord
+
+    cams = [{"name": "a", "calibration": "/cal/a.json"}, {"name": "b", "calibration": "/cal/b.json"},
+            {"name": "wide"}]  # not calibrated: cut, not measured
+    cfg = parse_config({"cameras": [dict(c, driver="mock") for c in cams], "outputs": {"dir": str(tmp_path)}})
+    hint = Supervisor._window_by_hand(SimpleNamespace(cfg=cfg), TriggerRecord(7, 0, "button"), press_wall_s=1.8e9)
+    steps = [shlex.split(s) for s in hint["commands"].split("; ")]
+    assert [s[:3] for s in steps[:3]] == [["courtside", "clip", n] for n in ("a", "b", "wide")]
+    (measure,) = steps[3:]
+    args = build_parser("measure").parse_args(measure[1:])
+    assert args.clip == [str(tmp_path / "trigger_000007_a.ts"), str(tmp_path / "trigger_000007_b.ts")]
+    assert args.calibration == ["/cal/a.json", "/cal/b.json"]
+    assert args.report == str(tmp_path / "trigger_000007.png") and args.replay == str(tmp_path / "trigger_000007.mp4")
