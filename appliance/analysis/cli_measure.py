@@ -252,10 +252,20 @@ def _run_several(args: argparse.Namespace, cfg: Any, court: Any, measured: list[
     from appliance.daemon.fusion import CameraBounce, as_called, fuse, joint_call, joint_fit
 
     names = [Path(c).name for c in args.clip]
+    notes = [f"{names[i]}: {note}" for i, e in enumerate(exposures) for note in e.notes]
+    # A clip's frame times start at its own first frame; its .idx says when that was on the
+    # camera's sensor clock, the clock the cameras of one box share.
+    clocks = [_sensor_clock(c) for c in args.clip]
+    same_clock = all(c is not None for c in clocks) and len({c[0] for c in clocks}) == 1  # type: ignore[index]
+    if same_clock:
+        measured = [(_on_sensor_clock(m, c[1]), frames) for (m, frames), c in zip(measured, clocks)]  # type: ignore[index]
+    else:
+        notes.append("the clips' frame times cannot be put on one clock (each needs the .idx courtside clip writes "
+                     "beside it, all of one boot): their calls are averaged, not fitted as one flight")
     fused = fuse({n: bounce_json(m.bounce) for n, (m, _) in zip(names, measured) if m.bounce is not None},
                  court.line_width_mm, court.contact_radius_mm, court.line_touch)
     joint, refused = None, None
-    if fused is not None and (cfg is None or cfg.analysis.joint_fit):
+    if fused is not None and same_clock and (cfg is None or cfg.analysis.joint_fit):
         sync_s = (cfg.analysis.camera_sync_ms if cfg else 1.0) * 1e-3
         joint, refused = joint_fit([CameraBounce(n, m, cal) for n, (m, _), cal in zip(names, measured, cals)], fused,
                                    court.ball_diameter_mm / 2.0, sync_s)
@@ -265,7 +275,6 @@ def _run_several(args: argparse.Namespace, cfg: Any, court: Any, measured: list[
     with_bounce = [i for i, (m, _) in enumerate(measured) if m.bounce is not None]
     shown = min(with_bounce, key=lambda i: measured[i][0].bounce.sigma_mm) if with_bounce else 0
     m_shown, frames = measured[shown]
-    notes = [f"{names[i]}: {note}" for i, e in enumerate(exposures) for note in e.notes]
     if args.report:
         from appliance.outputs.report import render_report
 
@@ -309,6 +318,29 @@ def _run_several(args: argparse.Namespace, cfg: Any, court: Any, measured: list[
     line += {"joint": "one flight fitted to all their centres", "average": "their calls averaged"}.get(how, "one clip")
     print(line + (f" ({refused})" if refused else "") + (f": {fused.reason}" if fused.reason else ""))
     return EXIT_OK
+
+
+def _sensor_clock(clip: str | Path) -> tuple[bytes, int] | None:
+    """(boot id, sensor time of PTS 0) from the clip's .idx, or None without a readable one."""
+    from appliance.recording.errors import RecordingError
+    from appliance.recording.index import read_index
+
+    idx = Path(clip).with_suffix(".idx")
+    try:
+        h = read_index(idx).header
+    except (RecordingError, OSError):
+        return None
+    return bytes(h.boot_id), int(h.base_t_ns)
+
+
+def _on_sensor_clock(m: Any, base_t_ns: int) -> Any:
+    """The measurement with its times moved from the clip's own (PTS) onto the sensor clock."""
+    def moved(b: Any) -> Any:
+        return dataclasses.replace(b, t_ns=int(b.t_ns) + base_t_ns)
+
+    obs = m.observations
+    return dataclasses.replace(m, bounce=None if m.bounce is None else moved(m.bounce), bounces=[moved(b) for b in m.bounces],
+                               observations=None if obs is None else dataclasses.replace(obs, t_ns=obs.t_ns + base_t_ns))
 
 
 def _replay(path: str, b: Any, verdict: str, reason: str | None, court: Any, cfg: Any, clip_name: str, notes: list[str],

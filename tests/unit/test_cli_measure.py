@@ -36,9 +36,12 @@ class BlobDetector:
         return out
 
 
-def _clip(path, shot, n=24, eye=None, phase=0.37, clock_offset_s=0.0):
+def _clip(path, shot, n=24, eye=None, phase=0.37, clock_offset_s=0.0, idx=False):
+    """A clip of the shot; `idx`: as courtside clip cuts it, PTS 0 at its first frame and the .idx
+    beside it saying when that was on the sensor clock (the contact at 5 s), `clock_offset_s` added."""
     cam = true_camera() if eye is None else true_camera(eye)
     t_s = (np.arange(-n // 2, n // 2) + phase) / 50.0
+    origin_s = t_s[0] if idx else -1.0
     uv = silhouette_px(cam, centres(shot, t_s))
     r = cam.K[0, 0] * BALL_R / np.linalg.norm(centres(shot, t_s) @ cam.R.T + cam.tvec, axis=1)
     with av.open(str(path), "w", format="mpegts") as out:
@@ -50,11 +53,18 @@ def _clip(path, shot, n=24, eye=None, phase=0.37, clock_offset_s=0.0):
             img = np.full((H, W), 50, np.uint8)
             cv2.circle(img, (int(round(p[0] * 16)), int(round(p[1] * 16))), int(round(rad * 16)), 230, -1, cv2.LINE_AA, shift=4)
             f = av.VideoFrame.from_ndarray(img, format="gray").reformat(format="yuv420p")
-            f.pts, f.time_base = int(round((t_s[k] + 1.0 + clock_offset_s) * 90000)), Fraction(1, 90000)  # one clock for all
+            f.pts, f.time_base = int(round((t_s[k] - origin_s + (0.0 if idx else clock_offset_s)) * 90000)), Fraction(1, 90000)
             for pk in st.encode(f):
                 out.mux(pk)
         for pk in st.encode():
             out.mux(pk)
+    if idx:
+        from appliance.recording.index import IndexHeader, IndexRecord, current_boot_id, write_index_file
+
+        base_ns = 5_000_000_000 + int(round((t_s[0] + clock_offset_s) * 1e9))
+        recs = [IndexRecord(k, int(round((t - t_s[0]) * 90000)), base_ns + int(round((t - t_s[0]) * 1e9)), 0, 0, 0, k == 0, 2000.0, 0.0)
+                for k, t in enumerate(t_s)]
+        write_index_file(path.with_suffix(".idx"), IndexHeader(W, H, 50.0, current_boot_id(), base_ns), recs)
 
 
 @pytest.fixture()
@@ -215,8 +225,8 @@ def test_measure_takes_the_exposure_from_the_index_option_or_config_and_says_whe
 
 def test_two_cameras_clips_are_called_together_as_the_daemon_calls_them(setup, capsys):
     shot = Shot(4500.0, 35.0, np.array([9000.0, 800.0, -5000.0]), np.array([7200.0, 640.0, 3000.0]))
-    _clip(setup / "a.ts", shot)
-    _clip(setup / "b.ts", shot, eye=OTHER_END, phase=0.71)
+    _clip(setup / "a.ts", shot, idx=True)
+    _clip(setup / "b.ts", shot, eye=OTHER_END, phase=0.71, idx=True)
     calibrated(np.random.default_rng(32), OTHER_END).save(setup / "calib_b.json")
     args = ["measure", str(setup / "a.ts"), str(setup / "b.ts"), "--calibration", str(setup / "calib.json"),
             "--calibration", str(setup / "calib_b.json"), "--ball-diameter-mm", str(2 * BALL_R)]
@@ -229,10 +239,15 @@ def test_two_cameras_clips_are_called_together_as_the_daemon_calls_them(setup, c
     assert all(c["bounce"]["method"] == "ballistic" for c in doc["clips"])  # each camera's own call beside it
     assert (setup / "r.png").stat().st_size > 0
     # the same clip with its clock 6 ms off: the cameras are called by their averaged calls, saying why
-    _clip(setup / "late.ts", shot, eye=OTHER_END, phase=0.71, clock_offset_s=0.006)
+    _clip(setup / "late.ts", shot, eye=OTHER_END, phase=0.71, clock_offset_s=0.006, idx=True)
     assert main([args[0], args[1], str(setup / "late.ts")] + args[3:] + ["--json"]) == 0
     late = json.loads(capsys.readouterr().out)
     assert late["joint"] is False and "clock" in late["joint_refused"] and late["bounce"]["method"] == "average"
+    # clips without their .idx: no common clock, so averaged, saying so
+    _clip(setup / "bare.ts", shot, eye=OTHER_END, phase=0.71)
+    assert main([args[0], args[1], str(setup / "bare.ts")] + args[3:] + ["--json"]) == 0
+    bare = json.loads(capsys.readouterr().out)
+    assert bare["joint"] is False and any("one clock" in n for n in bare["notes"])
     assert main(args) == 0
     text = capsys.readouterr().out
     assert "a.ts: " in text and "b.ts: " in text and "one flight fitted to all their centres" in text
