@@ -285,14 +285,15 @@ def _run_several(args: argparse.Namespace, cfg: Any, court: Any, measured: list[
     replay = (_replay(args.replay, flight, verdict, m_shown.reason, court, cfg, " + ".join(names), notes,
                       distance_mm=fused.distance_to_line_mm if fused else None, ci95_mm=fused.ci95_mm if fused else None)
               if args.replay else None)
-    how = "joint" if joint is not None else ("average" if fused is not None and len(fused.cameras) > 1 else "one clip")
+    how = ("joint" if joint is not None else "one clip" if fused is None or len(fused.cameras) < 2
+           else "disagree" if fused.reason else "average")
     if args.json:
         doc: dict[str, Any] = {
             "verdict": verdict,
             "bounce": None if fused is None else (bounce_json(joint) if joint is not None else
                                                   dict(bounce_json(m_shown.bounce), distance_to_line_mm=round(fused.distance_to_line_mm, 2),
                                                        ci95_mm=[round(fused.ci95_mm[0], 2), round(fused.ci95_mm[1], 2)],
-                                                       method=how if how == "average" else m_shown.bounce.method)),
+                                                       method=how if how in ("average", "disagree") else m_shown.bounce.method)),
             "bounces": [],
             "reason": fused.reason if fused is not None else m_shown.reason,
             "called_by": fused.cameras if fused is not None else [],
@@ -315,7 +316,8 @@ def _run_several(args: argparse.Namespace, cfg: Any, court: Any, measured: list[
     b = joint if joint is not None else dataclasses.replace(m_shown.bounce, distance_to_line_mm=fused.distance_to_line_mm,
                                                             ci95_mm=fused.ci95_mm)
     line = _call_line(fused.verdict, b) + f", called by {' + '.join(fused.cameras)}: "
-    line += {"joint": "one flight fitted to all their centres", "average": "their calls averaged"}.get(how, "one clip")
+    line += {"joint": "one flight fitted to all their centres", "average": "their calls averaged",
+             "disagree": "their calls contradict each other"}.get(how, "one clip")
     print(line + (f" ({refused})" if refused else "") + (f": {fused.reason}" if fused.reason else ""))
     return EXIT_OK
 
