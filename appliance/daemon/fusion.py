@@ -93,8 +93,10 @@ def joint_fit(cameras: Sequence[CameraBounce], fused: FusedCall, ball_radius_mm:
         return None, None
     if fused.reason is not None:
         return None, "cameras_contradict"
+    # only ballistic fits have a flight to start from (paper 001's 2D method gives a contact point)
     views = [View(c.name, c.measurement.observations, c.calibration, c.measurement.bounce) for c in cameras
-             if c.name in fused.cameras and c.measurement.bounce is not None and c.measurement.observations is not None]
+             if c.name in fused.cameras and c.measurement.bounce is not None and c.measurement.observations is not None
+             and c.measurement.bounce.method == "ballistic"]
     if len(views) < 2:
         return None, None
     try:

@@ -1,3 +1,5 @@
+import dataclasses
+
 import numpy as np
 import pytest
 
@@ -94,6 +96,10 @@ def test_the_daemon_calls_two_cameras_from_their_joint_flight_and_says_why_not(c
     assert abs(int(b_cam.observations.t_ns[frames.index(shown.bounce.frame)]) - joint.t_ns) <= 10_000_000
     averaged = as_called(b_cam, None, fused)
     assert averaged.bounce.method == "average" and averaged.bounce.ci95_mm == fused.ci95_mm
+    # paper 001's 2D method has no flight to fit jointly: the calls are averaged
+    flat = [dataclasses.replace(c, measurement=dataclasses.replace(c.measurement, bounce=dataclasses.replace(c.measurement.bounce, method="begira2d")))
+            for c in cams]
+    assert joint_fit(flat, fused, BALL_R, 0.001) == (None, None)
     # one camera: nothing to fit jointly, nothing to explain
     one = fuse({"a": bounce_json(views[0].fit)}, 50.0, 12.0, "in")
     assert joint_fit(cams[:1], one, BALL_R, 0.001) == (None, None)
