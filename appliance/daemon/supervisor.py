@@ -91,7 +91,10 @@ class Supervisor:
         self.console: Any = None
         self.armed = True
         self._lock = threading.RLock()
-        self._next_id = self._first_free_id()
+        # events.jsonl read once: the ids go on after its last, and start() recovers its unmeasured
+        # triggers from this same reading (a trigger that comes in meanwhile is live, not recovered)
+        self._earlier_events: list[dict[str, Any]] = self.events.read()
+        self._next_id = 1 + max((ev["id"] for ev in self._earlier_events if isinstance(ev.get("id"), int)), default=0)
         self.triggers: dict[int, TriggerRecord] = {}
         self.pending: collections.deque[int] = collections.deque()
         self.finished: list[int] = []
@@ -107,14 +110,6 @@ class Supervisor:
         self.listeners: list[Callable[[str, dict[str, Any]], None]] = []  # (kind, payload) for tests/console
 
     # ------------------------------------------------------------------ lifecycle
-    def _first_free_id(self) -> int:
-        """Trigger ids continue across restarts, so events.jsonl ids stay unique."""
-        last = 0
-        for ev in self.events.read():
-            if isinstance(ev.get("id"), int):
-                last = max(last, ev["id"])
-        return last + 1
-
     def start(self) -> None:
         logging.getLogger().addHandler(self.recent)
         Path(self.cfg.outputs.dir).mkdir(parents=True, exist_ok=True)
@@ -261,7 +256,8 @@ class Supervisor:
         journal: dict[int, dict[str, Any]] = {}
         closed: set[int] = set()
         tries: collections.Counter[int] = collections.Counter()
-        for ev in self.events.read():
+        earlier, self._earlier_events = self._earlier_events, []
+        for ev in earlier:
             if not isinstance(ev.get("id"), int):
                 continue
             if ev.get("kind") == "trigger":
