@@ -135,6 +135,12 @@ def _positions(p: np.ndarray, dt: np.ndarray, r_mm: float, k: float) -> np.ndarr
     return out
 
 
+def flight_positions(fit: "BounceFit", dt_s: np.ndarray, ball_radius_mm: float) -> np.ndarray:
+    """Ball centres (n, 3) on a fit's two arcs at dt_s from its contact (no drag), as fitted."""
+    p = np.concatenate([[0.0, fit.x_mm, fit.y_mm], np.asarray(fit.v_in_mm_s, float), np.asarray(fit.v_out_mm_s, float)])
+    return _positions(p, np.asarray(dt_s, float), ball_radius_mm, 0.0)
+
+
 class _Camera:
     """Pinhole projection in ideal (undistorted) pixels of one calibration."""
 

@@ -192,9 +192,6 @@ def _text(img: np.ndarray, text: str, org: tuple[int, int], size: float, color: 
 
 
 # --------------------------------------------------------------------------- from a measurement
-GRAVITY_MM_S2 = np.array([0.0, 0.0, -9810.0])
-
-
 def has_flight(bounce: Any) -> bool:
     """Whether a measured bounce carries a fitted flight to replay (the ballistic fit's two arcs;
     paper 001's 2D method gives a contact point only)."""
@@ -205,12 +202,10 @@ def flight_samples(bounce: Any, ball_radius_mm: float, before_s: float = 0.6, af
                    n: int = 201) -> tuple[np.ndarray, np.ndarray]:
     """The fitted two-arc flight around the contact, sampled for the replay (no drag): times (ns)
     and ball centres (court mm)."""
+    from appliance.analysis.bounce import flight_positions
+
     dt = np.linspace(-before_s, after_s, n)
-    c = np.array([bounce.x_mm, bounce.y_mm, ball_radius_mm])
-    v_in = np.asarray(bounce.v_in_mm_s, float)
-    v_out = np.asarray(bounce.v_out_mm_s, float)
-    d = dt[:, None]
-    pos = np.where(d < 0, c + v_in * d + 0.5 * GRAVITY_MM_S2 * d * d, c + v_out * d + 0.5 * GRAVITY_MM_S2 * d * d)
+    pos = flight_positions(bounce, dt, ball_radius_mm)
     pos[:, 2] = np.maximum(pos[:, 2], ball_radius_mm)
     return (int(bounce.t_ns) + (dt * 1e9).astype(np.int64)), pos
 
