@@ -275,10 +275,13 @@ def _run_several(args: argparse.Namespace, cfg: Any, court: Any, measured: list[
     with_bounce = [i for i, (m, _) in enumerate(measured) if m.bounce is not None]
     shown = min(with_bounce, key=lambda i: measured[i][0].bounce.sigma_mm) if with_bounce else 0
     m_shown, frames = measured[shown]
+    called = as_called(m_shown, joint, fused)
+    # the call as a bounce: the joint one (its frame the first clip's), or the averaged distance and interval
+    b = joint if joint is not None else called.bounce
     if args.report:
         from appliance.outputs.report import render_report
 
-        render_report(as_called(m_shown, joint, fused), frames, cals[shown], court.line_width_mm, court.contact_radius_mm,
+        render_report(called, frames, cals[shown], court.line_width_mm, court.contact_radius_mm,
                       court.ball_diameter_mm, args.report)
     verdict = fused.verdict if fused is not None else m_shown.verdict
     flight = joint if joint is not None else m_shown.bounce
@@ -290,10 +293,7 @@ def _run_several(args: argparse.Namespace, cfg: Any, court: Any, measured: list[
     if args.json:
         doc: dict[str, Any] = {
             "verdict": verdict,
-            "bounce": None if fused is None else (bounce_json(joint) if joint is not None else
-                                                  dict(bounce_json(m_shown.bounce), distance_to_line_mm=round(fused.distance_to_line_mm, 2),
-                                                       ci95_mm=[round(fused.ci95_mm[0], 2), round(fused.ci95_mm[1], 2)],
-                                                       method=how if how in ("average", "disagree") else m_shown.bounce.method)),
+            "bounce": None if fused is None else dict(bounce_json(b), **({"method": how} if how == "disagree" else {})),
             "bounces": [],
             "reason": fused.reason if fused is not None else m_shown.reason,
             "called_by": fused.cameras if fused is not None else [],
@@ -313,8 +313,6 @@ def _run_several(args: argparse.Namespace, cfg: Any, court: Any, measured: list[
     if fused is None:
         print(f"NO_BOUNCE: no clip shows a bounce ({'; '.join(f'{n}: {m.reason}' for n, (m, _) in zip(names, measured))})")
         return EXIT_OK
-    b = joint if joint is not None else dataclasses.replace(m_shown.bounce, distance_to_line_mm=fused.distance_to_line_mm,
-                                                            ci95_mm=fused.ci95_mm)
     line = _call_line(fused.verdict, b) + f", called by {' + '.join(fused.cameras)}: "
     line += {"joint": "one flight fitted to all their centres", "average": "their calls averaged",
              "disagree": "their calls contradict each other"}.get(how, "one clip")
