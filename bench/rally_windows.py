@@ -23,12 +23,10 @@ import numpy as np
 
 
 def _row(e: dict, cam, cfg, court, det, clip_dir: Path, run: Path) -> str:
-    from appliance.analysis.bounce import BallisticParams
     from appliance.analysis.calibration import load_calibration
     from appliance.analysis.cli_measure import index_exposures
-    from appliance.analysis.measure import DETECTOR_CENTRE_SHARE, _choose_ball, decode_clip, measure_track
-    from appliance.analysis.refine import refine_track
-    from appliance.analysis.tracker import TrackerParams, TrackPoint, candidate_tracks
+    from appliance.analysis.measure import decode_clip, measure_detections, measure_track
+    from appliance.analysis.tracker import TrackPoint
     from appliance.daemon import sim
     from appliance.recording.clip import write_clip
     from appliance.recording.index import read_index
@@ -50,23 +48,19 @@ def _row(e: dict, cam, cfg, court, det, clip_dir: Path, run: Path) -> str:
     live_mm = (live.get("bounce") or {}).get("distance_to_line_mm")
     local = run / Path(cam.calibration).name
     cal = load_calibration(local if local.is_file() else cam.calibration)
-    tracks = candidate_tracks(det.detect(frames), list(t_ns), TrackerParams(image_size=cal.image_size))
-    if not tracks:
-        return f"#{e['id']} {cam.name}: no track (live {live_mm}), truth {truth_mm}"
-    radius_mm = court.ball_diameter_mm / 2
-    ball, _ = _choose_ball(tracks, cal, BallisticParams(ball_radius_mm=radius_mm))
-    K = np.asarray(cal.K, float)
-    ref = refine_track(frames, ball, exposure, float(K[0, 0]), (float(K[0, 2]), float(K[1, 2])),
-                       detector_share=DETECTOR_CENTRE_SHARE)
-    m = measure_track(ref.points, cal, court, "ballistic")
+    # the daemon's steps (track, refinement, fit); the centres the fit saw come back with it
+    m = measure_detections(det.detect(frames), list(t_ns), cal, court, "ballistic", frames=frames, exposure_us=exposure)
+    obs = m.observations
+    if obs is None:
+        return f"#{e['id']} {cam.name}: {m.reason} (live {live_mm}), truth {truth_mm}"
     errs, true_pts = [], []
-    for q in ref.points:
-        ft = world.frame_truth(q.t_ns - t0)
+    for frame, t, (u, v), r in zip(obs.frame, obs.t_ns, obs.uv, obs.radius_px):
+        ft = world.frame_truth(int(t) - t0)
         if ft.center_mm is None:
             continue
         tu = world.camera.silhouette_center_px(np.array([ft.center_mm]), world.config.ball.radius_mm)[0]
-        errs.append((q.u - tu[0], q.v - tu[1]))
-        true_pts.append(TrackPoint(q.frame, q.t_ns, float(tu[0]), float(tu[1]), q.radius_px, 0.9))
+        errs.append((u - tu[0], v - tu[1]))
+        true_pts.append(TrackPoint(int(frame), int(t), float(tu[0]), float(tu[1]), float(r), 0.9))
     oracle = measure_track(true_pts, cal, court, "ballistic")
     er = np.array(errs) if errs else np.zeros((0, 2))
 
