@@ -122,3 +122,50 @@ def test_a_joint_fit_that_breaks_leaves_the_averaged_call(cals, monkeypatch):
 
     monkeypatch.setattr(joint_mod, "fit_joint", broken)
     assert joint_fit(_cameras(views), fused, BALL_R, 0.001, id=4) == (None, "joint_fit_failed: singular matrix")
+
+
+ACROSS = (4500.0, 7500.0, 4500.0)  # a third camera beside the court, looking across the line
+
+
+def test_three_cameras_fit_one_flight_with_two_clock_offsets():
+    """A line watched by three cameras: one flight, an offset for each camera after the first."""
+    eyes = (None, OTHER_END, ACROSS)
+    cams = [true_camera() if e is None else true_camera(e) for e in eyes]
+    shot = Shot(5200.0, -35.0, np.array([12000.0, 1500.0, -5500.0]), np.array([9600.0, 1200.0, 3300.0]))
+    rng = np.random.default_rng(28)
+    views = []
+    for name, cal, eye, off in zip("abc", cams, eyes, (0, 600_000, -400_000)):
+        obs = observe(shot, rng, noise_px=0.0, eye=eye, clock_offset_ns=off)
+        views.append(View(name, obs, cal, fit_bounce(obs, cal, PARAMS)))
+    fit = fit_joint(views, PARAMS)
+    assert abs(fit.distance_to_line_mm - shot.y_mm) < 0.5
+    assert abs(fit.t_ns - 5_000_000_000) < 100_000
+    assert fit.n_in + fit.n_out == sum(len(v.obs) for v in views)
+    # the third camera's clock a frame off is named, the two that agree are not
+    late = [views[0], views[1], dataclasses.replace(views[2], obs=dataclasses.replace(
+        views[2].obs, t_ns=views[2].obs.t_ns + 25_000_000))]
+    with pytest.raises(JointError) as exc:
+        fit_joint(late, PARAMS)
+    assert "camera c's" in str(exc.value)
+
+
+def test_three_noisy_cameras_call_closer_than_two(cals):
+    """Each further camera adds its view of the contact: over shots all three measure, the joint
+    fit of three is at least as close as that of two (same centres for a and b)."""
+    third = calibrated(np.random.default_rng(29), ACROSS)
+    rng = np.random.default_rng(30)
+    e2, e3, inside = [], [], []
+    while len(e3) < 16:
+        shot = random_shot(rng)
+        try:
+            views = _views(shot, rng, cals)
+            obs = observe(shot, rng, noise_px=0.3, eye=ACROSS, clock_offset_ns=300_000)
+            views.append(View("c", obs, third, fit_bounce(obs, third, PARAMS)))
+        except BounceError:
+            continue
+        e2.append(fit_joint(views[:2], PARAMS).distance_to_line_mm - shot.y_mm)
+        f3 = fit_joint(views, PARAMS)
+        e3.append(f3.distance_to_line_mm - shot.y_mm)
+        inside.append(f3.ci95_mm[0] <= shot.y_mm <= f3.ci95_mm[1])
+    assert np.sqrt(np.mean(np.square(e3))) <= np.sqrt(np.mean(np.square(e2)))
+    assert np.mean(inside) >= 0.8
