@@ -17,12 +17,14 @@ def cals():
     return calibrated(np.random.default_rng(21)), calibrated(np.random.default_rng(22), OTHER_END)
 
 
+def _view(name, shot, rng, cal, eye, noise_px=0.3, offset_ns=0):
+    """Camera `name` at `eye` (calibrated as `cal`) measuring the shot alone."""
+    obs = observe(shot, rng, noise_px=noise_px, eye=eye, clock_offset_ns=offset_ns)
+    return View(name, obs, cal, fit_bounce(obs, cal, PARAMS))
+
+
 def _views(shot, rng, cals, noise_px=0.3, offset_ns=0):
-    out = []
-    for name, cal, eye, off in (("a", cals[0], None, 0), ("b", cals[1], OTHER_END, offset_ns)):
-        obs = observe(shot, rng, noise_px=noise_px, eye=eye, clock_offset_ns=off)
-        out.append(View(name, obs, cal, fit_bounce(obs, cal, PARAMS)))
-    return out
+    return [_view("a", shot, rng, cals[0], None, noise_px), _view("b", shot, rng, cals[1], OTHER_END, noise_px, offset_ns)]
 
 
 def test_one_flight_through_both_cameras_beats_averaging_their_calls(cals):
@@ -133,10 +135,7 @@ def test_three_cameras_fit_one_flight_with_two_clock_offsets():
     cams = [true_camera() if e is None else true_camera(e) for e in eyes]
     shot = Shot(5200.0, -35.0, np.array([12000.0, 1500.0, -5500.0]), np.array([9600.0, 1200.0, 3300.0]))
     rng = np.random.default_rng(28)
-    views = []
-    for name, cal, eye, off in zip("abc", cams, eyes, (0, 600_000, -400_000)):
-        obs = observe(shot, rng, noise_px=0.0, eye=eye, clock_offset_ns=off)
-        views.append(View(name, obs, cal, fit_bounce(obs, cal, PARAMS)))
+    views = [_view(n, shot, rng, cal, eye, 0.0, off) for n, cal, eye, off in zip("abc", cams, eyes, (0, 600_000, -400_000))]
     fit = fit_joint(views, PARAMS)
     assert abs(fit.distance_to_line_mm - shot.y_mm) < 0.5
     assert abs(fit.t_ns - 5_000_000_000) < 100_000
@@ -158,9 +157,7 @@ def test_three_noisy_cameras_call_closer_than_two(cals):
     while len(e3) < 16:
         shot = random_shot(rng)
         try:
-            views = _views(shot, rng, cals)
-            obs = observe(shot, rng, noise_px=0.3, eye=ACROSS, clock_offset_ns=300_000)
-            views.append(View("c", obs, third, fit_bounce(obs, third, PARAMS)))
+            views = _views(shot, rng, cals) + [_view("c", shot, rng, third, ACROSS, 0.3, 300_000)]
         except BounceError:
             continue
         e2.append(fit_joint(views[:2], PARAMS).distance_to_line_mm - shot.y_mm)
