@@ -249,7 +249,7 @@ def _run_several(args: argparse.Namespace, cfg: Any, court: Any, measured: list[
                  cals: list[Any], exposures: list[ExposureSource]) -> int:
     """Several cameras' clips of one moment, called together as the daemon calls its cameras."""
     from appliance.analysis.measure import bounce_json
-    from appliance.daemon.fusion import CameraBounce, as_called, fuse, joint_call, joint_fit
+    from appliance.daemon.fusion import CameraBounce, as_called, call_cameras
 
     names = [Path(c).name for c in args.clip]
     notes = [f"{names[i]}: {note}" for i, e in enumerate(exposures) for note in e.notes]
@@ -262,15 +262,11 @@ def _run_several(args: argparse.Namespace, cfg: Any, court: Any, measured: list[
     else:
         notes.append("the clips' frame times cannot be put on one clock (each needs the .idx courtside clip writes "
                      "beside it, all of one boot): their calls are averaged, not fitted as one flight")
-    fused = fuse({n: bounce_json(m.bounce) for n, (m, _) in zip(names, measured) if m.bounce is not None},
-                 court.line_width_mm, court.contact_radius_mm, court.line_touch)
-    joint, refused = None, None
-    if fused is not None and same_clock and (cfg is None or cfg.analysis.joint_fit):
-        sync_s = (cfg.analysis.camera_sync_ms if cfg else 1.0) * 1e-3
-        joint, refused = joint_fit([CameraBounce(n, m, cal) for n, (m, _), cal in zip(names, measured, cals)], fused,
-                                   court.ball_diameter_mm / 2.0, sync_s)
-        if joint is not None:
-            fused = joint_call(joint, fused, court.line_width_mm, court.contact_radius_mm, court.line_touch)
+    joint_on = same_clock and (cfg is None or cfg.analysis.joint_fit)
+    fused, joint, refused = call_cameras([CameraBounce(n, m, cal) for n, (m, _), cal in zip(names, measured, cals)],
+                                         court.line_width_mm, court.contact_radius_mm, court.line_touch,
+                                         court.ball_diameter_mm / 2.0,
+                                         (cfg.analysis.camera_sync_ms if cfg else 1.0) * 1e-3 if joint_on else None)
     # the report and the replay: the most certain clip's frames, with the call as made
     with_bounce = [i for i, (m, _) in enumerate(measured) if m.bounce is not None]
     shown = min(with_bounce, key=lambda i: measured[i][0].bounce.sigma_mm) if with_bounce else 0

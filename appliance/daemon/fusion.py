@@ -109,6 +109,23 @@ def joint_fit(cameras: Sequence[CameraBounce], fused: FusedCall, ball_radius_mm:
         return None, f"joint_fit_failed: {exc}"
 
 
+def call_cameras(cameras: Sequence[CameraBounce], line_width_mm: float, contact_radius_mm: float, line_touch: str,
+                 ball_radius_mm: float, sync_s: float | None, **log_fields: Any) -> tuple[FusedCall | None, Any, str | None]:
+    """The line's call from its cameras' measurements: their bounces fused (fuse), then, given
+    `sync_s` (None: no joint fit), one flight fitted to them all where it holds (joint_fit, joint_call).
+    Returns the call (None: no camera found a bounce), the joint bounce or None, and why not."""
+    from appliance.analysis.measure import bounce_json
+
+    fused = fuse({c.name: bounce_json(c.measurement.bounce) for c in cameras if c.measurement.bounce is not None},
+                 line_width_mm, contact_radius_mm, line_touch)
+    if fused is None or sync_s is None:
+        return fused, None, None
+    joint, refused = joint_fit(cameras, fused, ball_radius_mm, sync_s, **log_fields)
+    if joint is not None:
+        fused = joint_call(joint, fused, line_width_mm, contact_radius_mm, line_touch)
+    return fused, joint, refused
+
+
 def as_called(m: Any, joint: Any, fused: FusedCall | None) -> Any:
     """A camera's measurement carrying the call as announced, for its report: the joint bounce (at
     this camera's frame nearest the contact), or the averaged distance and interval of several

@@ -16,7 +16,7 @@ import numpy as np
 
 from appliance.config import CameraConfig, Config
 from appliance.daemon.analysis_worker import AnalysisJob
-from appliance.daemon.fusion import CameraBounce, as_called, fuse, joint_call, joint_fit
+from appliance.daemon.fusion import CameraBounce, as_called, call_cameras
 from appliance.errors import CourtsideError
 from appliance.log import log_event
 
@@ -229,14 +229,10 @@ def run_job(job: AnalysisJob, cfg: Config) -> Iterator[dict[str, Any]]:
     chosen = best or next((r for r in per_camera if r.get("frames")), per_camera[0])
     out_dir = Path(job.out_dir)
     stem = f"{job.id:06d}"
-    fused = fuse({r["camera"]: r["bounce"] for r in per_camera if r.get("bounce")}, cfg.court.line_width_mm,
-                 cfg.court.contact_radius_mm, cfg.court.line_touch)
-    joint, joint_refused = None, None
-    if fused is not None and cfg.analysis.joint_fit:
-        joint, joint_refused = joint_fit([CameraBounce(r["camera"], r["_m"], r["_cal"]) for r in per_camera if r.get("_m") is not None],
-                                         fused, cfg.court.ball_diameter_mm / 2.0, cfg.analysis.camera_sync_ms * 1e-3, id=job.id)
-    if joint is not None:
-        fused = joint_call(joint, fused, cfg.court.line_width_mm, cfg.court.contact_radius_mm, cfg.court.line_touch)
+    fused, joint, joint_refused = call_cameras(
+        [CameraBounce(r["camera"], r["_m"], r["_cal"]) for r in per_camera if r.get("_m") is not None],
+        cfg.court.line_width_mm, cfg.court.contact_radius_mm, cfg.court.line_touch, cfg.court.ball_diameter_mm / 2.0,
+        cfg.analysis.camera_sync_ms * 1e-3 if cfg.analysis.joint_fit else None, id=job.id)
     result: dict[str, Any] = {
         "verdict": fused.verdict if fused else chosen.get("verdict"),
         "camera": chosen.get("camera"),  # the most certain camera: its report and trajectory are shown

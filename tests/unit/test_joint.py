@@ -77,7 +77,7 @@ def _cameras(views):
 
 
 def test_the_daemon_calls_two_cameras_from_their_joint_flight_and_says_why_not(cals):
-    from appliance.daemon.fusion import as_called, joint_call, joint_fit
+    from appliance.daemon.fusion import as_called, call_cameras, joint_call, joint_fit
 
     shot = Shot(5200.0, 30.0, np.array([12000.0, 1500.0, -5500.0]), np.array([9600.0, 1200.0, 3300.0]))
     views = _views(shot, np.random.default_rng(26), cals)
@@ -88,6 +88,10 @@ def test_the_daemon_calls_two_cameras_from_their_joint_flight_and_says_why_not(c
     call = joint_call(joint, fused, 50.0, 12.0, "in")
     assert call.distance_to_line_mm == joint.distance_to_line_mm and call.cameras == fused.cameras
     assert call.per_camera == fused.per_camera  # each camera's own distance stays in the event
+    # the daemon's and the CLI's one step: fuse, then the joint fit where it is on
+    again, joint_again, why_not = call_cameras(cams, 50.0, 12.0, "in", BALL_R, 0.001)
+    assert again == call and why_not is None and joint_again.ci95_mm == joint.ci95_mm
+    assert call_cameras(cams, 50.0, 12.0, "in", BALL_R, None) == (fused, None, None)  # analysis.joint_fit = false
     assert abs(joint.distance_to_line_mm - shot.y_mm) < 15.0
     # the report shows the call as announced, on the shown camera's frame nearest the contact
     b_cam = cams[1].measurement
