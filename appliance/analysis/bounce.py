@@ -27,7 +27,7 @@ from __future__ import annotations
 import logging
 import math
 from dataclasses import dataclass, field
-from typing import Sequence
+from typing import Callable, Sequence
 
 import numpy as np
 from scipy.optimize import least_squares
@@ -479,13 +479,8 @@ def _uncertainty(
     def res(q: np.ndarray) -> np.ndarray:
         return _residuals(q, cam, u, t, r_mm, kd, w)
 
-    steps = np.array([1e-5, 0.05, 0.05, 0.5, 0.5, 0.5, 0.5, 0.5, 0.5])
-    J = np.column_stack([(res(p + e) - res(p - e)) / (2 * e[i]) for i, e in enumerate(np.diag(steps))])
-    JtJ = J.T @ J
-    try:
-        JtJ_inv = np.linalg.inv(JtJ)
-    except np.linalg.LinAlgError:
-        JtJ_inv = np.linalg.pinv(JtJ)
+    J = central_jacobian(res, p, FLIGHT_STEPS)
+    JtJ_inv = inverse(J.T @ J)
     m = J.shape[0]
     dof = max(m - len(p), 1)
     r0 = res(p)
@@ -510,6 +505,22 @@ def _uncertainty(
     g = dp_dc[2]
     sig_cal = math.sqrt(max(float(g @ cal.param_cov @ g), 0.0))
     return sig_fit, sig_cal
+
+
+FLIGHT_STEPS = np.array([1e-5, 0.05, 0.05, 0.5, 0.5, 0.5, 0.5, 0.5, 0.5])  # t_c s, x y mm, v_in v_out mm/s
+
+
+def central_jacobian(res: Callable[[np.ndarray], np.ndarray], p: np.ndarray, steps: np.ndarray) -> np.ndarray:
+    """The Jacobian of `res` at `p` by central differences of the given steps, one per parameter."""
+    return np.column_stack([(res(p + e) - res(p - e)) / (2 * e[i]) for i, e in enumerate(np.diag(steps))])
+
+
+def inverse(A: np.ndarray) -> np.ndarray:
+    """A's inverse, or its pseudo-inverse where A is singular (a parameter the data do not fix)."""
+    try:
+        return np.linalg.inv(A)
+    except np.linalg.LinAlgError:
+        return np.linalg.pinv(A)
 
 
 def _correlation_inflation(r: np.ndarray, dt: np.ndarray) -> float:

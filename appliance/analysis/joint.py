@@ -36,8 +36,8 @@ import numpy as np
 from scipy.optimize import least_squares
 
 from appliance.analysis.bounce import (
-    Z95, BallisticParams, BounceError, BounceFit, Observations, _Camera, _correlation_inflation, _frame_dt_s,
-    _residuals, _unphysical, _window,
+    FLIGHT_STEPS, Z95, BallisticParams, BounceError, BounceFit, Observations, _cal_residuals, _correlation_inflation,
+    _frame_dt_s, _unphysical, _window, central_jacobian, inverse,
 )
 from appliance.analysis.calibration import Calibration
 from appliance.log import log_event
@@ -78,7 +78,7 @@ class _Part:
 
     def residuals(self, p9: np.ndarray, offset_s: float, z: np.ndarray, r_mm: float, kd: float) -> np.ndarray:
         cal = self.cal if not len(z) else self.cal.with_params(self.c0 + self.basis @ z)
-        return _residuals(p9, _Camera(cal), cal.undistort_px(self.uv_obs), self.t_s + offset_s, r_mm, kd, self.w) / self.scale_px
+        return _cal_residuals(p9, cal, self.uv_obs, self.t_s + offset_s, r_mm, kd, self.w) / self.scale_px
 
 
 def _calibration_basis(cal: Calibration) -> np.ndarray:
@@ -200,16 +200,12 @@ def _uncertainty(p: np.ndarray, lay: _Layout, r_mm: float, kd: float, sync_s: fl
         return lay.stack(q, r_mm, kd, sync_s)
 
     steps = np.full(lay.size, 1e-3)
-    steps[:9] = [1e-5, 0.05, 0.05, 0.5, 0.5, 0.5, 0.5, 0.5, 0.5]
+    steps[:9] = FLIGHT_STEPS
     steps[9:9 + lay.n_off] = 1e-5
-    J = np.column_stack([(res(p + e) - res(p - e)) / (2 * steps[i]) for i, e in enumerate(np.diag(steps))])
+    J = central_jacobian(res, p, steps)
 
     def var_y(cols: int) -> float:
-        A = J[:, :cols].T @ J[:, :cols]
-        try:
-            return float(np.linalg.inv(A)[2, 2])
-        except np.linalg.LinAlgError:
-            return float(np.linalg.pinv(A)[2, 2])
+        return float(inverse(J[:, :cols].T @ J[:, :cols])[2, 2])
 
     held = var_y(9 + lay.n_off)
     free = var_y(lay.size)
