@@ -23,6 +23,7 @@ joint fit's gain is more than the shots' noise. Figures go to stdout and to docs
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import multiprocessing as mp
 import time
 from dataclasses import dataclass, field
@@ -51,11 +52,10 @@ class Shot:
 def run_shot(job: tuple[int, int, int, int]) -> Shot | None:
     seed, k, width, height = job
     import bench.accuracy as A
-    from appliance.analysis.bounce import BallisticParams, BounceError
     from appliance.analysis.detector import BallDetector
-    from appliance.analysis.joint import View, fit_joint
-    from appliance.analysis.measure import CourtGeometry, bounce_json, measure_frames
-    from appliance.daemon.fusion import fuse
+    from appliance.analysis.joint import SYNC_S
+    from appliance.analysis.measure import CourtGeometry, measure_frames
+    from appliance.daemon.fusion import CameraBounce, call_cameras
     from hw_mocks.presets import make_world
     from hw_mocks.render import render_frames
 
@@ -70,7 +70,7 @@ def run_shot(job: tuple[int, int, int, int]) -> Shot | None:
     period_ns = int(round(1e9 / cfg.fps))
     phase = np.random.default_rng([seed, k, 5])
     detector = BallDetector()
-    views = []
+    cams = []
     out = Shot(seed, k, truth.distance_to_line_mm, truth.x_mm)
     for n, world in worlds.items():
         cal = A.calibrate_case(world, np.random.default_rng([seed, k, ord(n)]))
@@ -84,19 +84,14 @@ def run_shot(job: tuple[int, int, int, int]) -> Shot | None:
             continue
         b = min(near, key=lambda q: abs(q.t_ns - truth.t_ns))
         out.calls[n] = (b.distance_to_line_mm, b.ci95_mm[0], b.ci95_mm[1])
-        views.append(View(n, m.observations, cal, b))
-    if len(views) == 2:
-        avg = fuse({v.name: bounce_json(v.fit) for v in views}, LINE_WIDTH_MM, CONTACT_RADIUS_MM, LINE_TOUCH)
+        cams.append(CameraBounce(n, dataclasses.replace(m, bounce=b), cal))
+    if len(cams) == 2:  # the daemon's two ways: analysis.joint_fit false (the average), and true
+        court_args = (LINE_WIDTH_MM, CONTACT_RADIUS_MM, LINE_TOUCH, cfg.ball.radius_mm)
+        avg, _, _ = call_cameras(cams, *court_args, None)
+        joint, _, refused = call_cameras(cams, *court_args, SYNC_S)
         out.calls["average"] = (avg.distance_to_line_mm, avg.ci95_mm[0], avg.ci95_mm[1])
-        out.calls["joint"] = out.calls["average"]  # the daemon's fallback
-        if avg.reason is None:
-            try:
-                j = fit_joint(views, BallisticParams(ball_radius_mm=cfg.ball.radius_mm))
-                out.calls["joint"] = (j.distance_to_line_mm, j.ci95_mm[0], j.ci95_mm[1])
-            except BounceError as exc:
-                out.joint_refused = exc.reason
-        else:
-            out.joint_refused = "cameras_contradict"
+        out.calls["joint"] = (joint.distance_to_line_mm, joint.ci95_mm[0], joint.ci95_mm[1])
+        out.joint_refused = refused.split(":")[0] if refused else None
     return out
 
 
