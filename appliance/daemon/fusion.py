@@ -2,9 +2,11 @@
 
 Cameras that agree (their 95 % intervals overlap) are combined by inverse-variance weighting, which
 narrows the interval; where the daemon could fit one flight to all their centres
-(analysis.joint_fit), that fit makes the call instead (joint_call). Cameras that contradict each other (disjoint intervals: at least one of them
-is wrong, and nothing here says which) give no confident call: TOO_CLOSE_TO_CALL over the hull of
-their intervals, with the reason — a wrong IN/OUT is worse than sending it to the umpire.
+(analysis.joint_fit), that fit makes the call instead (joint_call; call_cameras takes both steps,
+for the daemon, `courtside measure` of several clips and the bench). Cameras that contradict each
+other (disjoint intervals: at least one of them is wrong, and nothing here says which) give no
+confident call: TOO_CLOSE_TO_CALL over the hull of their intervals, with the reason — a wrong
+IN/OUT is worse than sending it to the umpire.
 """
 
 from __future__ import annotations
