@@ -26,6 +26,11 @@ N_EVAL = int(os.environ.get("BENCH_DETECTOR_CLIPS", "40"))
 N_REFINE = int(os.environ.get("BENCH_REFINE_CLIPS", "12"))
 N_SPLIT = int(os.environ.get("BENCH_SPLIT_FRAMES", "30"))  # render_clip spans at most 0.6 s (30 frames at 50 fps)
 REFINE_HALF_WINDOW = 6  # frames each side of the bounce (the window measure may pass to refine_track)
+# The goal's "unblurred frames": at the begira preset's 1/500 s the ball moves 1-4 px and more in
+# the exposure, so hardly a held-out frame is unblurred (6 of 394). Paper 001's set-up at 1/4000 s
+# in light 8x as bright (sunlight; the court as grey as at 1/500 s, the same 6 dB) gives ~380 such
+# frames: the figure the goal names, on enough frames to mean something.
+SHORT_SHUTTER = {"exposure_us": 250.0, "gain_db": 6.0, "lighting": 8 * 52.5}  # the preset's light: 45..60
 
 
 def _speed(det: BallDetector) -> tuple[float, float]:
@@ -115,12 +120,16 @@ def main() -> None:
     print(f"tracked-point refinement (refine_track) on {N_REFINE} held-out begira clips of 30 frames, H.264 at the"
           " recorder's settings; before = detector centres, after = the sphere fit, blended = what the measurement uses; goal <= 0.3 px")
     print(format_refine_report(rep) + "\n")
+    rep = evaluate_refinement(det, range(EVAL_SEED0, EVAL_SEED0 + N_REFINE), world_options=SHORT_SHUTTER)
+    print(f"the same at 1/4000 s in bright light (begira, {SHORT_SHUTTER}): nearly every frame unblurred; goal <= 0.3 px")
+    print(format_refine_report(rep) + "\n")
     ours_ms, dense_ms = _speed(det)
     print(f"detector: {ours_ms:.2f} ms per 720p frame (1 thread); dense CNN over the frame {dense_ms:.1f} ms; ratio {dense_ms / ours_ms:.1f}x")
     for preset, options, label in (
         ("begira", None, "paper 001's set-up (begira preset, H.264 half the time)"),
         ("rally", {"camera": "b", "width": 640, "height": 360},
          "the demo's and e2e's mock camera b (rally preset, 640x360: 1.5-3 px balls)"),
+        ("begira", SHORT_SHUTTER, "paper 001's set-up at 1/4000 s in bright light (the goal's unblurred frames)"),
         (None, None, "wide random scenes (training distribution, harder: small far balls, high gain)"),
     ):
         rep = evaluate(det, range(EVAL_SEED0, EVAL_SEED0 + N_EVAL), preset=preset, world_options=options)

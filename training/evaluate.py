@@ -171,10 +171,12 @@ class RefineReport:
 
 
 def evaluate_refinement(detector: BallDetector, seeds: Iterable[int], n_frames: int = 30,
-                        preset: str = "begira", tol_px: float = 4.0) -> RefineReport:
+                        preset: str = "begira", tol_px: float = 4.0,
+                        world_options: dict[str, object] | None = None) -> RefineReport:
     """Detect → track → refine_track on clips round-tripped at the recorder's encoder settings;
     errors of the tracked points before (detector centres) and after refinement. Points farther
-    than tol_px from the truth are another object (not a centre error) and are left out of both."""
+    than tol_px from the truth are another object (not a centre error) and are left out of both.
+    `world_options`: make_world keywords, as for evaluate (e.g. a shorter shutter)."""
     import time
 
     from appliance.analysis.refine import refine_track
@@ -189,7 +191,8 @@ def evaluate_refinement(detector: BallDetector, seeds: Iterable[int], n_frames: 
     blended = {k: CentreErrors() for k in keys}
     spent, n_pts = 0.0, 0
     for s in seeds:
-        clip = render_clip(int(s), n_frames=n_frames, h264_share=1.0, preset=preset, encoder=recorder_x264_options())
+        clip = render_clip(int(s), n_frames=n_frames, h264_share=1.0, preset=preset, encoder=recorder_x264_options(),
+                           world_options=world_options)
         t_ns = [int(round(k * 1e9 / 50.0)) for k in range(len(clip.frames))]
         track = track_ball(detector.detect(clip.frames), t_ns)
         if track is None:
