@@ -28,6 +28,7 @@ if TYPE_CHECKING:  # the tracker imports the detector, which imports this module
 
 log = logging.getLogger("courtside.analysis.refine")
 
+NEAR_MARGIN_PX = 0.75  # _sphere_basis_many evaluates the pixels within this of a swept outline
 BACKGROUND_OFFSETS = (-4, -2, 2, 4)  # far enough that a moving ball has left its own footprint
 
 
@@ -321,8 +322,10 @@ def _sphere_basis_many(xs: np.ndarray, ys: np.ndarray, u: np.ndarray, v: np.ndar
     t = np.clip((px * bu[:, None] + py * bv[:, None]) / np.where(moving, blen2, 1.0)[:, None], -0.5, 0.5)
     t = np.where(moving[:, None], t, 0.0)
     px, py = px - t * bu[:, None], py - t * bv[:, None]
-    # coverage is zero beyond ~0.5 px outside the outline: what no sphere reaches is zero in all terms
-    near = (px * px + py * py <= ((a + 2.0) ** 2)[:, None]).any(axis=0)
+    # A pixel ≥ 0.5 px beyond the outline has zero coverage (its first-order distance, which the
+    # coverage uses, is at least the Euclidean one beyond the long semi-axis): what no sphere
+    # reaches is zero in all terms. 0.75 px keeps a margin over that bound.
+    near = (px * px + py * py <= ((a + NEAR_MARGIN_PX) ** 2)[:, None]).any(axis=0)
 
     every = bool(near.all())
     x_in, y_in = (xs, ys) if every else (xs[near], ys[near])
