@@ -171,6 +171,23 @@ class CaseJob:
     refine: bool = True  # refine_track on the ballistic method's track
     half_window: int | None = None  # refine only this many frames around the bounce
     crf: int | None = None  # the recorder's CRF instead of its default
+    exposure_us: float | None = None  # another shutter than the preset's 1/500 s ...
+    light: str = "gain"  # ... with the court kept as grey: "gain" raises the gain, "bright" the light
+
+
+def shutter_overrides(world: Any, exposure_us: float, light: str) -> dict[str, float]:
+    """make_world overrides for another shutter, the court's grey level kept as it is at the
+    preset's: by the gain (the same floodlights, more sensor noise) or by the light (brighter
+    sun, the same gain)."""
+    if exposure_us <= 0:
+        raise ValueError(f"exposure_us={exposure_us}: give a positive shutter time")
+    cfg = world.config
+    ratio = float(cfg.exposure_us) / float(exposure_us)
+    if light == "gain":
+        return {"exposure_us": float(exposure_us), "gain_db": float(cfg.gain_db) + 20.0 * float(np.log10(ratio))}
+    if light == "bright":
+        return {"exposure_us": float(exposure_us), "lighting": float(cfg.lighting) * ratio}
+    raise ValueError(f"light={light!r}: use gain or bright")
 
 
 def run_case(job: CaseJob) -> CaseResult:
@@ -183,6 +200,9 @@ def run_case(job: CaseJob) -> CaseResult:
     rng = np.random.default_rng([seed, 0xACC])
     players = int(seed % 2)
     world = make_world("begira", seed, players=players, seen_s=SEEN_S)
+    if job.exposure_us is not None:  # the same shot and scene, another shutter
+        world = make_world("begira", seed, players=players, seen_s=SEEN_S,
+                           **shutter_overrides(world, job.exposure_us, job.light))
     cfg = world.config
     truth = world.bounces()[0]
     cam = world.camera
@@ -260,10 +280,10 @@ def _fmt(v: float, w: int = 7, d: int = 2) -> str:
     return f"{'miss':>{w}s}" if v >= MISS_MM else f"{v:{w}.{d}f}"
 
 
-def report(cases: list[CaseResult]) -> str:
+def report(cases: list[CaseResult], shutter: str = "1/500 s") -> str:
     lines: list[str] = []
     p = lines.append
-    p(f"{len(cases)} bounces (begira preset, 720p50, 1/500 s; marks and board corners clicked with {CLICK_NOISE_PX} px noise); errors in mm")
+    p(f"{len(cases)} bounces (begira preset, 720p50, {shutter}; marks and board corners clicked with {CLICK_NOISE_PX} px noise); errors in mm")
     p("mean/median over the bounces measured; P80/P95/max and <5/<10 mm over all, a miss counting as > 10 mm")
     p(f"{'band':10s}{'method':>10s}{'n':>5s}{'miss':>5s}{'mean':>7s}{'median':>7s}{'P80':>7s}{'P95':>7s}{'max':>7s}"
       f"{'<5mm':>7s}{'<10mm':>7s}{'CI95cov':>8s}{'right':>7s}{'close':>6s}{'WRONG':>6s}")
@@ -314,10 +334,15 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--out", help="also write the figures to this file")
     ap.add_argument("--no-doc", action="store_true", help="do not update docs/benchmarks.md")
     ap.add_argument("--cases", help="write one JSON line per bounce (truth, estimates, intervals) here")
+    ap.add_argument("--shutter-us", type=float, default=None,
+                    help="another shutter than the preset's 2000 us (1/500 s), the court kept as grey (see --light)")
+    ap.add_argument("--light", choices=("gain", "bright"), default="gain",
+                    help="with --shutter-us: raise the gain (the same floodlights; default) or the light (sunlight)")
     a = ap.parse_args(argv)
     n = 20 if a.quick else a.bounces
     seeds = [int(x) for x in a.seeds.split(",")] if a.seeds else [a.seed + i for i in range(n)]
-    jobs = [CaseJob(s, a.centres, not a.no_encode, not a.no_refine_track, a.refine_half_window, a.crf) for s in seeds]
+    jobs = [CaseJob(s, a.centres, not a.no_encode, not a.no_refine_track, a.refine_half_window, a.crf, a.shutter_us, a.light)
+            for s in seeds]
     t0 = time.perf_counter()
     import logging
 
@@ -334,7 +359,9 @@ def main(argv: list[str] | None = None) -> int:
             for c in cases:
                 f.write(json.dumps({"seed": c.seed, "distance_from_camera_mm": round(c.distance_from_camera_mm), "truth_mm": c.truth_mm,
                                     "players": c.players, "results": c.results}) + "\n")
-    text = report(cases)
+    shutter = "1/500 s" if a.shutter_us is None else (
+        f"1/{1e6 / a.shutter_us:.0f} s, the court as grey as at 1/500 s by " + ("the gain" if a.light == "gain" else "brighter light"))
+    text = report(cases, shutter)
     refined = "" if a.no_refine_track or a.centres != "detector" else (
         " + refine_track" + (f" ±{a.refine_half_window} frames" if a.refine_half_window is not None else "") + " (ballistic)")
     text += (f"\ncentres: {a.centres}{refined}; H.264: {'no' if a.no_encode or a.centres != 'detector' else ('the recorder defaults' if a.crf is None else f'the recorder defaults at CRF {a.crf}')}; "
@@ -347,7 +374,10 @@ def main(argv: list[str] | None = None) -> int:
     if not a.no_doc and len(seeds) >= 200:  # only full runs are kept in the docs
         from bench.run_all import update_doc
 
-        update_doc("accuracy" if a.centres == "detector" else "accuracy_oracle", text)
+        name = "accuracy" if a.centres == "detector" else "accuracy_oracle"
+        if a.shutter_us is not None:  # beside the preset's figures, not over them
+            name += f"_shutter_{a.shutter_us:.0f}us_{a.light}"
+        update_doc(name, text)
     return 0
 
 
