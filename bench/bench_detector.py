@@ -28,7 +28,7 @@ N_SPLIT = int(os.environ.get("BENCH_SPLIT_FRAMES", "30"))  # render_clip spans a
 REFINE_HALF_WINDOW = 6  # frames each side of the bounce (the window measure may pass to refine_track)
 # The goal's "unblurred frames": at the begira preset's 1/500 s the ball moves 1-4 px and more in
 # the exposure, so hardly a held-out frame is unblurred (6 of 394). Paper 001's set-up at 1/4000 s
-# in light 8x as bright (sunlight; the court as grey as at 1/500 s, the same 6 dB) gives ~380 such
+# in light 8x as bright (sunlight; the court about as grey as at 1/500 s, the same 6 dB) gives ~380 such
 # frames: the figure the goal names, on enough frames to mean something.
 SHORT_SHUTTER = {"exposure_us": 250.0, "gain_db": 6.0, "lighting": 8 * 52.5}  # the preset's light: 45..60
 
