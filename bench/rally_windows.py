@@ -25,7 +25,8 @@ import numpy as np
 def _row(e: dict, cam, cfg, court, det, clip_dir: Path, run: Path) -> str:
     from appliance.analysis.calibration import load_calibration
     from appliance.analysis.cli_measure import index_exposures
-    from appliance.analysis.measure import decode_clip, measure_detections, measure_track
+    from appliance.analysis.measure import decode_clip, measure_track
+    from appliance.daemon.pipeline import measure_window
     from appliance.analysis.tracker import TrackPoint
     from appliance.daemon import sim
     from appliance.recording.clip import write_clip
@@ -48,8 +49,9 @@ def _row(e: dict, cam, cfg, court, det, clip_dir: Path, run: Path) -> str:
     live_mm = (live.get("bounce") or {}).get("distance_to_line_mm")
     local = run / Path(cam.calibration).name
     cal = load_calibration(local if local.is_file() else cam.calibration)
-    # the daemon's steps (track, refinement, fit); the centres the fit saw come back with it
-    m = measure_detections(det.detect(frames), list(t_ns), cal, court, "ballistic", frames=frames, exposure_us=exposure)
+    # the daemon's steps (track, refinement, fit, the call on the last bounce before the press);
+    # the centres the fit saw come back with it
+    m = measure_window(frames, list(t_ns), exposure, cal, court, "ballistic", det, int(e["t_trigger_ns"]), {})
     obs = m.observations
     if obs is None:
         return f"#{e['id']} {cam.name}: {m.reason} (live {live_mm}), truth {truth_mm}"
@@ -62,6 +64,10 @@ def _row(e: dict, cam, cfg, court, det, clip_dir: Path, run: Path) -> str:
         errs.append((u - tu[0], v - tu[1]))
         true_pts.append(TrackPoint(int(frame), int(t), float(tu[0]), float(tu[1]), float(r), 0.9))
     oracle = measure_track(true_pts, cal, court, "ballistic")
+    # its bounce nearest the measured one: on clean centres a later split (the ball leaving the
+    # view, the rally's next contact) can pass for a confident bounce where the noisy one did not
+    near_t = m.bounce.t_ns if m.bounce else (truth[0].t_ns if truth else None)
+    o_b = min(oracle.bounces, key=lambda q: abs(q.t_ns - near_t)) if oracle.bounces and near_t is not None else oracle.bounce
     er = np.array(errs) if errs else np.zeros((0, 2))
 
     def mm(x) -> str:
@@ -71,7 +77,7 @@ def _row(e: dict, cam, cfg, court, det, clip_dir: Path, run: Path) -> str:
     ci = f"[{b.ci95_mm[0]:+.0f}, {b.ci95_mm[1]:+.0f}]" if b else ""
     sides = f"in {b.n_in} out {b.n_out}" if b else ""
     return (f"#{e['id']:<3d} {cam.name}  truth {mm(truth_mm)}  live {mm(live_mm)}  again {mm(b.distance_to_line_mm if b else None)} "
-            f"{ci:14s} {sides:13s} true centres {mm(oracle.bounce.distance_to_line_mm if oracle.bounce else None)}  "
+            f"{ci:14s} {sides:13s} true centres {mm(o_b.distance_to_line_mm if o_b else None)}  "
             f"centres: {len(er)} pts, RMS {np.sqrt((er ** 2).sum(1).mean()) if len(er) else float('nan'):.2f} px, "
             f"mean ({er[:, 0].mean() if len(er) else float('nan'):+.2f}, {er[:, 1].mean() if len(er) else float('nan'):+.2f}) px")
 
