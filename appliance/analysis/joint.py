@@ -15,9 +15,9 @@ The cameras' frame clocks need not agree exactly: each further camera gets a tim
 prior (`sync_s`, the installer's figure of how far the clocks may be apart). The flight seen twice
 determines the offset well, so an offset far beyond the prior is fitted, not hidden, and then
 refused (JointError): something is wrong with that camera's times. Each camera's calibration may
-move within its own uncertainty (its parameter covariance), because two calibrations made from
-clicked marks never agree exactly, and a flight that must satisfy both would otherwise be bent by
-their disagreement. A camera whose residuals still grow well past its own fit's is refused too;
+move within twice its own uncertainty (its parameter covariance; CAL_PRIOR_SCALE), because two
+calibrations made from clicked marks never agree exactly, and a flight that must satisfy both
+would otherwise be bent by their disagreement. A camera whose residuals still grow well past its own fit's is refused too;
 the daemon then falls back to averaging the separate calls.
 
 Each camera's own fit (bounce.fit_bounce) provides the start, its window and rejected points, and
@@ -48,6 +48,12 @@ SYNC_S = 0.001  # default prior on a camera's clock offset from the first one
 MAX_RMS_GROWTH = 1.5  # a camera's residuals may grow this much (plus RMS_SLACK_PX) over its own fit's
 RMS_SLACK_PX = 0.3
 MAX_OFFSET_SYNCS = 4.0  # a fitted clock offset beyond this many sync_s is not believed
+# How far each calibration may move, in its own standard deviations (its parameter covariance from
+# the marks). That covariance understates how far two calibrations from clicked marks and a lab
+# board disagree. On the two-camera rally bench, twice it gave mean 3.78 -> 3.65 mm on the dev shots
+# and 3.30 -> 3.16 mm held out (gain +0.14, bootstrap +0.03..+0.26); the intervals are 4 % wider,
+# with no more TOO_CLOSE_TO_CALL. 0.5x and none were worse; 3x and 4x no better.
+CAL_PRIOR_SCALE = 2.0
 
 
 class JointError(BounceError):
@@ -82,12 +88,13 @@ class _Part:
 
 
 def _calibration_basis(cal: Calibration) -> np.ndarray:
-    """Columns: the calibration's principal directions of uncertainty, each one standard deviation long."""
+    """Columns: the calibration's principal directions of uncertainty, each CAL_PRIOR_SCALE standard
+    deviations long (a unit move costs as much as one unit of a camera's residual)."""
     if cal.param_cov is None:
         return np.zeros((len(cal.params()), 0))
     lam, vec = np.linalg.eigh(np.asarray(cal.param_cov, float))
     ok = lam > 1e-12 * max(float(lam.max()), 1e-30)
-    return vec[:, ok] * np.sqrt(lam[ok])
+    return vec[:, ok] * (CAL_PRIOR_SCALE * np.sqrt(lam[ok]))
 
 
 def _part(v: View, t0_ns: int, params: BallisticParams) -> _Part:
