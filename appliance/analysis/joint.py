@@ -8,8 +8,8 @@ both cameras' centres constrains it from both viewpoints; averaging the two sepa
 (daemon.fusion) cannot, because each call keeps its own wrong contact time and depth. On the
 rally preset's two end-of-stretch cameras the linearised standard deviation of the distance drops
 by a quarter to a half against the inverse-variance average of the two calls; measured on rendered
-shots (bench.accuracy_pair, 640x360) the mean error dropped by 14 % (3.86 -> 3.30 mm) and the
-largest by 40 %.
+shots (bench.accuracy_pair, 640x360) the mean error dropped by 18 % (3.86 -> 3.16 mm) and the
+largest by 35 % (24.4 -> 15.8 mm).
 
 The cameras' frame clocks need not agree exactly: each further camera gets a time offset with a
 prior (`sync_s`, the installer's figure of how far the clocks may be apart). The flight seen twice
