@@ -23,6 +23,7 @@ frames where the ball is in view and not hidden, plus S px noise per axis, go st
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import io
 import multiprocessing as mp
 import sys
@@ -176,7 +177,7 @@ class CaseJob:
 
 
 def shutter_overrides(world: Any, exposure_us: float, light: str) -> dict[str, float]:
-    """make_world overrides for another shutter, the court's grey level kept as it is at the
+    """SceneConfig fields (make_world keywords) for another shutter, the court's grey level kept as at the
     preset's: by the gain (the same floodlights, more sensor noise) or by the light (brighter
     sun, the same gain)."""
     if exposure_us <= 0:
@@ -195,14 +196,14 @@ def run_case(job: CaseJob) -> CaseResult:
     from appliance.analysis.measure import CourtGeometry, measure_frames, measure_track
     from appliance.analysis.verdict import decide
     from hw_mocks.presets import make_world
+    from hw_mocks.scene import CourtWorld
 
     t_start = time.perf_counter()
     rng = np.random.default_rng([seed, 0xACC])
     players = int(seed % 2)
     world = make_world("begira", seed, players=players, seen_s=SEEN_S)
     if job.exposure_us is not None:  # the same shot and scene, another shutter
-        world = make_world("begira", seed, players=players, seen_s=SEEN_S,
-                           **shutter_overrides(world, job.exposure_us, job.light))
+        world = CourtWorld(dataclasses.replace(world.config, **shutter_overrides(world, job.exposure_us, job.light)))
     cfg = world.config
     truth = world.bounces()[0]
     cam = world.camera
