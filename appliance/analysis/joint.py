@@ -17,8 +17,8 @@ determines the offset well, so an offset far beyond the prior is fitted, not hid
 refused (JointError): something is wrong with that camera's times. Each camera's calibration may
 move within twice its own uncertainty (its parameter covariance; CAL_PRIOR_SCALE), because two
 calibrations made from clicked marks never agree exactly, and a flight that must satisfy both
-would otherwise be bent by their disagreement. A camera whose residuals still grow well past its own fit's is refused too;
-the daemon then falls back to averaging the separate calls.
+would otherwise be bent by their disagreement. A camera whose residuals still grow well past its
+own fit's is refused too; the daemon then falls back to averaging the separate calls.
 
 Each camera's own fit (bounce.fit_bounce) provides the start, its window and rejected points, and
 its residual scale: a camera's residuals count in units of its own rms, so the less precise camera
