@@ -63,6 +63,7 @@ class CameraConfig:
     pixel_format: str = _f("auto", "pixel format", choices=("auto", "GREY", "YUYV", "UYVY", "NV12", "MJPG", "Mono8"))
     field_split: bool = _f(False, "split interlaced frames into fields (1080i50 → 50 fields/s)")
     packet_size: int = _f(1500, "GigE Vision packet size in bytes", minimum=576, maximum=9000)
+    heartbeat_timeout_ms: int = _f(0, "GigE Vision only: how long the camera waits for the box's heartbeat before it drops the box and stops streaming (0: the camera's own, usually 3000)", minimum=0, maximum=600_000)
     trigger_mode: str = _f("free", "acquisition trigger", choices=("free", "software", "line0"))
     line: str = _f("main", "which court line this camera watches")
     calibration: str = _f("", "calibration file written by `courtside calibrate` (empty: not calibrated)")

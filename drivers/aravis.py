@@ -60,6 +60,7 @@ STREAM_INFOS = (
     "n_error_packets", "n_resend_requests", "n_resent_packets", "n_transferred_bytes",
 )
 _EXTRA_REFRESH_NS = 500_000_000
+GVBS_HEARTBEAT_TIMEOUT = 0x0938  # GigE Vision bootstrap register: heartbeat timeout in ms
 _POP_SLICE_S = 0.05  # read() wakes this often to notice control-lost and queued control calls
 
 
@@ -178,16 +179,22 @@ class AravisCamera(Camera):
         packet_resend: bool = True,
         timestamp_at: str = "start",
         probe_interval_s: float = 0.25,
+        heartbeat_timeout_ms: int = 0,
     ) -> None:
         """`address`: IP address (GigE Vision) or Aravis device id; width/height 0 keep the
         camera's; None leaves a control as the camera has it. `socket_buffer_bytes` 0 lets
         Aravis size the receive buffer. `probe_interval_s`: with no frame for that long, a GVCP
-        read checks the camera is still there."""
+        read checks the camera is still there. `heartbeat_timeout_ms` (GigE Vision): how long the
+        camera waits for our heartbeat before it drops us and stops streaming; 0 keeps the
+        camera's own (usually 3000). Raise it where the host may stall for seconds."""
         super().__init__(name)
         if trigger_mode not in TRIGGER_MODES:
             raise CameraError(f"unknown trigger mode {trigger_mode!r}", hint=f"use one of {', '.join(TRIGGER_MODES)}")
         if timestamp_at not in TIMESTAMP_AT:
             raise CameraError(f"unknown timestamp_at {timestamp_at!r}", hint=f"use one of {', '.join(TIMESTAMP_AT)}")
+        if heartbeat_timeout_ms < 0:
+            raise CameraError(f"heartbeat_timeout_ms {heartbeat_timeout_ms} is negative",
+                              hint="use 0 for the camera's own timeout, or a time in ms")
         if n_buffers < 3:
             raise CameraError("too few buffers", hint="n_buffers must be at least 3")
         self.address = address
@@ -203,6 +210,7 @@ class AravisCamera(Camera):
         self.packet_resend = packet_resend
         self.timestamp_at = timestamp_at
         self.probe_interval_s = probe_interval_s
+        self.heartbeat_timeout_ms = int(heartbeat_timeout_ms)
 
         self._ar: Any = None
         self._cam: Any = None
@@ -276,6 +284,7 @@ class AravisCamera(Camera):
         self._is_gv = bool(cam.is_gv_device())
         if self._is_gv:
             cam.gv_set_packet_size(self.packet_size)
+            self._heartbeat_timeout(self.heartbeat_timeout_ms)
         available = list(cam.dup_available_pixel_formats_as_strings())
         if self.pixel_format not in available:
             raise CameraUnavailable(f"pixel format {self.pixel_format} not offered by {self.address}",
@@ -318,6 +327,21 @@ class AravisCamera(Camera):
                 gain_unit=self._gain_unit, trigger_mode=self.trigger_mode, device_id=cam.get_device_id() or "",
             )
         self._make_pool(int(cam.get_payload()), int(region.width), int(region.height), fmt)
+
+    def _heartbeat_timeout(self, timeout_ms: int) -> None:
+        """Set the camera's heartbeat timeout (0: leave it) and report the one in force.
+
+        Through the GigE Vision bootstrap register every GigE camera has; the fake camera's
+        GenICam file declares no feature for it."""
+        try:
+            if timeout_ms:
+                self._dev.write_register(GVBS_HEARTBEAT_TIMEOUT, int(timeout_ms))
+            actual = int(self._dev.read_register(GVBS_HEARTBEAT_TIMEOUT))
+        except Exception as exc:  # GLib.Error
+            raise CameraUnavailable(f"cannot set the heartbeat timeout of {self.address}: {exc}",
+                                    hint="set heartbeat_timeout_ms = 0 to keep the camera's own") from exc
+        with self._stats_lock:
+            self._stats.extra["heartbeat_timeout_ms"] = actual
 
     def _make_pool(self, payload: int, width: int, height: int, fmt: str) -> None:
         """Allocate the buffers once per open; Aravis writes straight into these numpy arrays."""

@@ -55,6 +55,7 @@ def make_camera(
             gain_db=cam.gain_db if apply_controls else None,
             pixel_format=cam.pixel_format,
             packet_size=cam.packet_size,
+            heartbeat_timeout_ms=cam.heartbeat_timeout_ms,
             trigger_mode=cam.trigger_mode,
             n_buffers=max(16, frames_held + 4),
         )

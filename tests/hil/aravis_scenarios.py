@@ -67,7 +67,8 @@ def controls() -> dict[str, Any]:
             out["threaded_set"] = {"returned": result.get("v"), "before": before.exposure_us,
                                    "last_frame": frames_after[-1], "device": cam.controls.get("exposure_us")}
             out["info"] = {"model": cam.info().model, "width": cam.info().width, "height": cam.info().height,
-                           "pixel_format": cam.info().pixel_format, "packet_size": cam.stats().extra.get("packet_size")}
+                           "pixel_format": cam.info().pixel_format, "packet_size": cam.stats().extra.get("packet_size"),
+                           "heartbeat_timeout_ms": cam.stats().extra.get("heartbeat_timeout_ms")}
         finally:
             cam.close()
     return out
@@ -110,11 +111,14 @@ def acquire(n: int = 120) -> dict[str, Any]:
 
 
 def lossy(seconds: float = 3.0, per_thousand: int = 50, packet_resend: bool = False) -> dict[str, Any]:
-    """5 % of packets lost: at 160x120 a frame is 14 packets, so about half arrive whole."""
+    """5 % of packets lost: at 160x120 a frame is 14 packets, so about half arrive whole.
+
+    The heartbeat timeout is raised to 10 s: this measures packet loss, and a CI host that
+    stalls for over the fake's 3 s made it drop us (control-lost) once (2026-12-17)."""
     errors: list[str] = []
     seqs: list[int] = []
     with FakeGvCamera(ADDRESS, lost_per_thousand=per_thousand):
-        cam = _camera(width=160, height=120, packet_resend=packet_resend)
+        cam = _camera(width=160, height=120, packet_resend=packet_resend, heartbeat_timeout_ms=10_000)
         cam.open()
         cam.start()
         end = time.monotonic() + seconds
