@@ -249,7 +249,7 @@ def _run_several(args: argparse.Namespace, cfg: Any, court: Any, measured: list[
                  cals: list[Any], exposures: list[ExposureSource]) -> int:
     """Several cameras' clips of one moment, called together as the daemon calls its cameras."""
     from appliance.analysis.measure import bounce_json
-    from appliance.daemon.fusion import CameraBounce, as_called, call_cameras
+    from appliance.daemon.fusion import CameraBounce, as_called, call_cameras, shown_camera
 
     names = [Path(c).name for c in args.clip]
     notes = [f"{names[i]}: {note}" for i, e in enumerate(exposures) for note in e.notes]
@@ -268,8 +268,9 @@ def _run_several(args: argparse.Namespace, cfg: Any, court: Any, measured: list[
                                          court.ball_diameter_mm / 2.0,
                                          (cfg.analysis.camera_sync_ms if cfg else 1.0) * 1e-3 if joint_on else None)
     # the report and the replay: the most certain clip's frames, with the call as made
-    with_bounce = [i for i, (m, _) in enumerate(measured) if m.bounce is not None]
-    shown = min(with_bounce, key=lambda i: measured[i][0].bounce.sigma_mm) if with_bounce else 0
+    shown = shown_camera([m for m, _ in measured])
+    if shown is None:  # no clip found a bounce: the first one's frames
+        shown = 0
     m_shown, frames = measured[shown]
     called = as_called(m_shown, joint, fused)
     # the call as a bounce: the joint one (its frame the first clip's), or the averaged distance and interval

@@ -128,6 +128,13 @@ def call_cameras(cameras: Sequence[CameraBounce], line_width_mm: float, contact_
     return fused, joint, refused
 
 
+def shown_camera(measurements: Sequence[Any]) -> int | None:
+    """The index of the most certain measurement (a bounce with the smallest sigma), whose frames
+    the report and the replay show; None when none has a bounce. Entries may be None."""
+    with_bounce = [i for i, m in enumerate(measurements) if m is not None and m.bounce is not None]
+    return min(with_bounce, key=lambda i: measurements[i].bounce.sigma_mm) if with_bounce else None
+
+
 def as_called(m: Any, joint: Any, fused: FusedCall | None) -> Any:
     """A camera's measurement carrying the call as announced, for its report: the joint bounce (at
     this camera's frame nearest the contact), or the averaged distance and interval of several

@@ -16,7 +16,7 @@ import numpy as np
 
 from appliance.config import CameraConfig, Config
 from appliance.daemon.analysis_worker import AnalysisJob
-from appliance.daemon.fusion import CameraBounce, as_called, call_cameras
+from appliance.daemon.fusion import CameraBounce, as_called, call_cameras, shown_camera
 from appliance.errors import CourtsideError
 from appliance.log import log_event
 
@@ -191,14 +191,6 @@ def _usable_exposures(exposure_us: list[float]) -> list[float] | None:
     return np.where(ok, e, float(np.median(e[ok]))).tolist()
 
 
-def _pick(per_camera: list[dict[str, Any]]) -> dict[str, Any] | None:
-    """The camera whose call is most certain: a bounce with the narrowest interval."""
-    with_bounce = [r for r in per_camera if r.get("bounce")]
-    if not with_bounce:
-        return None
-    return min(with_bounce, key=lambda r: r["bounce"]["ci95_mm"][1] - r["bounce"]["ci95_mm"][0])
-
-
 def run_job(job: AnalysisJob, cfg: Config) -> Iterator[dict[str, Any]]:
     from appliance.analysis.detector import ModelError
     from appliance.analysis.measure import bounce_json
@@ -225,8 +217,8 @@ def run_job(job: AnalysisJob, cfg: Config) -> Iterator[dict[str, Any]]:
     if not any(r.get("frames") for r in per_camera):
         raise NothingRecorded(f"no camera had recorded the moment of trigger #{job.id}",
                               hint="check `courtside status`: are the cameras streaming?")
-    best = _pick(per_camera)
-    chosen = best or next((r for r in per_camera if r.get("frames")), per_camera[0])
+    shown = shown_camera([r.get("_m") for r in per_camera])
+    chosen = per_camera[shown] if shown is not None else next((r for r in per_camera if r.get("frames")), per_camera[0])
     out_dir = Path(job.out_dir)
     stem = f"{job.id:06d}"
     fused, joint, joint_refused = call_cameras(

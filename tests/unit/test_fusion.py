@@ -2,10 +2,12 @@
 
 from __future__ import annotations
 
+from types import SimpleNamespace
+
 import numpy as np
 import pytest
 
-from appliance.daemon.fusion import fuse
+from appliance.daemon.fusion import fuse, shown_camera
 
 COURT = dict(line_width_mm=50.0, contact_radius_mm=12.0, line_touch="in")
 
@@ -47,3 +49,13 @@ def test_one_camera_alone_keeps_its_call_and_other_bounces_are_not_mixed_in() ->
     apart = fuse({"a": _b(-60.0, 10.0), "b": _b(300.0, 20.0, t_ns=10**9 + 400_000_000)}, **COURT)
     assert apart.cameras == ["a"] and apart.verdict == "IN"
     assert fuse({}, **COURT) is None
+
+
+def test_the_shown_camera_is_the_most_certain_one_with_a_bounce() -> None:
+    def m(sigma_mm: float | None) -> SimpleNamespace:
+        return SimpleNamespace(bounce=None if sigma_mm is None else SimpleNamespace(sigma_mm=sigma_mm))
+
+    assert shown_camera([m(9.0), m(4.0), m(6.0)]) == 1
+    assert shown_camera([None, m(None), m(7.0)]) == 2  # not measured, no bounce, a bounce
+    assert shown_camera([m(None), None]) is None
+    assert shown_camera([]) is None
