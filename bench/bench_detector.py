@@ -31,6 +31,9 @@ REFINE_HALF_WINDOW = 6  # frames each side of the bounce (the window measure may
 # in light 8x as bright (sunlight; the court about as grey as at 1/500 s, the same 6 dB) gives ~380 such
 # frames: the figure the goal names, on enough frames to mean something.
 SHORT_SHUTTER = {"exposure_us": 250.0, "gain_db": 6.0, "lighting": 8 * 52.5}  # the preset's light: 45..60
+# The same shutter in the preset's own light, the court kept as grey by 18 dB more gain: a dim indoor
+# court (a fronton under old lamps) with a fast shutter, where the noise is ~8x the preset's.
+HIGH_GAIN = {"exposure_us": 250.0, "gain_db": 24.0}
 
 
 def _speed(det: BallDetector) -> tuple[float, float]:
@@ -130,6 +133,7 @@ def main() -> None:
         ("rally", {"camera": "b", "width": 640, "height": 360},
          "the demo's and e2e's mock camera b (rally preset, 640x360: 1.5-3 px balls)"),
         ("begira", SHORT_SHUTTER, "paper 001's set-up at 1/4000 s in bright light (the goal's unblurred frames)"),
+        ("begira", HIGH_GAIN, "paper 001's set-up at 1/4000 s in its own light, 24 dB (a dim court, a fast shutter)"),
         (None, None, "wide random scenes (training distribution, harder: small far balls, high gain)"),
     ):
         rep = evaluate(det, range(EVAL_SEED0, EVAL_SEED0 + N_EVAL), preset=preset, world_options=options)
