@@ -118,3 +118,14 @@ def test_constructor_rejects_bad_arguments():
         AravisCamera("127.0.0.1", trigger_mode="sometimes")
     with pytest.raises(CameraError, match="buffers"):
         AravisCamera("127.0.0.1", n_buffers=2)
+    with pytest.raises(CameraError, match="heartbeat_timeout_ms"):
+        AravisCamera("127.0.0.1", heartbeat_timeout_ms=-1)
+
+
+def test_the_configured_heartbeat_timeout_reaches_the_driver():
+    from appliance.config import CameraConfig
+    from drivers.factory import make_camera
+
+    cam = make_camera(CameraConfig(name="far", driver="aravis", address="192.168.50.10", heartbeat_timeout_ms=8000))
+    assert cam.heartbeat_timeout_ms == 8000  # written to the camera on open (tests/hil/test_aravis.py)
+    assert make_camera(CameraConfig(name="far", driver="aravis", address="192.168.50.10")).heartbeat_timeout_ms == 0
