@@ -264,6 +264,9 @@ def _check_range(meta: Any, value: Any) -> str | None:
     return None
 
 
+MIN_HEARTBEAT_TIMEOUT_MS = 2000  # Aravis's heartbeat thread reads the camera once a second
+
+
 def _check_whole(cfg: Config, problems: list[str]) -> None:
     names = [c.name for c in cfg.cameras]
     for i, cam in enumerate(cfg.cameras):
@@ -273,6 +276,9 @@ def _check_whole(cfg: Config, problems: list[str]) -> None:
             problems.append(f"cameras[{i}].name: {cam.name!r} must be letters, digits, '-' or '_'")
         if cam.driver in ("v4l2", "aravis") and not cam.address:
             problems.append(f"cameras[{i}].address: empty; a {cam.driver} camera needs a device path or address")
+        if 0 < cam.heartbeat_timeout_ms < MIN_HEARTBEAT_TIMEOUT_MS:
+            problems.append(f"cameras[{i}].heartbeat_timeout_ms: {cam.heartbeat_timeout_ms} is too short; allowed: 0 "
+                            f"(the camera's own) or at least {MIN_HEARTBEAT_TIMEOUT_MS} (Aravis sends a heartbeat every second)")
     levels = ("debug", "info", "warning", "error")
     for module, level in cfg.logging.modules.items():
         if level not in levels:

@@ -192,9 +192,9 @@ class AravisCamera(Camera):
             raise CameraError(f"unknown trigger mode {trigger_mode!r}", hint=f"use one of {', '.join(TRIGGER_MODES)}")
         if timestamp_at not in TIMESTAMP_AT:
             raise CameraError(f"unknown timestamp_at {timestamp_at!r}", hint=f"use one of {', '.join(TIMESTAMP_AT)}")
-        if heartbeat_timeout_ms < 0:
-            raise CameraError(f"heartbeat_timeout_ms {heartbeat_timeout_ms} is negative",
-                              hint="use 0 for the camera's own timeout, or a time in ms")
+        if heartbeat_timeout_ms < 0 or 0 < heartbeat_timeout_ms < 2000:
+            raise CameraError(f"heartbeat_timeout_ms {heartbeat_timeout_ms} is not allowed",
+                              hint="use 0 for the camera's own timeout, or at least 2000 ms (Aravis sends a heartbeat every second)")
         if n_buffers < 3:
             raise CameraError("too few buffers", hint="n_buffers must be at least 3")
         self.address = address
@@ -332,12 +332,15 @@ class AravisCamera(Camera):
         """Set the camera's heartbeat timeout (0: leave it) and report the one in force.
 
         Through the GigE Vision bootstrap register every GigE camera has; the fake camera's
-        GenICam file declares no feature for it."""
+        GenICam file declares no feature for it. Only a timeout asked for makes a failure fatal."""
         try:
             if timeout_ms:
                 self._dev.write_register(GVBS_HEARTBEAT_TIMEOUT, int(timeout_ms))
             actual = int(self._dev.read_register(GVBS_HEARTBEAT_TIMEOUT))
         except Exception as exc:  # GLib.Error
+            if not timeout_ms:
+                log_event(log, "aravis_heartbeat_unreadable", level=logging.DEBUG, camera=self.name, error=str(exc))
+                return
             raise CameraUnavailable(f"cannot set the heartbeat timeout of {self.address}: {exc}",
                                     hint="set heartbeat_timeout_ms = 0 to keep the camera's own") from exc
         with self._stats_lock:

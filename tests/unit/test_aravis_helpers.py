@@ -120,6 +120,8 @@ def test_constructor_rejects_bad_arguments():
         AravisCamera("127.0.0.1", n_buffers=2)
     with pytest.raises(CameraError, match="heartbeat_timeout_ms"):
         AravisCamera("127.0.0.1", heartbeat_timeout_ms=-1)
+    with pytest.raises(CameraError, match="heartbeat_timeout_ms"):
+        AravisCamera("127.0.0.1", heartbeat_timeout_ms=500)  # shorter than Aravis's heartbeat can keep
 
 
 def test_the_configured_heartbeat_timeout_reaches_the_driver():

@@ -138,3 +138,13 @@ def test_per_module_log_levels_are_checked() -> None:
     assert cfg.logging.modules == {"appliance.recording": "debug"}
     (p,) = _problems({"logging": {"modules": {"appliance.recording": "loud"}}})
     assert p.startswith("logging.modules.appliance.recording: 'loud' is not allowed")
+
+
+def test_a_heartbeat_timeout_shorter_than_aravis_heartbeat_is_refused() -> None:
+    base = {"cameras": [{"name": "far", "driver": "aravis", "address": "192.168.50.10"}]}
+    assert parse_config(base).cameras[0].heartbeat_timeout_ms == 0
+    base["cameras"][0]["heartbeat_timeout_ms"] = 8000
+    assert parse_config(base).cameras[0].heartbeat_timeout_ms == 8000
+    base["cameras"][0]["heartbeat_timeout_ms"] = 500
+    (problem,) = _problems(base)
+    assert problem.startswith("cameras[0].heartbeat_timeout_ms: 500 is too short; allowed: 0 (the camera's own) or at least 2000")
