@@ -29,7 +29,10 @@ ADDRESS = "127.0.0.1"
 
 
 def _camera(**kw: Any) -> AravisCamera:
-    base = dict(address=ADDRESS, name="fake", width=320, height=240, fps=50.0, exposure_us=2000.0)
+    # A 10 s heartbeat timeout: a CI host that stalled for over the fake's own 3 s made it drop us
+    # (control-lost) once, 2026-12-17; the scenarios test other things than the heartbeat.
+    base = dict(address=ADDRESS, name="fake", width=320, height=240, fps=50.0, exposure_us=2000.0,
+                heartbeat_timeout_ms=10_000)
     base.update(kw)
     return AravisCamera(**base)
 
@@ -37,6 +40,10 @@ def _camera(**kw: Any) -> AravisCamera:
 def controls() -> dict[str, Any]:
     out: dict[str, Any] = {}
     with FakeGvCamera(ADDRESS):
+        own = _camera(heartbeat_timeout_ms=0)  # 0 leaves the camera's own timeout as it is
+        own.open()
+        out["own_heartbeat_timeout_ms"] = own.stats().extra.get("heartbeat_timeout_ms")
+        own.close()
         cam = _camera(gain_db=4.0)
         cam.open()
         try:
@@ -111,14 +118,11 @@ def acquire(n: int = 120) -> dict[str, Any]:
 
 
 def lossy(seconds: float = 3.0, per_thousand: int = 50, packet_resend: bool = False) -> dict[str, Any]:
-    """5 % of packets lost: at 160x120 a frame is 14 packets, so about half arrive whole.
-
-    The heartbeat timeout is raised to 10 s: this measures packet loss, and a CI host that
-    stalls for over the fake's 3 s made it drop us (control-lost) once (2026-12-17)."""
+    """5 % of packets lost: at 160x120 a frame is 14 packets, so about half arrive whole."""
     errors: list[str] = []
     seqs: list[int] = []
     with FakeGvCamera(ADDRESS, lost_per_thousand=per_thousand):
-        cam = _camera(width=160, height=120, packet_resend=packet_resend, heartbeat_timeout_ms=10_000)
+        cam = _camera(width=160, height=120, packet_resend=packet_resend)
         cam.open()
         cam.start()
         end = time.monotonic() + seconds

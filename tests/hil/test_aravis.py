@@ -50,7 +50,8 @@ def test_controls_set_and_read_back(report: dict[str, Any]) -> None:
     assert r["exposure_bounds"] == [10.0, 1e7, "µs"]
     assert r["out_of_range"] == {"hint": "allowed 10..1e+07 µs", "min": 10.0, "max": 1e7}
     assert r["info"] == {"model": "Aravis Fake", "width": 320, "height": 240, "pixel_format": "Mono8",
-                         "packet_size": 1500, "heartbeat_timeout_ms": 3000}  # the camera's own
+                         "packet_size": 1500, "heartbeat_timeout_ms": 10_000}  # set on open, read back
+    assert r["own_heartbeat_timeout_ms"] == 3000  # 0 keeps the fake's own
 
 
 def test_control_from_another_thread_runs_on_capture_thread(report: dict[str, Any]) -> None:
@@ -88,7 +89,6 @@ def test_lost_packets_are_counted_and_acquisition_goes_on(report: dict[str, Any]
         r = _scenario(report, name)
         assert not r["timeouts"], r["timeouts"]
         assert r["delivered"] >= 10, name
-        assert r["extra"]["heartbeat_timeout_ms"] == 10_000, name  # set on open, read back
         bad = sum(r["extra"]["buffer_status"].values())
         assert bad >= 10, name
         # every frame the camera sent is either delivered or counted as dropped
