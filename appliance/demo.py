@@ -50,7 +50,7 @@ def _wait_ready(proc: subprocess.Popen, sock: str, timeout_s: float) -> dict[str
         try:
             st = request(sock, "status")
             if (st["cameras"] and all(c["state"] == "streaming" for c in st["cameras"])
-                    and st["button_box"].get("connected")):
+                    and (st.get("button_box") or {}).get("connected")):  # None until the bridge is made
                 return st
         except DaemonNotRunning:
             pass
