@@ -35,6 +35,7 @@ from typing import Any, Callable
 
 import numpy as np
 
+from appliance.config import MIN_HEARTBEAT_TIMEOUT_MS
 from appliance.log import log_event
 from drivers.base import (
     Camera,
@@ -192,9 +193,10 @@ class AravisCamera(Camera):
             raise CameraError(f"unknown trigger mode {trigger_mode!r}", hint=f"use one of {', '.join(TRIGGER_MODES)}")
         if timestamp_at not in TIMESTAMP_AT:
             raise CameraError(f"unknown timestamp_at {timestamp_at!r}", hint=f"use one of {', '.join(TIMESTAMP_AT)}")
-        if heartbeat_timeout_ms < 0 or 0 < heartbeat_timeout_ms < 2000:
+        if heartbeat_timeout_ms < 0 or 0 < heartbeat_timeout_ms < MIN_HEARTBEAT_TIMEOUT_MS:
             raise CameraError(f"heartbeat_timeout_ms {heartbeat_timeout_ms} is not allowed",
-                              hint="use 0 for the camera's own timeout, or at least 2000 ms (Aravis sends a heartbeat every second)")
+                              hint=f"use 0 for the camera's own timeout, or at least {MIN_HEARTBEAT_TIMEOUT_MS} ms "
+                                   "(Aravis sends a heartbeat every second)")
         if n_buffers < 3:
             raise CameraError("too few buffers", hint="n_buffers must be at least 3")
         self.address = address
