@@ -64,6 +64,9 @@ class CameraConfig:
     field_split: bool = _f(False, "split interlaced frames into fields (1080i50 → 50 fields/s)")
     packet_size: int = _f(1500, "GigE Vision packet size in bytes", minimum=576, maximum=9000)
     heartbeat_timeout_ms: int = _f(0, "GigE Vision only: how long the camera waits for the box's heartbeat before it drops the box and stops streaming (0: the camera's own, usually 3000)", minimum=0, maximum=600_000)
+    # 32 frames: 640 ms at 50 fps that the capture thread may fall behind (a CPU or host stall)
+    # before the sensor overwrites frames. At 720p GREY that is ~30 MB of driver memory.
+    buffers: int = _f(32, "frames the camera's driver holds until the capture thread reads them: capture may fall behind by buffers/fps seconds before frames are lost (a V4L2 driver may grant fewer; Aravis adds the recorder queue's depth)", minimum=4, maximum=1024)
     trigger_mode: str = _f("free", "acquisition trigger", choices=("free", "software", "line0"))
     line: str = _f("main", "which court line this camera watches")
     calibration: str = _f("", "calibration file written by `courtside calibrate` (empty: not calibrated)")

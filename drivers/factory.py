@@ -40,6 +40,7 @@ def make_camera(
             fps=cam.fps,
             field_split=cam.field_split,
             gain_db_per_unit=cam.gain_db_per_unit,
+            buffers=cam.buffers,
             copy=not zero_copy,
         )
     if cam.driver == "aravis":
@@ -57,7 +58,7 @@ def make_camera(
             packet_size=cam.packet_size,
             heartbeat_timeout_ms=cam.heartbeat_timeout_ms,
             trigger_mode=cam.trigger_mode,
-            n_buffers=max(16, frames_held + 4),
+            n_buffers=max(cam.buffers, frames_held + 4),
         )
     if cam.driver == "mock":
         return _make_mock(cam)
@@ -71,7 +72,8 @@ def _make_mock(cam: CameraConfig) -> Camera:
     resolution = {(1280, 720): "720p", (1920, 1080): "1080p"}.get((cam.width, cam.height))
     size: dict[str, Any] = {"resolution": resolution} if resolution else {"width": cam.width, "height": cam.height}
     world = make_world(cam.sim.preset, cam.sim.seed, camera=cam.sim.viewpoint, period_s=cam.sim.period_s, **size)
-    return MockCamera(world, name=cam.name, fps=cam.fps, exposure_us=cam.exposure_us, gain_db=cam.gain_db)
+    return MockCamera(world, name=cam.name, fps=cam.fps, exposure_us=cam.exposure_us, gain_db=cam.gain_db,
+                      buffers=cam.buffers)
 
 
 def open_camera(

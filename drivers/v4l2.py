@@ -267,6 +267,12 @@ class V4L2Camera(Camera):
         self._ioctl(k.VIDIOC_REQBUFS, req)
         if req.count < self.retain + 2:
             raise CameraUnavailable(f"{self.name}: the driver gave only {req.count} buffers", hint="free memory or use a lower resolution")
+        if req.count < self.n_buffers:  # drivers cap the count (often at 32, VIDEO_MAX_FRAME); it still works
+            log_event(log, "v4l2_fewer_buffers", level=logging.WARNING, camera=self.name, requested=self.n_buffers,
+                      granted=req.count, stall_margin_ms=round(req.count * 1000 / self._fps) if self._fps else None,
+                      hint="capture may fall behind only this long before frames are lost")
+        with self._stats_lock:
+            self._stats.extra["buffers"] = int(req.count)
         pix = self._fmt.fmt.pix
         try:
             for i in range(req.count):

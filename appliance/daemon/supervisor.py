@@ -73,11 +73,11 @@ class _RecentLog(logging.Handler):
 
 
 class Supervisor:
-    def __init__(self, cfg: Config, *, opener: Opener = default_opener, notifier: Notifier | None = None,
+    def __init__(self, cfg: Config, *, opener: Opener | None = None, notifier: Notifier | None = None,
                  bridge_factory: Callable[..., Any] | None = None,
                  console_factory: Callable[..., Any] | None = None) -> None:
         self.cfg = cfg
-        self.opener = opener
+        self.opener: Opener = opener or self._default_opener
         self.notifier = notifier or Notifier()
         self._bridge_factory = bridge_factory
         self._console_factory = console_factory
@@ -107,6 +107,7 @@ class Supervisor:
         self.rejected_triggers = 0
         self._clips_pending: set[int] = set()  # verdicts out whose replay clip is still being rendered
         self._dropped: dict[str, int] = {}
+        self._worst_gap_ms: dict[str, float] = {}  # the longest wait between two frames read, since start
         self.listeners: list[Callable[[str, dict[str, Any]], None]] = []  # (kind, payload) for tests/console
 
     # ------------------------------------------------------------------ lifecycle
@@ -137,6 +138,12 @@ class Supervisor:
         if not os.access(d, os.W_OK):
             raise ConfigError(f"recording.dir {d} is not writable", hint="chown it to the courtside user",
                               problems=[f"recording.dir: {d}: not writable"])
+
+    def _default_opener(self, cam: CameraConfig) -> Any:
+        """The product's camera for `cam`. Aravis frames view the camera's pooled buffers while the
+        recorder's queue holds them, so the pool is sized beyond that camera's queue."""
+        rec = self.recorders.stats(cam.name)
+        return default_opener(cam, frames_held=rec["queue_capacity"] if rec else self.recorders.rec_cfg.queue_frames)
 
     def _make_capture(self, cam: CameraConfig) -> CaptureService:
         recorder = self.recorders.add_camera(cam)  # before the camera streams: see sinks.py
@@ -353,6 +360,8 @@ class Supervisor:
         for name, svc in self.captures.items():
             st = svc.status()
             gap_ms = svc.take_longest_read_gap_ms()  # over this tick, asked every tick
+            if gap_ms is not None:
+                self._worst_gap_ms[name] = max(gap_ms, self._worst_gap_ms.get(name, 0.0))
             before = self._dropped.get(name, 0)
             if st.frames_dropped > before:
                 # the longest wait between two frames read: beyond what the camera's buffers hold,
@@ -580,6 +589,8 @@ class Supervisor:
         for name, svc in self.captures.items():
             st = dataclasses.asdict(svc.status())
             st["recorder"] = self.recorders.stats(name)
+            gap = self._worst_gap_ms.get(name)
+            st["longest_read_gap_ms"] = None if gap is None else round(gap, 1)
             cams.append(st)
         bridge = None
         if self.bridge is not None:

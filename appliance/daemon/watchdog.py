@@ -43,15 +43,16 @@ class CaptureStatus:
     extra: dict[str, Any] = field(default_factory=dict)
 
 
-def default_opener(cam_cfg: CameraConfig) -> Camera:
-    """A camera for `cam_cfg`, not yet opened (CaptureService opens it and applies the controls)."""
+def default_opener(cam_cfg: CameraConfig, frames_held: int = 0) -> Camera:
+    """A camera for `cam_cfg`, not yet opened (CaptureService opens it and applies the controls).
+    frames_held: the recorder queue's depth (an Aravis camera's pool must outgrow it)."""
     if cam_cfg.driver == "mock":  # simulation, on request: one MockCamera kept across reopens
         from appliance.daemon.sim import default_sim
 
         return default_sim().opener(cam_cfg)
     from drivers.factory import make_camera  # the product's drivers; imported only when running
 
-    return make_camera(cam_cfg)
+    return make_camera(cam_cfg, frames_held=frames_held)
 
 
 def default_usb_reset(cam_cfg: CameraConfig) -> bool:

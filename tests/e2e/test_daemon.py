@@ -348,7 +348,8 @@ def test_ten_rallies_pressed_on_the_button_are_all_called_right(tmp_path: Path) 
     print("\n".join(rows))
     # No frame dropped by capture, none by the recorders (reported with the accuracy, last: either
     # must not hide the other).
-    dropped = [f"camera {c['name']}: {c['frames_dropped']} frames dropped by capture, recorder {c['recorder']}"
+    dropped = [f"camera {c['name']}: {c['frames_dropped']} frames dropped by capture (longest wait between two "
+               f"frames read {c['longest_read_gap_ms']} ms), recorder {c['recorder']}"
                for c in st["cameras"] if c["frames_dropped"] or c["recorder"]["dropped_by_queue"]
                or c["recorder"]["dropped_disk_full"]]
     # events.jsonl: one durable verdict per press with everything a reviewer needs, and its replay.

@@ -131,3 +131,16 @@ def test_the_configured_heartbeat_timeout_reaches_the_driver():
     cam = make_camera(CameraConfig(name="far", driver="aravis", address="192.168.50.10", heartbeat_timeout_ms=8000))
     assert cam.heartbeat_timeout_ms == 8000  # written to the camera on open (tests/hil/test_aravis.py)
     assert make_camera(CameraConfig(name="far", driver="aravis", address="192.168.50.10")).heartbeat_timeout_ms == 0
+
+
+def test_the_buffer_pool_holds_the_configured_frames_and_outgrows_the_recorder_queue():
+    from appliance.config import CameraConfig
+    from appliance.daemon.watchdog import default_opener
+    from drivers.factory import make_camera
+
+    cfg = CameraConfig(name="far", driver="aravis", address="192.168.50.10")
+    assert make_camera(cfg).n_buffers == 32  # the config's default
+    assert make_camera(CameraConfig(name="far", driver="aravis", address="192.168.50.10", buffers=64)).n_buffers == 64
+    # the recorder's queue holds frames that view pooled buffers: the pool must stay larger
+    assert make_camera(cfg, frames_held=50).n_buffers == 54
+    assert default_opener(cfg, frames_held=50).n_buffers == 54  # the daemon's way in

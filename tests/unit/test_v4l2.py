@@ -301,3 +301,28 @@ def test_copy_mode_frames_own_their_pixels_and_buffers_go_back_at_once():
     for i, f in enumerate(fields):
         t_true = d.truth[i // 2]["t_mid_ns"] + (i % 2) * 20_000_000
         assert int(f.gray[0, 0]) == TimeSource.value(t_true)
+
+
+def test_a_driver_that_grants_fewer_buffers_streams_and_says_how_long_capture_may_fall_behind(dev, caplog):
+    # the fake driver caps REQBUFS at 32 (VIDEO_MAX_FRAME), as many real ones do
+    cam = V4L2Camera("c0", BY_ID, width=320, height=240, pixel_format="YUYV", fps=50, buffers=64, copy=True)
+    cam.open()
+    del dev.log[:]
+    with caplog.at_level("WARNING", logger="courtside.drivers.v4l2"):
+        cam.start()
+    assert dev.log[0] == ("REQBUFS", {"count": 64}) and len(dev.buffers) == 32
+    assert cam.stats().extra["buffers"] == 32
+    warned = [r for r in caplog.records if r.getMessage() == "v4l2_fewer_buffers"]
+    assert len(warned) == 1
+    assert (warned[0].requested, warned[0].granted, warned[0].stall_margin_ms) == (64, 32, 640)
+    assert cam.read().data.shape[0] == 240  # and it streams
+    cam.stop()
+    cam.close()
+
+
+def test_the_factory_gives_the_configured_buffer_count_to_the_v4l2_driver():
+    from appliance.config import CameraConfig
+    from drivers.factory import make_camera
+
+    assert make_camera(CameraConfig(name="a", driver="v4l2", address="/dev/video0")).n_buffers == 32
+    assert make_camera(CameraConfig(name="a", driver="v4l2", address="/dev/video0", buffers=8)).n_buffers == 8
