@@ -1,6 +1,7 @@
 """Renderer speed: ms per 720p frame (begira and rally, with blur, noise, players) beside the cost of a
-plain numpy copy of a frame, a 3 s 720p50 clip end to end (issue bar: < 10 s), and MockCamera's
-simulated frame rate.
+plain numpy copy of a frame, a 3 s 720p50 clip end to end (issue bar: < 10 s), MockCamera's
+simulated frame rate, and what two mock cameras give one process's capture threads with their frames
+rendered in those threads against on sensor processes of their own (hw_mocks.render_process).
 """
 
 from __future__ import annotations
@@ -18,6 +19,45 @@ def _ms_per_frame(world, times_ns: list[int]) -> float:
     for tn in times_ns:
         world.render(tn, rng=rng)
     return (time.perf_counter() - t) / len(times_ns) * 1e3
+
+
+def _two_cameras_fps(sensor_process: bool, seconds: float = 4.0) -> float:
+    """Frames/s two MockCameras give together, each read as fast as it goes by its own thread of
+    one process (the daemon's capture threads), on the ten-rally test's 640x360 rally worlds."""
+    import functools
+    import threading
+
+    from hw_mocks.camera import MockCamera
+    from hw_mocks.presets import make_world
+
+    cams = []
+    for view in ("a", "b"):
+        factory = functools.partial(make_world, "rally", 2, camera=view, width=640, height=360, period_s=2.5)
+        cams.append(MockCamera(factory(), name=view, realtime=False, world_factory=factory if sensor_process else None))
+    counts = [0, 0]
+    for cam in cams:
+        cam.open()
+        cam.start()
+        cam.read()  # warm
+    stop = threading.Event()
+
+    def run(i: int) -> None:
+        while not stop.is_set():
+            cams[i].read()
+            counts[i] += 1
+
+    threads = [threading.Thread(target=run, args=(i,)) for i in range(2)]
+    t = time.perf_counter()
+    for th in threads:
+        th.start()
+    time.sleep(seconds)
+    stop.set()
+    for th in threads:
+        th.join()
+    elapsed = time.perf_counter() - t
+    for cam in cams:
+        cam.shutdown()
+    return sum(counts) / elapsed
 
 
 def main() -> int:
@@ -54,12 +94,19 @@ def main() -> int:
         cam.read()
     mock_fps = 100 / (time.perf_counter() - t)
 
+    in_thread_fps = _two_cameras_fps(False)
+    in_process_fps = _two_cameras_fps(True)
+
     print(f"numpy copy of a 720p frame (baseline): {copy_ms:.3f} ms")
     print(f"world set-up (begira 720p):            {init_s:.2f} s")
     print(f"render begira 720p, ball in view:      {begira_ms:.2f} ms/frame  ({begira_ms / copy_ms:.0f}x a copy; target <= 8 ms)")
     print(f"render rally 720p, 2 players:          {rally_ms:.2f} ms/frame  ({rally_ms / copy_ms:.0f}x a copy)")
     print(f"3 s 720p50 clip, render + x264 + truth: {clip_s:.2f} s for {clip.n_frames} frames (issue bar < 10 s)")
     print(f"MockCamera simulated read, 720p:       {mock_fps:.0f} fps (realtime needs 50)")
+    print("two MockCameras 640x360 read by two threads of one process (the daemon's capture; realtime needs 100):")
+    print(f"  rendered in the reading threads (baseline): {in_thread_fps:.0f} frames/s together")
+    print(f"  rendered on their sensor processes:         {in_process_fps:.0f} frames/s together "
+          f"(ratio {in_process_fps / in_thread_fps:.2f})")
     return 0
 
 

@@ -11,6 +11,8 @@ from __future__ import annotations
 
 import logging
 import threading
+import weakref
+from typing import Callable
 
 import numpy as np
 
@@ -25,6 +27,7 @@ from drivers.base import (
     FrameTimeout,
     monotonic_ns,
 )
+from hw_mocks.render_process import RenderProcess
 from hw_mocks.scene import CourtWorld
 
 log = logging.getLogger("courtside.hw_mocks.camera")
@@ -54,7 +57,11 @@ class MockCamera(Camera):
         buffers: int = 4,
         control_latency_frames: int = 0,
         seed: int | None = None,
+        world_factory: Callable[[], CourtWorld] | None = None,
     ) -> None:
+        """world_factory: a picklable callable that makes the same world as `world`; given, the
+        frames render on a process of their own (hw_mocks.render_process), as a sensor's would, and
+        the reading thread does not hold the GIL meanwhile. `world` stays for info and truth."""
         super().__init__(name)
         self.world = world
         cfg = world.config
@@ -81,6 +88,23 @@ class MockCamera(Camera):
         self._drop_pending = 0
         self._stall_until_ns: int | None = None  # realtime: no frames before this time
         self._stall_s_pending = 0.0  # simulated mode: seconds without frames, still to pass
+        self._sensor: RenderProcess | None = None
+        if world_factory is not None:
+            cam = world.camera
+            self._sensor = RenderProcess(world_factory, cam.width, cam.height, name=name,
+                                         warm=(self._exposure_us, self._gain_db))
+            self._sensor.start()  # builds its world while the daemon makes its other parts
+            weakref.finalize(self, self._sensor.close)
+
+    @property
+    def sensor_pid(self) -> int | None:
+        """The pid of the process that renders the frames (None: they render in the reader's thread)."""
+        return None if self._sensor is None else self._sensor.pid
+
+    def shutdown(self) -> None:
+        """Stop the sensor process, if any (the camera cannot stream after this)."""
+        if self._sensor is not None:
+            self._sensor.close()
 
     # ------------------------------------------------------------------ lifecycle
     def open(self) -> None:
@@ -93,6 +117,13 @@ class MockCamera(Camera):
             self._next_k = self._anchor_k = 0
             self._pending.clear()
             self._reset_sequence()
+        if self._sensor is not None:
+            try:
+                self._sensor.wait_ready()  # the sensor clock must not run before it can render
+            except CameraLost as exc:
+                with self._lock:
+                    self._open = False
+                raise CameraUnavailable(exc.message, hint=exc.hint) from None
         log_event(log, "camera_open", camera=self.name, driver=self.driver)
 
     def close(self) -> None:
@@ -267,8 +298,11 @@ class MockCamera(Camera):
             t_ns = self._frame_t_ns(k)
             self._next_k = k + 1
             t0 = self.world_t0_ns or 0
-        rng = np.random.default_rng([self._seed, k & 0xFFFFFFFF, 0xCA])
-        img = self.world.render(t_ns - t0, exposure_us, gain_db, rng)
+        seed = [self._seed, k & 0xFFFFFFFF, 0xCA]
+        if self._sensor is not None:
+            img = self._sensor.render(t_ns - t0, exposure_us, gain_db, seed)
+        else:
+            img = self.world.render(t_ns - t0, exposure_us, gain_db, np.random.default_rng(seed))
         frame = Frame(data=img, seq=k, t_ns=t_ns, exposure_us=exposure_us, gain_db=gain_db, pixel_format="GREY",
                       meta={"world_t_ns": t_ns - t0})
         self._account(k, t_ns)

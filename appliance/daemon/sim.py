@@ -13,6 +13,7 @@ camera's image. The true pose of the simulated camera is never used.
 
 from __future__ import annotations
 
+import functools
 import logging
 import threading
 import zlib
@@ -31,11 +32,6 @@ log = logging.getLogger("courtside.daemon.sim")
 CLICK_NOISE_PX = 0.5
 BOARD_FOCAL_ERROR = 0.003  # relative error of f from a lab board calibration
 BOARD_K1_ERROR = 0.003
-# Frames the mock sensor holds for a slow reader. 4 (V4L2's usual minimum) leaves 80 ms at 50 fps;
-# a loaded shared machine stalls a thread longer than that now and then, and the mock renders each
-# frame on the reader's CPU, which a real sensor does not. 32 is V4L2's most (VIDEO_MAX_FRAME).
-MOCK_BUFFERS = 32
-
 
 def sim_world(cam: CameraConfig) -> Any:
     """The CourtWorld a mock camera shows (same arguments everywhere, so calibration and camera agree)."""
@@ -70,7 +66,8 @@ def ball_seen(world: Any, flight: Any, t_contact_s: float, seen_s: float = SEEN_
 class SimCameras:
     """The mock cameras of one process, by name; `opener` plugs into CaptureService."""
 
-    def __init__(self, world_t0_ns: int = 0, buffers: int = MOCK_BUFFERS) -> None:
+    def __init__(self, world_t0_ns: int = 0, buffers: int | None = None) -> None:
+        """buffers: frames each mock sensor holds for a slow reader; None: each camera's `buffers`."""
         self._t0 = int(world_t0_ns) or None
         self.buffers = buffers
         self._cams: dict[str, Any] = {}
@@ -85,15 +82,22 @@ class SimCameras:
             if mock is None:
                 if self._t0 is None:
                     self._t0 = int(cam.sim.world_t0_ns) or monotonic_ns()
+                # Its frames render on a process of their own, which also builds the world's
+                # static layers and noise bank before the camera opens (hw_mocks.render_process).
                 mock = MockCamera(sim_world(cam), name=cam.name, fps=cam.fps, exposure_us=cam.exposure_us,
-                                  gain_db=cam.gain_db, realtime=True, world_t0_ns=self._t0, buffers=self.buffers)
-                # The first render builds the world's static layers and noise bank (a few hundred
-                # ms): do it now, not while the sensor clock runs and its buffers overflow.
-                mock.world.render(0, cam.exposure_us, cam.gain_db, np.random.default_rng(0))
+                                  gain_db=cam.gain_db, realtime=True, world_t0_ns=self._t0,
+                                  buffers=self.buffers or cam.buffers, world_factory=functools.partial(sim_world, cam))
                 self._cams[cam.name] = mock
                 log_event(log, "mock_camera_made", camera=cam.name, preset=cam.sim.preset, seed=cam.sim.seed,
                           viewpoint=cam.sim.viewpoint, world_t0_ns=self._t0)
             return mock
+
+    def close(self) -> None:
+        """Stop the mock cameras' sensor processes (their worlds stay for the truth)."""
+        with self._lock:
+            cams = list(self._cams.values())
+        for mock in cams:
+            mock.shutdown()
 
     @property
     def world_t0_ns(self) -> int | None:

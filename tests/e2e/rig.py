@@ -191,6 +191,7 @@ class Rig:
         self.thread.join(40)
         self.box.stop()
         self.cable.close()
+        self.sim.close()
         assert not self.thread.is_alive(), "the supervisor did not stop"
 
     # ------------------------------------------------------------------ the rally

@@ -184,7 +184,8 @@ def test_sim_ports_give_the_daemon_its_own_button_box_and_console(tmp_path: Path
     from appliance.daemon.supervisor import Supervisor
 
     data = sim_config(tmp_path, monotonic_ns(), cameras=("a",), button="sim", console="sim", replay=False)
-    sup = Supervisor(parse_config(data), opener=SimCameras().opener, notifier=Notifier(address=""))
+    sim = SimCameras()
+    sup = Supervisor(parse_config(data), opener=sim.opener, notifier=Notifier(address=""))
     seen: list[str] = []
     sup.listeners.append(lambda kind, p: seen.append(kind))
     import threading
@@ -207,4 +208,5 @@ def test_sim_ports_give_the_daemon_its_own_button_box_and_console(tmp_path: Path
     finally:
         sup.request_stop()
         th.join(30)
+        sim.close()
     assert not th.is_alive()

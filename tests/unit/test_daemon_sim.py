@@ -86,3 +86,10 @@ def test_without_a_configured_origin_every_camera_shares_the_first_ones() -> Non
     b = sim.opener(_cam("b"))
     assert before <= a.world_t0_ns <= monotonic_ns()
     assert b.world_t0_ns == a.world_t0_ns == sim.world_t0_ns
+
+
+def test_the_mock_sensor_holds_the_configured_buffers_unless_the_registry_says_otherwise() -> None:
+    import dataclasses
+
+    assert SimCameras().opener(dataclasses.replace(_cam("a"), buffers=48))._buffers == 48
+    assert SimCameras().opener(_cam("a"))._buffers == 32  # the config's default

@@ -1,0 +1,68 @@
+"""A mock camera whose frames render on a sensor process of their own (hw_mocks.render_process)."""
+
+from __future__ import annotations
+
+import functools
+import os
+import signal
+
+import numpy as np
+import pytest
+
+from drivers.base import CameraLost
+from hw_mocks.camera import MockCamera
+from hw_mocks.presets import make_world
+
+WORLD = functools.partial(make_world, "rally", 2, camera="a", width=320, height=180, period_s=2.5)
+
+
+@pytest.fixture
+def pair():
+    """The same world's camera twice: frames rendered in-process, and on a sensor process."""
+    plain = MockCamera(WORLD(), name="a", realtime=False, exposure_us=1000, gain_db=3)
+    sensed = MockCamera(WORLD(), name="a", realtime=False, exposure_us=1000, gain_db=3, world_factory=WORLD)
+    yield plain, sensed
+    sensed.shutdown()
+
+
+def test_frames_from_the_sensor_process_are_the_frames_rendered_in_process(pair):
+    plain, sensed = pair
+    for cam in pair:
+        cam.open()
+        cam.start()
+    assert sensed.sensor_pid not in (None, os.getpid())
+    for i in range(40):  # a shot passes through the image within these 0.8 s
+        if i == 20:
+            for cam in pair:  # controls reach the sensor process with the frame they apply from
+                cam.controls.set("exposure_us", 400)
+        a, b = plain.read(), sensed.read()
+        assert (a.seq, a.t_ns, a.exposure_us) == (b.seq, b.t_ns, b.exposure_us)
+        assert np.array_equal(a.data, b.data), i
+        assert b.data.flags.owndata  # the frame is the reader's own, not a view of the shared segment
+
+
+def test_a_dead_sensor_process_is_a_lost_camera_and_a_reopen_starts_a_new_one(pair):
+    _, cam = pair
+    cam.open()
+    cam.start()
+    cam.read()
+    first = cam.sensor_pid
+    os.kill(first, signal.SIGKILL)
+    with pytest.raises(CameraLost, match="sensor process ended"):
+        cam.read()
+    cam.stop()
+    cam.close()
+    cam.open()  # as the daemon's watchdog does
+    cam.start()
+    assert cam.read().data.shape == (180, 320)
+    assert cam.sensor_pid not in (None, first)
+
+
+def test_shutdown_ends_the_process():
+    cam = MockCamera(WORLD(), name="a", realtime=False, world_factory=WORLD)
+    cam.open()
+    pid = cam.sensor_pid
+    cam.shutdown()
+    assert cam.sensor_pid is None
+    with pytest.raises(ProcessLookupError):
+        os.kill(pid, 0)
