@@ -91,10 +91,17 @@ class MockCamera(Camera):
         self._sensor: RenderProcess | None = None
         if world_factory is not None:
             cam = world.camera
-            self._sensor = RenderProcess(world_factory, cam.width, cam.height, name=name,
-                                         warm=(self._exposure_us, self._gain_db))
-            self._sensor.start()  # builds its world while the daemon makes its other parts
-            weakref.finalize(self, self._sensor.close)
+            sensor = RenderProcess(world_factory, cam.width, cam.height, name=name,
+                                   warm=(self._exposure_us, self._gain_db))
+            try:
+                sensor.start()  # builds its world while the daemon makes its other parts
+            except OSError as exc:  # no /dev/shm, no process to spare (a sandbox): render here, as before
+                sensor.close()
+                log_event(log, "mock_sensor_process_unavailable", logging.WARNING, camera=name, error=str(exc),
+                          hint="frames render in the reading thread; two such cameras may not keep up")
+            else:
+                self._sensor = sensor
+                weakref.finalize(self, sensor.close)
 
     @property
     def sensor_pid(self) -> int | None:

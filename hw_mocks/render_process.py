@@ -82,14 +82,19 @@ class RenderProcess:
         if self._proc is not None:
             return
         ctx = mp.get_context("spawn")  # no fork of a process full of capture threads
-        self._shm = shared_memory.SharedMemory(create=True, size=self.shape[0] * self.shape[1])
+        shm = shared_memory.SharedMemory(create=True, size=self.shape[0] * self.shape[1])
         parent, child = ctx.Pipe()
-        self._proc = ctx.Process(target=_child_main, args=(self._make_world, self._shm.name, self.shape, self._warm, child),
-                                 name=f"sensor-{self.name}", daemon=True)
-        self._proc.start()
+        proc = ctx.Process(target=_child_main, args=(self._make_world, shm.name, self.shape, self._warm, child),
+                           name=f"sensor-{self.name}", daemon=True)
+        try:
+            proc.start()
+        except BaseException:
+            child.close()
+            self._release(parent, shm)
+            raise
         child.close()
-        self._conn = parent
-        log_event(log, "mock_sensor_process_started", camera=self.name, pid=self._proc.pid)
+        self._proc, self._conn, self._shm = proc, parent, shm
+        log_event(log, "mock_sensor_process_started", camera=self.name, pid=proc.pid)
 
     def wait_ready(self, timeout_s: float = READY_TIMEOUT_S) -> None:
         """Block until the world is built; raises CameraLost if the process does not come up."""

@@ -66,3 +66,19 @@ def test_shutdown_ends_the_process():
     assert cam.sensor_pid is None
     with pytest.raises(ProcessLookupError):
         os.kill(pid, 0)
+
+
+def test_without_a_sensor_process_the_frames_render_in_the_reading_thread(monkeypatch, caplog):
+    from multiprocessing import shared_memory
+
+    def no_shm(*a, **kw):
+        raise OSError(38, "Function not implemented")  # a sandbox without /dev/shm
+
+    monkeypatch.setattr(shared_memory, "SharedMemory", no_shm)
+    with caplog.at_level("WARNING", logger="courtside.hw_mocks.camera"):
+        cam = MockCamera(WORLD(), name="a", realtime=False, world_factory=WORLD)
+    assert cam.sensor_pid is None
+    assert any(r.getMessage() == "mock_sensor_process_unavailable" for r in caplog.records)
+    cam.open()
+    cam.start()
+    assert cam.read().data.shape == (180, 320)
