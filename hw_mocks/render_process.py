@@ -76,11 +76,15 @@ class RenderProcess:
         self._proc: Any = None
         self._conn: Any = None
         self._ready = False
+        self._closed = False  # close() is final: no process is spawned after it (interpreter exit)
 
     def start(self) -> None:
         """Spawn the process (it builds its world meanwhile); returns at once."""
         if self._proc is not None:
             return
+        if self._closed:
+            raise CameraLost(f"mock camera {self.name}: its sensor process was stopped",
+                             hint="make a new MockCamera to stream again")
         ctx = mp.get_context("spawn")  # no fork of a process full of capture threads
         shm = shared_memory.SharedMemory(create=True, size=self.shape[0] * self.shape[1])
         parent, child = ctx.Pipe()
@@ -102,6 +106,9 @@ class RenderProcess:
         with self._lock:
             if self._ready:
                 return
+            if self._conn is None:  # closed meanwhile
+                raise CameraLost(f"mock camera {self.name}: its sensor process was stopped",
+                                 hint="make a new MockCamera to stream again")
             if not self._conn.poll(timeout_s):
                 raise CameraLost(f"mock camera {self.name}: its sensor process did not start in {timeout_s:g} s",
                                  hint="the machine may be overloaded; see the log")
@@ -112,6 +119,9 @@ class RenderProcess:
         """The frame at world time t_ns, owned by the caller."""
         self.wait_ready()
         with self._lock:
+            if self._conn is None:  # closed meanwhile
+                raise CameraLost(f"mock camera {self.name}: its sensor process was stopped",
+                                 hint="make a new MockCamera to stream again")
             try:
                 self._conn.send((int(t_ns), float(exposure_us), float(gain_db), seed))
             except (BrokenPipeError, OSError):
@@ -165,6 +175,7 @@ class RenderProcess:
             proc, conn, shm = self._proc, self._conn, self._shm
             self._proc = self._conn = self._shm = None
             self._ready = False
+            self._closed = True
         if conn is not None:
             try:
                 conn.send(None)

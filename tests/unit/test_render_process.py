@@ -9,7 +9,7 @@ import signal
 import numpy as np
 import pytest
 
-from drivers.base import CameraLost
+from drivers.base import CameraLost, CameraUnavailable
 from hw_mocks.camera import MockCamera
 from hw_mocks.presets import make_world
 
@@ -66,6 +66,10 @@ def test_shutdown_ends_the_process():
     assert cam.sensor_pid is None
     with pytest.raises(ProcessLookupError):
         os.kill(pid, 0)
+    cam.close()
+    with pytest.raises(CameraUnavailable, match="was stopped"):  # final: none is spawned after it
+        cam.open()
+    assert cam.sensor_pid is None
 
 
 def test_without_a_sensor_process_the_frames_render_in_the_reading_thread(monkeypatch, caplog):
