@@ -35,7 +35,10 @@ def format_status(st: dict[str, Any]) -> str:
     for c in st["cameras"]:
         shutter = format_shutter(c["exposure_us"]) if c.get("exposure_us") is not None else "?"
         gain = f"{c['gain_db']:.1f}" if c.get("gain_db") is not None else "?"
-        lines.append(f"  camera {c['name']} [{camera_state(c)}]: {c['fps']:.1f} fps, {c['frames_dropped']} dropped, "
+        # with drops, how far the capture thread fell behind says whose they were (deployment.md)
+        gap = c.get("longest_read_gap_ms")
+        behind = f" (longest wait between frames {gap:.0f} ms)" if c["frames_dropped"] and gap is not None else ""
+        lines.append(f"  camera {c['name']} [{camera_state(c)}]: {c['fps']:.1f} fps, {c['frames_dropped']} dropped{behind}, "
                      f"shutter {shutter}, gain {gain} dB")
         if c.get("recorder"):
             lines.append(f"    recorder: {recorder_line(c['recorder'])}")

@@ -1,0 +1,30 @@
+"""`courtside status`'s human text from the daemon's status document."""
+
+from __future__ import annotations
+
+from typing import Any
+
+from appliance.daemon.cli_status import format_status
+
+
+def _status(dropped: int, gap_ms: float | None) -> dict[str, Any]:
+    cam = {"name": "a", "state": "streaming", "frames_delivered": 5000, "reopens": 0, "last_error": "", "fps": 50.0,
+           "frames_dropped": dropped, "exposure_us": 2000.0, "gain_db": 6.0, "longest_read_gap_ms": gap_ms,
+           "recorder": None}
+    return {"summary": "1/1 cameras streaming; queue 0", "pid": 42, "uptime_s": 100.0, "armed": True,
+            "cameras": [cam], "button_box": {"state": "connected"},
+            "analysis": {"pid": 43, "alive": True, "busy": None, "queue": 0, "queue_capacity": 16, "done": 0,
+                         "restarts": 0, "clips_pending": 0},
+            "last_verdict": None}
+
+
+def test_a_camera_that_dropped_frames_shows_how_far_capture_fell_behind() -> None:
+    text = format_status(_status(3, 912.4))
+    assert "camera a [streaming, 5000 frames, 0 reopens]: 50.0 fps, 3 dropped (longest wait between frames 912 ms), " \
+           "shutter 1/500 s" in text
+
+
+def test_without_drops_the_camera_line_stays_short() -> None:
+    text = format_status(_status(0, 41.0))
+    assert "50.0 fps, 0 dropped, shutter" in text and "longest wait" not in text
+    assert "0 dropped, shutter" in format_status(_status(0, None))
