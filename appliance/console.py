@@ -181,6 +181,14 @@ def _kv(d: Any) -> str:
     return ", ".join(f"{k}={v}" for k, v in d.items()) or "-"
 
 
+def drops_text(dropped: Any, longest_gap_ms: Any) -> str:
+    """"N dropped", and with drops the capture thread's longest wait between frames: beyond what
+    the camera's buffers hold, capture fell behind; shorter, the camera skipped (deployment.md)."""
+    if dropped and isinstance(longest_gap_ms, (int, float)):
+        return f"{dropped} dropped (longest wait between frames {longest_gap_ms:.0f} ms)"
+    return f"{'?' if dropped is None else dropped} dropped"
+
+
 def format_status(st: dict[str, Any]) -> list[str]:
     lines = []
     if "armed" in st:
@@ -190,7 +198,7 @@ def format_status(st: dict[str, Any]) -> list[str]:
         exposure = cam.get("exposure_us")
         shutter = format_shutter(float(exposure)) if isinstance(exposure, (int, float)) else "?"
         state = f" [{cam['state']}]" if cam.get("state") else ""
-        lines.append(f"camera {name}{state}: {_num(cam.get('fps'))} fps, {cam.get('drops', '?')} dropped, "
+        lines.append(f"camera {name}{state}: {_num(cam.get('fps'))} fps, {drops_text(cam.get('drops'), cam.get('longest_read_gap_ms'))}, "
                      f"shutter {shutter}, gain {_num(cam.get('gain_db'))} dB")
     if not st.get("cameras"):
         lines.append("cameras: none")

@@ -46,7 +46,8 @@ class SupervisorBackend:
         recording: dict[str, Any] = {}
         for c in st["cameras"]:
             cams[c["name"]] = {"fps": c["fps"], "drops": c["frames_dropped"], "exposure_us": c["exposure_us"],
-                               "gain_db": c["gain_db"], "state": camera_state(c)}
+                               "gain_db": c["gain_db"], "state": camera_state(c),
+                               "longest_read_gap_ms": c.get("longest_read_gap_ms")}
             r = c.get("recorder") or {}
             if r:
                 recording[c["name"]] = recorder_line(r)

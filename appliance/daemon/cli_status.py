@@ -26,7 +26,7 @@ def run(args: argparse.Namespace) -> int:
 
 def format_status(st: dict[str, Any]) -> str:
     """Human text; the console's `status` shows the same facts (appliance.daemon.backend)."""
-    from appliance.console import format_verdict
+    from appliance.console import drops_text, format_verdict
     from appliance.units import format_shutter
     from appliance.daemon.backend import SupervisorBackend, analysis_line, box_fields, camera_state, recorder_line
 
@@ -35,10 +35,8 @@ def format_status(st: dict[str, Any]) -> str:
     for c in st["cameras"]:
         shutter = format_shutter(c["exposure_us"]) if c.get("exposure_us") is not None else "?"
         gain = f"{c['gain_db']:.1f}" if c.get("gain_db") is not None else "?"
-        # with drops, how far the capture thread fell behind says whose they were (deployment.md)
-        gap = c.get("longest_read_gap_ms")
-        behind = f" (longest wait between frames {gap:.0f} ms)" if c["frames_dropped"] and gap is not None else ""
-        lines.append(f"  camera {c['name']} [{camera_state(c)}]: {c['fps']:.1f} fps, {c['frames_dropped']} dropped{behind}, "
+        drops = drops_text(c["frames_dropped"], c.get("longest_read_gap_ms"))
+        lines.append(f"  camera {c['name']} [{camera_state(c)}]: {c['fps']:.1f} fps, {drops}, "
                      f"shutter {shutter}, gain {gain} dB")
         if c.get("recorder"):
             lines.append(f"    recorder: {recorder_line(c['recorder'])}")

@@ -28,3 +28,13 @@ def test_without_drops_the_camera_line_stays_short() -> None:
     text = format_status(_status(0, 41.0))
     assert "50.0 fps, 0 dropped, shutter" in text and "longest wait" not in text
     assert "0 dropped, shutter" in format_status(_status(0, None))
+
+
+def test_the_console_shows_the_same_wait_beside_the_drops() -> None:
+    from appliance.console import format_status as console_status
+
+    st = {"armed": True, "cameras": {"a": {"fps": 50.0, "drops": 3, "exposure_us": 2000.0, "gain_db": 6.0,
+                                           "state": "streaming", "longest_read_gap_ms": 912.4}}}
+    assert any("3 dropped (longest wait between frames 912 ms), shutter 1/500 s" in line for line in console_status(st))
+    st["cameras"]["a"].update(drops=0)
+    assert any("0 dropped, shutter" in line for line in console_status(st))
