@@ -10,7 +10,10 @@ pipe, not on the GIL.
 
 The process builds its own world from a picklable factory; it must make the same world as the
 camera's own (the parent keeps that one for its truth and its info). Frames are identical to
-rendering in-process: the same world, times, controls and random streams.
+rendering in-process: the same world, times, controls and random streams. The processes fork from
+a multiprocessing fork server that has the renderer imported (a spawned interpreter needed ~1-2 s
+to import it and build its world; a fork from the server ~0.3 s); the server starts as a fresh
+interpreter, so no process full of capture threads is forked.
 """
 
 from __future__ import annotations
@@ -61,6 +64,23 @@ def _child_main(make_world: Callable[[], Any], shm_name: str, shape: tuple[int, 
         shm.close()
 
 
+def _context() -> Any:
+    """Fork from a server that has imported the renderer (numpy, OpenCV, SciPy: most of a new
+    sensor's start-up); the server itself starts fresh, so nothing forks the capture threads."""
+    ctx = mp.get_context("forkserver")
+    ctx.set_forkserver_preload(["hw_mocks.presets", "hw_mocks.render_process"])
+    return ctx
+
+
+def prestart() -> None:
+    """Start the fork server now (~1 s: a new interpreter importing the renderer), so that the
+    first sensor made later starts in a fraction of that. Optional: the first start() does it."""
+    from multiprocessing import forkserver
+
+    _context()
+    forkserver.ensure_running()
+
+
 class RenderProcess:
     """Renders one world's frames on a spawned process; `render` blocks until the frame is there."""
 
@@ -85,7 +105,7 @@ class RenderProcess:
         if self._closed:
             raise CameraLost(f"mock camera {self.name}: its sensor process was stopped",
                              hint="make a new MockCamera to stream again")
-        ctx = mp.get_context("spawn")  # no fork of a process full of capture threads
+        ctx = _context()
         shm = shared_memory.SharedMemory(create=True, size=self.shape[0] * self.shape[1])
         parent, child = ctx.Pipe()
         proc = ctx.Process(target=_child_main, args=(self._make_world, shm.name, self.shape, self._warm, child),

@@ -22,6 +22,7 @@ from appliance.daemon.notify import Notifier
 from appliance.daemon.sim import SimCameras, TruthBounce, write_sim_calibration
 from appliance.daemon.supervisor import Supervisor
 from drivers.base import monotonic_ns
+from hw_mocks.render_process import prestart
 
 SEED = 2  # a rally whose first shots are all seen by camera a, b or both (see sim.ball_seen)
 PRESS_AFTER_S = 0.25
@@ -160,6 +161,8 @@ class Rig:
         self.cfg_path.write_text(toml_text(self.data))
         for cam in load_config(self.cfg_path).cameras:  # the installer's calibration: court marks, 0.5 px clicks
             write_sim_calibration(cam, cam.calibration)
+        # The mock sensors' fork server is up before the world's clock starts (it takes ~1 s).
+        prestart()
         # The world's clock starts now, so the same shots of the rally are measured on every run.
         self.epoch_ns = monotonic_ns()
         for cam in self.data["cameras"]:
