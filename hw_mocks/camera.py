@@ -96,7 +96,6 @@ class MockCamera(Camera):
             try:
                 sensor.start()  # builds its world while the daemon makes its other parts
             except OSError as exc:  # no /dev/shm, no process to spare (a sandbox): render here, as before
-                sensor.close()
                 log_event(log, "mock_sensor_process_unavailable", logging.WARNING, camera=name, error=str(exc),
                           hint="frames render in the reading thread; two such cameras may not keep up")
             else:

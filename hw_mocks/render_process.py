@@ -82,7 +82,7 @@ def prestart() -> None:
 
 
 class RenderProcess:
-    """Renders one world's frames on a spawned process; `render` blocks until the frame is there."""
+    """Renders one world's frames on a process of its own; `render` blocks until the frame is there."""
 
     def __init__(self, make_world: Callable[[], Any], width: int, height: int, name: str = "mock",
                  warm: tuple[float, float] = (2000.0, 0.0)) -> None:
@@ -99,15 +99,14 @@ class RenderProcess:
         self._closed = False  # close() is final: no process is spawned after it (interpreter exit)
 
     def start(self) -> None:
-        """Spawn the process (it builds its world meanwhile); returns at once."""
+        """Start the process (it builds its world meanwhile); returns at once."""
         if self._proc is not None:
             return
         if self._closed:
-            raise CameraLost(f"mock camera {self.name}: its sensor process was stopped",
-                             hint="make a new MockCamera to stream again")
+            raise self._stopped()
         ctx = _context()
+        parent, child = ctx.Pipe()  # first: dropped connections close themselves if the segment fails
         shm = shared_memory.SharedMemory(create=True, size=self.shape[0] * self.shape[1])
-        parent, child = ctx.Pipe()
         proc = ctx.Process(target=_child_main, args=(self._make_world, shm.name, self.shape, self._warm, child),
                            name=f"sensor-{self.name}", daemon=True)
         try:
@@ -127,8 +126,7 @@ class RenderProcess:
             if self._ready:
                 return
             if self._conn is None:  # closed meanwhile
-                raise CameraLost(f"mock camera {self.name}: its sensor process was stopped",
-                                 hint="make a new MockCamera to stream again")
+                raise self._stopped()
             if not self._conn.poll(timeout_s):
                 raise CameraLost(f"mock camera {self.name}: its sensor process did not start in {timeout_s:g} s",
                                  hint="the machine may be overloaded; see the log")
@@ -137,11 +135,11 @@ class RenderProcess:
 
     def render(self, t_ns: int, exposure_us: float, gain_db: float, seed: Any) -> np.ndarray:
         """The frame at world time t_ns, owned by the caller."""
-        self.wait_ready()
+        if not self._ready:
+            self.wait_ready()
         with self._lock:
             if self._conn is None:  # closed meanwhile
-                raise CameraLost(f"mock camera {self.name}: its sensor process was stopped",
-                                 hint="make a new MockCamera to stream again")
+                raise self._stopped()
             try:
                 self._conn.send((int(t_ns), float(exposure_us), float(gain_db), seed))
             except (BrokenPipeError, OSError):
@@ -163,19 +161,28 @@ class RenderProcess:
     def _lost(self) -> CameraLost:
         """The process is gone (called with the lock held): free it, so that the next open starts
         a new one, as replugging a camera would."""
-        proc, code = self._proc, None
-        if proc is not None:
-            proc.join(1.0)
-            if proc.is_alive():
-                proc.terminate()
-                proc.join(2.0)
-            code = proc.exitcode
+        code = self._end(self._proc, 1.0)
         self._release(self._conn, self._shm)
         self._proc = self._conn = self._shm = None
         self._ready = False
         log_event(log, "mock_sensor_process_lost", logging.ERROR, camera=self.name, exitcode=code)
         return CameraLost(f"mock camera {self.name}: its sensor process ended (exit code {code})",
                           hint="close and open the camera again (that starts a new one); see the log for why it ended")
+
+    def _stopped(self) -> CameraLost:
+        return CameraLost(f"mock camera {self.name}: its sensor process was stopped",
+                          hint="make a new MockCamera to stream again")
+
+    @staticmethod
+    def _end(proc: Any, wait_s: float) -> int | None:
+        """Wait for the process to end, terminate it if it does not; its exit code."""
+        if proc is None:
+            return None
+        proc.join(wait_s)
+        if proc.is_alive():
+            proc.terminate()
+            proc.join(2.0)
+        return proc.exitcode
 
     @staticmethod
     def _release(conn: Any, shm: shared_memory.SharedMemory | None) -> None:
@@ -201,9 +208,5 @@ class RenderProcess:
                 conn.send(None)
             except (BrokenPipeError, OSError):
                 pass
-        if proc is not None:
-            proc.join(5.0)
-            if proc.is_alive():
-                proc.terminate()
-                proc.join(2.0)
+        self._end(proc, 5.0)
         self._release(conn, shm)
