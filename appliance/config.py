@@ -161,6 +161,8 @@ class OutputsConfig:
     replay_width: int = _f(1920, "replay clip width", minimum=320, maximum=3840)
     replay_height: int = _f(1080, "replay clip height", minimum=180, maximum=2160)
     replay_fps: float = _f(50.0, "replay clip frame rate", minimum=10.0, maximum=120.0)
+    keep_window: bool = _f(True, "keep each call's footage beside its report (every camera's window as a TS clip "
+                           "with its index, and the calibration used), after the recording ring has moved on")
 
 
 @dataclass

@@ -4,7 +4,7 @@ The demo plays the hardware around the daemon: it makes the virtual button box a
 cable (ptys), calibrates each mock camera from court marks clicked with 0.5 px noise (as an
 installer would), starts `courtside run` as a child process (exactly what systemd starts), waits
 for a bounce of the synthetic rally, presses the button after it, and reads the verdict line off
-the console. It prints the verdict next to the synthetic truth, and the report and replay paths.
+the console. It prints the verdict next to the synthetic truth, and the report, replay and footage paths.
 """
 
 from __future__ import annotations
@@ -192,6 +192,11 @@ def main() -> int:
         replay = _wait_event(Path(cfg.outputs.dir), trigger_id, "replay", 60) if v.get("replay") else None
         print(f"replay:  {replay['path'] if replay else 'not rendered'}"
               + (f" (rendered in {replay['render_ms'] / 1000:.1f} s)" if replay else ""))
+        window = _wait_event(Path(cfg.outputs.dir), trigger_id, "window", 10) if cfg.outputs.keep_window else None
+        if window is not None:
+            print(f"footage: {', '.join(window['clips'].values()) or 'not kept: ' + str(window.get('errors'))}")
+            if window.get("measure"):
+                print(f"measure it again: {window['measure']}")
         print(f"events:  {Path(cfg.outputs.dir) / 'events.jsonl'}")
         op = app.operator
         op.send("status\r")

@@ -6,6 +6,8 @@ in the supervisor, where it can be reported and a job cancelled); results come b
     {"id", "stage": "replay", "path", "render_ms"}  once the replay clip is written (replay_worker:
                                                     it may come after the job's "done")
     {"id", "stage": "replay_failed", "error", "hint"}  the clip could not be written
+    {"id", "stage": "window", "clips", "calibrations", "measure"[, "errors"], "ms"}
+                                                    the call's footage kept (pipeline.keep_window)
     {"id", "stage": "error", "error", "hint"}       the job failed; the worker goes on
     {"id": -1, "stage": "restarted"}                a fresh process replaced a dead one
     {"id": -1, "stage": "clips_resumed", "ids": [...]}  clips an earlier process left unwritten,

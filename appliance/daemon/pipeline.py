@@ -1,11 +1,13 @@
 """One trigger's work, run inside the analysis process: wait for the "after" part to be recorded,
 extract the window from every camera on the line, measure each, pick the call, write the report,
-then ask for the replay clip. Yields messages for the supervisor (see analysis_worker), and a
-"replay_request" that the analysis process hands to its replay renderer (replay_worker)."""
+then ask for the replay clip and keep the window's footage. Yields messages for the supervisor (see
+analysis_worker), and a "replay_request" that the analysis process hands to its replay renderer
+(replay_worker)."""
 
 from __future__ import annotations
 
 import logging
+import shutil
 import threading
 import time
 from concurrent.futures import ThreadPoolExecutor
@@ -273,3 +275,51 @@ def run_job(job: AnalysisJob, cfg: Config) -> Iterator[dict[str, Any]]:
         # What to render, not the rendering: the analysis process hands it to the replay renderer
         # (replay_worker) and serves the next trigger meanwhile.
         yield {"stage": "replay_request", "input": inp, "path": str(replay_path), "settings": s}
+    if cfg.outputs.keep_window:
+        yield keep_window(cfg, job, [r["camera"] for r in per_camera if r.get("frames")], out_dir, stem)
+
+
+def keep_window(cfg: Config, job: AnalysisJob, cameras: list[str], out_dir: Path, stem: str) -> dict[str, Any]:
+    """The "window" message: the trigger's window of each camera that recorded it, remuxed from
+    the recording into out_dir (STEM_CAM.ts and its .idx, which holds every frame's sensor time
+    and shutter), with a copy of the calibration it was measured with (STEM_CAM.calibration.json),
+    and the command that measures them again as the daemon did. The recording ring prunes by age
+    and size; these files are the call's evidence after it has. A camera whose window cannot be
+    kept (a full disk, a corrupt segment) is named in "errors"; the call stands either way."""
+    from appliance.recording.clip import write_clip
+
+    t0 = time.perf_counter()
+    t_from = job.t_trigger_ns - int(job.before_s * 1e9)
+    t_to = job.t_trigger_ns + int(job.after_s * 1e9)
+    clips: dict[str, str] = {}
+    calibrations: dict[str, str] = {}
+    errors: dict[str, str] = {}
+    for cam in cfg.cameras:
+        if cam.name not in cameras:
+            continue
+        clip = out_dir / f"{stem}_{cam.name}.ts"
+        try:
+            write_clip(cfg.recording.dir, cam.name, t_from, t_to, clip)
+            clips[cam.name] = str(clip)
+            if cam.calibration:
+                kept = out_dir / f"{stem}_{cam.name}.calibration.json"
+                shutil.copyfile(cam.calibration, kept)
+                calibrations[cam.name] = str(kept)
+        except CourtsideError as exc:
+            errors[cam.name] = exc.message
+        except OSError as exc:
+            errors[cam.name] = f"{exc.strerror or exc}: {exc.filename or clip}"
+    msg: dict[str, Any] = {"stage": "window", "clips": clips, "calibrations": calibrations}
+    measured = [c for c in clips if c in calibrations]
+    if measured:
+        court = cfg.court
+        msg["measure"] = ("courtside measure " + " ".join(clips[c] for c in measured)
+                          + "".join(f" --calibration {calibrations[c]}" for c in measured)
+                          + f" --ball-diameter-mm {court.ball_diameter_mm:g} --line-width-mm {court.line_width_mm:g}"
+                          + f" --contact-radius-mm {court.contact_radius_mm:g} --line-touch {court.line_touch}"
+                          + f" --method {cfg.analysis.method}")
+    if errors:
+        msg["errors"] = errors
+        log_event(log, "window_not_kept", logging.WARNING, id=job.id, errors=errors)
+    msg["ms"] = round((time.perf_counter() - t0) * 1e3, 1)
+    return msg

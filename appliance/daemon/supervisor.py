@@ -482,6 +482,11 @@ class Supervisor:
         if stage in ("replay", "replay_failed"):
             self._on_clip(int(msg["id"]), rec, msg)
             return
+        if stage == "window":  # the call's footage kept beside its report (pipeline.keep_window)
+            body = {k: v for k, v in msg.items() if k not in ("id", "stage")}
+            self._append_event({"kind": "window", "id": int(msg["id"]), **body})
+            self._emit("window", {"id": int(msg["id"]), **body})
+            return
         if rec is None:
             return
         if stage == "measured":

@@ -310,7 +310,7 @@ TOLERANCE_MM = 10.0
 
 
 @needs_model
-def test_ten_rallies_pressed_on_the_button_are_all_called_right(tmp_path: Path) -> None:
+def test_ten_rallies_pressed_on_the_button_are_all_called_right(tmp_path: Path, capsys) -> None:
     with Rig(tmp_path) as rig:
         truths = [rig.shot(rig.first_shot + i) for i in range(RALLIES)]
         assert all(b.seen_by for b in truths)  # every shot is seen by a camera (the seed is chosen so)
@@ -320,6 +320,7 @@ def test_ten_rallies_pressed_on_the_button_are_all_called_right(tmp_path: Path) 
         verdicts = rig.payloads("verdict")
         measured = [v for v in verdicts if v.get("distance_to_line_mm") is not None]
         rig.wait_kind("replay", len(measured), 60)
+        rig.wait_kind("window", len(verdicts), 30)
         st = rig.sup.status()
     # the clips render after their verdicts, on their own process; status counts those not yet written
     assert st["analysis"]["clips_pending"] == 0, st["analysis"]
@@ -375,6 +376,24 @@ def test_ten_rallies_pressed_on_the_button_are_all_called_right(tmp_path: Path) 
         [(e["id"], e.get("called_by"), e.get("joint")) for e in both]
     assert sorted(e["id"] for e in by_kind["replay"]) == [e["id"] for e in by_kind["verdict"] if e.get("replay")]
     assert all(Path(e["path"]).stat().st_size > 0 for e in by_kind["replay"])
+    # each call's footage, kept beside its report with the calibration it was measured with
+    assert sorted(e["id"] for e in by_kind["window"]) == [e["id"] for e in by_kind["verdict"]]
+    for w in by_kind["window"]:
+        assert set(w["clips"]) == set(w["calibrations"]) == {"a", "b"} and "errors" not in w, w
+        assert all(Path(p).stat().st_size > 0 and Path(p).with_suffix(".idx").is_file() for p in w["clips"].values())
+    # ... from which its command makes the same call again (the first call both cameras measured)
+    again = next((e for e in both if e.get("distance_to_line_mm") is not None), None)
+    if again is not None:
+        import shlex
+
+        from appliance.cli import main as cli_main
+
+        w = next(w for w in by_kind["window"] if w["id"] == again["id"])
+        capsys.readouterr()
+        assert cli_main(shlex.split(w["measure"])[1:] + ["--json"]) == 0
+        redo = json.loads(capsys.readouterr().out)
+        assert redo["verdict"] == again["verdict"], (redo, again)
+        assert abs(redo["bounce"]["distance_to_line_mm"] - again["distance_to_line_mm"]) < 1.0, (redo["bounce"], again)
     assert not dropped, "\n".join(dropped)
     # Last, so that a measurement that is not accurate enough yet does not hide the checks above.
     accuracy_shortfall(problems)

@@ -121,3 +121,56 @@ def test_the_by_hand_commands_measure_the_calibrated_cameras_together(tmp_path: 
     assert args.clip == [str(tmp_path / "trigger_000007_a.ts"), str(tmp_path / "trigger_000007_b.ts")]
     assert args.calibration == ["/cal/a.json", "/cal/b.json"]
     assert args.report == str(tmp_path / "trigger_000007.png") and args.replay == str(tmp_path / "trigger_000007.mp4")
+
+
+def test_a_calls_window_is_kept_with_its_calibration_and_the_command_that_measures_it_again(tmp_path: Path) -> None:
+    import shlex
+
+    from appliance.cli import build_parser
+    from appliance.config import parse_config
+    from appliance.recording.index import read_index
+    from appliance.recording.synthetic import record_synthetic
+
+    t0 = 10**12
+    rec_dir, out = tmp_path / "rec", tmp_path / "out"
+    out.mkdir()
+    for cam in ("a", "wide"):
+        record_synthetic(rec_dir, seed=1, n_frames=250, camera=cam, t0_ns=t0)  # 5 s at 50 fps
+    (tmp_path / "a.json").write_text('{"version": 1}')
+    cams = [{"name": "a", "calibration": str(tmp_path / "a.json")}, {"name": "b", "calibration": str(tmp_path / "a.json")},
+            {"name": "wide"}]  # b: configured, nothing recorded; wide: recorded, not calibrated
+    cfg = parse_config({"cameras": [dict(c, driver="mock") for c in cams], "recording": {"dir": str(rec_dir)},
+                        "outputs": {"dir": str(out)}, "court": {"line_touch": "out", "contact_radius_mm": 10}})
+    press = t0 + 3 * 10**9
+    job = AnalysisJob(12, press, "button", ["a", "b", "wide"], 1.0, 0.5, str(out))
+    msg = pipeline.keep_window(cfg, job, ["a", "b", "wide"], out, "000012")
+
+    assert msg["stage"] == "window"
+    assert msg["clips"] == {"a": str(out / "000012_a.ts"), "wide": str(out / "000012_wide.ts")}
+    assert msg["calibrations"] == {"a": str(out / "000012_a.calibration.json")}
+    assert (out / "000012_a.calibration.json").read_text() == '{"version": 1}'  # as measured, whatever comes later
+    assert "b" in msg["errors"] and "no recorded frames" in msg["errors"]["b"]
+    for cam in ("a", "wide"):
+        t_ns = read_index(out / f"000012_{cam}.idx").records["t_ns"]
+        # the window's frames (from the keyframe before it, which its first frames decode from)
+        assert t_ns[0] <= press - 10**9 and t_ns[0] > press - 10**9 - int(cfg.recording.gop_s * 1e9) - 20_000_000
+        assert abs(int(t_ns[-1]) - (press + 5 * 10**8)) <= 20_000_000
+    args = build_parser("measure").parse_args(shlex.split(msg["measure"])[1:])
+    assert args.clip == [str(out / "000012_a.ts")] and args.calibration == [str(out / "000012_a.calibration.json")]
+    assert (args.line_touch, args.contact_radius_mm, args.method) == ("out", 10.0, "ballistic")
+
+
+def test_a_window_is_not_kept_when_the_config_says_so(monkeypatch, tmp_path: Path) -> None:
+    from appliance.config import parse_config
+
+    cfg = parse_config({"cameras": [{"name": "a", "driver": "mock"}], "outputs": {"dir": str(tmp_path), "keep_window": False}})
+    assert cfg.outputs.keep_window is False
+    kept: list[Any] = []
+    monkeypatch.setattr(pipeline, "keep_window", lambda *a: kept.append(a) or {"stage": "window"})
+    monkeypatch.setattr(pipeline, "_measure_camera", lambda cfg, cam, job, det: {"camera": cam.name, "frames": 3,
+                                                                                 "verdict": "NO_BOUNCE", "reason": "no_ball"})
+    msgs = list(pipeline.run_job(AnalysisJob(1, 0, "button", ["a"], 1.0, 0.5, str(tmp_path)), cfg))
+    assert [m["stage"] for m in msgs] == ["measured"] and not kept
+    cfg.outputs.keep_window = True
+    msgs = list(pipeline.run_job(AnalysisJob(2, 0, "button", ["a"], 1.0, 0.5, str(tmp_path)), cfg))
+    assert [m["stage"] for m in msgs] == ["measured", "window"] and len(kept) == 1
