@@ -309,6 +309,9 @@ def keep_window(cfg: Config, job: AnalysisJob, cameras: list[str], out_dir: Path
             errors[cam.name] = exc.message
         except OSError as exc:
             errors[cam.name] = f"{exc.strerror or exc}: {exc.filename or clip}"
+        except Exception as exc:  # the call is out already: a failure here must not turn it into an error
+            log.warning("window_clip_failed", exc_info=True, extra={"id_": job.id})
+            errors[cam.name] = repr(exc)
     msg: dict[str, Any] = {"stage": "window", "clips": clips, "calibrations": calibrations}
     measured = [c for c in clips if c in calibrations]
     if measured:

@@ -174,3 +174,20 @@ def test_a_window_is_not_kept_when_the_config_says_so(monkeypatch, tmp_path: Pat
     cfg.outputs.keep_window = True
     msgs = list(pipeline.run_job(AnalysisJob(2, 0, "button", ["a"], 1.0, 0.5, str(tmp_path)), cfg))
     assert [m["stage"] for m in msgs] == ["measured", "window"] and len(kept) == 1
+
+
+def test_a_window_that_cannot_be_written_is_named_and_the_call_stands(monkeypatch, tmp_path: Path) -> None:
+    import appliance.recording.clip as clip
+    from appliance.config import parse_config
+
+    def broken(rec_dir, camera, t_from, t_to, path):
+        if camera == "a":
+            raise OSError(28, "No space left on device", str(path))
+        raise RuntimeError("muxer failed")
+
+    monkeypatch.setattr(clip, "write_clip", broken)
+    cfg = parse_config({"cameras": [{"name": n, "driver": "mock"} for n in ("a", "b")], "outputs": {"dir": str(tmp_path)}})
+    msg = pipeline.keep_window(cfg, AnalysisJob(3, 10**12, "button", ["a", "b"], 1.0, 0.5, str(tmp_path)), ["a", "b"],
+                               tmp_path, "000003")
+    assert msg["stage"] == "window" and msg["clips"] == {} and "measure" not in msg
+    assert msg["errors"]["a"].startswith("No space left on device") and "muxer failed" in msg["errors"]["b"]
