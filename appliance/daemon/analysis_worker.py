@@ -24,6 +24,7 @@ import queue
 import threading
 import time
 from dataclasses import dataclass, field
+from pathlib import Path
 from typing import Any, Callable
 
 from appliance.config import Config
@@ -55,7 +56,7 @@ def _child_main(cfg: Config, jobs: "mp.Queue[Any]", results: "mp.Queue[Any]", ni
     from appliance.log import setup_logging
 
     setup_logging(cfg.logging.level, cfg.logging.modules)
-    from appliance.daemon.pipeline import run_job, warm_up  # heavy imports happen here, in the child
+    from appliance.daemon.pipeline import NothingRecorded, keep_window, run_job, warm_up  # heavy imports: in the child
     from appliance.daemon.replay_worker import ReplayRenderer
 
     renderer = ReplayRenderer(results.put, logging_setup=(cfg.logging.level, cfg.logging.modules))
@@ -75,12 +76,14 @@ def _child_main(cfg: Config, jobs: "mp.Queue[Any]", results: "mp.Queue[Any]", ni
             cfg = payload
             continue
         job: AnalysisJob = payload
+        measured = False
         try:
             for message in run_job(job, cfg):
                 if message.get("stage") == "replay_request":
                     # the clip renders on its own process; this one is free for the next trigger
                     renderer.submit(job.id, message["input"], message["path"], message["settings"])
                     continue
+                measured = measured or message.get("stage") == "measured"
                 results.put({"id": job.id, **message})
         except Exception as exc:
             from appliance.errors import CourtsideError
@@ -89,6 +92,9 @@ def _child_main(cfg: Config, jobs: "mp.Queue[Any]", results: "mp.Queue[Any]", ni
             if not isinstance(exc, CourtsideError):
                 logging.getLogger("courtside.daemon.analysis").error("analysis_failed", exc_info=True)
             results.put({"id": job.id, "stage": "error", "error": str(exc), "hint": hint})
+            if cfg.outputs.keep_window and not measured and not isinstance(exc, NothingRecorded):
+                # a call that failed (no model, a broken calibration) is the one to measure again later
+                results.put({"id": job.id, **keep_window(cfg, job, job.cameras, Path(job.out_dir), f"{job.id:06d}")})
         results.put({"id": job.id, "stage": "done"})
 
 
