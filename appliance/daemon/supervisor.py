@@ -108,6 +108,7 @@ class Supervisor:
         self._clips_pending: set[int] = set()  # verdicts out whose replay clip is still being rendered
         self._dropped: dict[str, int] = {}
         self._worst_gap_ms: dict[str, float] = {}  # the longest wait between two frames read, since start
+        self._not_recording: dict[str, tuple[float, int]] = {}  # camera -> (since, frames lost before): disk full
         self.listeners: list[Callable[[str, dict[str, Any]], None]] = []  # (kind, payload) for tests/console
 
     # ------------------------------------------------------------------ lifecycle
@@ -343,6 +344,7 @@ class Supervisor:
         self.worker.check()
         self._dispatch()
         self._note_drops()
+        self._note_recording()
         healthy, summary = self.health()
         if not self._ready_sent:
             streaming = all(s.ever_streamed.is_set() for s in self.captures.values())
@@ -371,6 +373,26 @@ class Supervisor:
                           longest_read_gap_ms=None if gap_ms is None else round(gap_ms, 1))
             self._dropped[name] = st.frames_dropped
 
+    def _note_recording(self) -> None:
+        """A recorder paused by a full disk (the ring had nothing left it may prune) is announced
+        on the console when it pauses and when it records again: the operator must not learn it
+        from a call that finds no footage."""
+        for name in list(self.captures):
+            st = self.recorders.stats(name)
+            if st is None:
+                continue
+            lost = int(st.get("dropped_disk_full") or 0)
+            if st.get("disk_full") and name not in self._not_recording:
+                self._not_recording[name] = (time.monotonic(), lost)
+                free_gb = (st.get("disk_free_bytes") or 0) / 1e9
+                self._announce(f"camera {name}: NOT RECORDING, the disk is full ({free_gb:.1f} GB free under "
+                               f"{self.cfg.recording.dir}); free space there (old events, other files) or lower "
+                               "recording.max_bytes; it records again by itself")
+            elif not st.get("disk_full") and name in self._not_recording:
+                since, before = self._not_recording.pop(name)
+                self._announce(f"camera {name}: recording again after {time.monotonic() - since:.0f} s "
+                               f"({lost - before} frames lost meanwhile)")
+
     def health(self) -> tuple[bool, str]:
         """(every part alive and progressing, one-line STATUS text)."""
         problems: list[str] = []
@@ -389,6 +411,9 @@ class Supervisor:
         if degraded:
             text += " (reconnecting: " + ", ".join(degraded) + ")"
         text += f"; queue {len(self.pending)}"
+        if self._not_recording:
+            # not a fault for the watchdog: a restart frees no disk, and the recorders resume by themselves
+            text = f"NOT RECORDING ({', '.join(sorted(self._not_recording))}: disk full); " + text
         last = self.last_verdict()
         if last:
             text += f"; last #{last['id']} {last.get('verdict')}"

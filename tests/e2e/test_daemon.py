@@ -184,6 +184,32 @@ def test_unplugged_camera_is_reopened_into_a_new_segment_and_the_next_trigger_wo
         assert ev["cameras"][0]["frames"] > 10
 
 
+def test_a_recorder_paused_by_a_full_disk_is_announced_and_its_resumption_too(tmp_path: Path, caplog) -> None:
+    import logging
+
+    caplog.set_level(logging.INFO, logger="courtside.daemon")
+    with Daemon(tmp_path) as d:
+        real = d.sup.recorders.stats
+        full = {"on": True, "lost": 0}
+
+        def stats(camera: str) -> dict[str, Any] | None:  # the recorder's own disk-full state, as it reports it
+            st = real(camera)
+            if st is not None and full["on"]:
+                full["lost"] += 1
+                st.update(disk_full=True, disk_free_bytes=10**8, dropped_disk_full=full["lost"])
+            return st
+
+        d.sup.recorders.stats = stats
+        _until(lambda: request(d.sock, "status")["summary"].startswith("NOT RECORDING (a: disk full); 1/1 cameras"), 5)
+        assert request(d.sock, "status")["healthy"] is True  # a restart frees no disk: not the watchdog's to fix
+        full["on"] = False
+        _until(lambda: "NOT RECORDING" not in request(d.sock, "status")["summary"], 5)
+    said = [r.text for r in caplog.records if r.getMessage() == "announce"]
+    paused = [t for t in said if "NOT RECORDING" in t]
+    assert len(paused) == 1 and paused[0].startswith("camera a: NOT RECORDING, the disk is full (0.1 GB free"), said
+    assert len([t for t in said if t.startswith("camera a: recording again after")]) == 1, said
+
+
 def test_controls_apply_live_and_sighup_reload_keeps_recording(tmp_path: Path) -> None:
     with Daemon(tmp_path) as d:
         applied = request(d.sock, "set", camera="a", name="gain_db", value=6.0)
