@@ -125,7 +125,13 @@ def _renderer_main(jobs: "mp.Queue[Any]", results: "mp.Queue[Any]", extra_nice: 
 
 
 class ReplayRenderer:
-    """Clips in order on one renderer process; `submit` returns at once."""
+    """Clips on one renderer process, the newest call's first; `submit` returns at once.
+
+    The renderer is handed one clip at a time, and the clips waiting meanwhile stay here: when
+    calls come faster than their clips render (a busy rally, the clips a restart resumed), the
+    replay of the call just made is the one the referee and the broadcast want, so it goes next,
+    and the older ones follow when there is time. A waiting clip's job file is on disk already,
+    so a stop loses none of them."""
 
     def __init__(self, deliver: Callable[[dict[str, Any]], None], extra_nice: int = REPLAY_EXTRA_NICE,
                  logging_setup: tuple[str, dict[str, str] | None] | None = None) -> None:
@@ -137,6 +143,7 @@ class ReplayRenderer:
         self._jobs: Any = None
         self._results: Any = None
         self._in_flight: dict[int, str] = {}  # job id -> clip path, sent and not answered, for a renderer that dies
+        self._waiting: list[tuple[int, Any, str, Any]] = []  # not sent yet, oldest first: the newest goes next
         self._lock = threading.Lock()
         self._stop = threading.Event()
         self._inline = False  # the renderer process could not be started
@@ -178,12 +185,23 @@ class ReplayRenderer:
                         save_job(job_id, inp, path, settings)
                 except OSError as exc:  # the clip is still made; only a stop before it would lose it
                     log_event(log, "replay_job_not_saved", logging.WARNING, id=job_id, error=str(exc))
-                self._in_flight[job_id] = path
-                self._jobs.put((job_id, inp, path, settings))
+                self._waiting.append((job_id, inp, path, settings))
+                self._feed_locked()
                 return
         msg = render_message(job_id, inp, path, settings)
         _drop_job(path)  # a resumed clip rendered here: its job file must not bring it back at every start
         self._deliver(msg)
+
+    def _feed_locked(self) -> None:
+        """Hand the newest waiting clip to the renderer once it has none in hand."""
+        if self._in_flight or not self._waiting or self._stop.is_set():
+            return
+        self._start_locked()
+        if self._inline or self._proc is None:
+            return
+        job_id, inp, path, settings = self._waiting.pop()
+        self._in_flight[job_id] = path
+        self._jobs.put((job_id, inp, path, settings))
 
     def resume(self, out_dir: str | Path) -> list[int]:
         """Render the clips an earlier run handed over and did not finish (their job files);
@@ -208,6 +226,7 @@ class ReplayRenderer:
                 return
             with self._lock:
                 self._in_flight.pop(int(msg["id"]), None)
+                self._feed_locked()
             self._deliver(msg)
 
     def _lost(self, proc: Any) -> None:
@@ -224,6 +243,13 @@ class ReplayRenderer:
             _drop_job(path)  # not tried again at the next start: it may be what killed the renderer
             self._deliver({"id": job_id, "stage": "replay_failed", "error": f"the replay renderer died (exit {proc.exitcode})",
                            "hint": "the next clip gets a fresh renderer; see the log"})
+        with self._lock:  # the clips still waiting get a fresh renderer now ...
+            self._feed_locked()
+            stranded, self._waiting = (self._waiting, []) if self._inline else ([], self._waiting)
+        for job in reversed(stranded):  # ... or, where none can be started any more, are rendered here
+            msg = render_message(*job)
+            _drop_job(job[2])
+            self._deliver(msg)
 
     def close(self, timeout_s: float = 1.0) -> None:
         """Stop the renderer: a clip being rendered, or waiting, is abandoned; its job file stays

@@ -122,3 +122,38 @@ def test_clips_a_stop_abandoned_are_rendered_by_the_next_start(tmp_path: Path) -
     assert [(m["id"], m["stage"]) for m in got] == [(1, "replay"), (2, "replay")]
     assert all(Path(m["path"]).stat().st_size > 0 for m in got)
     assert not list(tmp_path.glob("*.job.json"))  # each written clip's job is gone, the torn one too
+
+
+def test_the_newest_calls_clip_goes_next_and_the_backlog_follows(tmp_path: Path) -> None:
+    box: "queue.Queue[dict]" = queue.Queue()
+    r = ReplayRenderer(box.put)
+    try:
+        r.start()
+        slow = ReplaySettings(width=640, height=360, fps=50.0, slow_factor=0.2)  # a clip that takes a while
+        r.submit(1, _rally(10.0, "OUT"), str(tmp_path / "1.mp4"), slow)
+        for k in (2, 3, 4):  # calls made while clip 1 renders
+            r.submit(k, _rally(10.0 * k, "OUT"), str(tmp_path / f"{k}.mp4"), SMALL)
+        assert len(list(tmp_path.glob("*.job.json"))) == 4  # every waiting clip is on disk for a stop
+        got = _collect(box, 4)
+    finally:
+        r.close()
+    assert [(m["id"], m["stage"]) for m in got] == [(1, "replay"), (4, "replay"), (3, "replay"), (2, "replay")]
+    assert not list(tmp_path.glob("*.job.json"))
+
+
+def test_clips_waiting_when_the_renderer_dies_are_rendered_by_a_fresh_one(tmp_path: Path) -> None:
+    box: "queue.Queue[dict]" = queue.Queue()
+    r = ReplayRenderer(box.put)
+    try:
+        r.start()
+        first = r.pid
+        long = ReplaySettings(width=640, height=360, fps=50.0, slow_factor=0.05)
+        r.submit(1, _rally(10.0, "OUT"), str(tmp_path / "1.mp4"), long)
+        r.submit(2, _rally(20.0, "OUT"), str(tmp_path / "2.mp4"), SMALL)
+        time.sleep(1.0)
+        os.kill(first, 9)
+        got = _collect(box, 2)
+        assert r.pid not in (None, first)
+    finally:
+        r.close()
+    assert [(m["id"], m["stage"]) for m in got] == [(1, "replay_failed"), (2, "replay")]
