@@ -7,6 +7,7 @@ analysis_worker), and a "replay_request" that the analysis process hands to its 
 from __future__ import annotations
 
 import logging
+import shlex
 import shutil
 import threading
 import time
@@ -316,8 +317,8 @@ def keep_window(cfg: Config, job: AnalysisJob, cameras: list[str], out_dir: Path
     measured = [c for c in clips if c in calibrations]
     if measured:
         court = cfg.court
-        msg["measure"] = ("courtside measure " + " ".join(clips[c] for c in measured)
-                          + "".join(f" --calibration {calibrations[c]}" for c in measured)
+        msg["measure"] = ("courtside measure " + " ".join(shlex.quote(clips[c]) for c in measured)
+                          + "".join(f" --calibration {shlex.quote(calibrations[c])}" for c in measured)
                           + f" --ball-diameter-mm {court.ball_diameter_mm:g} --line-width-mm {court.line_width_mm:g}"
                           + f" --contact-radius-mm {court.contact_radius_mm:g} --line-touch {court.line_touch}"
                           + f" --method {cfg.analysis.method}")

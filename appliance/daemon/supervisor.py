@@ -17,6 +17,7 @@ import dataclasses
 import datetime
 import logging
 import os
+import shlex
 import signal
 import threading
 import time
@@ -325,14 +326,15 @@ class Supervisor:
         steps, measured = [], []
         for cam in self.cfg.cameras:
             clip = out / f"trigger_{rec.id:06d}_{cam.name}.ts"
-            steps.append(f"courtside clip {cam.name} --until {until} --last {last} --out {clip}")
+            steps.append(f"courtside clip {cam.name} --until {until} --last {last} --out {shlex.quote(str(clip))}")
             if cam.calibration:
                 measured.append((clip, cam.calibration))
         if measured:  # the calibrated cameras' clips measured together, as the daemon calls them
             stem = measured[0][0] if len(measured) == 1 else out / f"trigger_{rec.id:06d}.ts"
-            steps.append("courtside measure " + " ".join(str(c) for c, _ in measured)
-                         + "".join(f" --calibration {cal}" for _, cal in measured)
-                         + f" --report {stem.with_suffix('.png')} --replay {stem.with_suffix('.mp4')}")
+            steps.append("courtside measure " + " ".join(shlex.quote(str(c)) for c, _ in measured)
+                         + "".join(f" --calibration {shlex.quote(str(cal))}" for _, cal in measured)
+                         + f" --report {shlex.quote(str(stem.with_suffix('.png')))}"
+                         + f" --replay {shlex.quote(str(stem.with_suffix('.mp4')))}")
         return {"until": until, "last_s": before_s + after_s, "cameras": [c.name for c in self.cfg.cameras],
                 "commands": "; ".join(steps)}
 
@@ -377,6 +379,8 @@ class Supervisor:
         """A recorder paused by a full disk (the ring had nothing left it may prune) is announced
         on the console when it pauses and when it records again: the operator must not learn it
         from a call that finds no footage."""
+        for name in [n for n in self._not_recording if n not in self.captures]:
+            del self._not_recording[name]  # a camera a reload removed records nothing, full disk or not
         for name in list(self.captures):
             st = self.recorders.stats(name)
             if st is None:

@@ -132,7 +132,7 @@ def test_a_calls_window_is_kept_with_its_calibration_and_the_command_that_measur
     from appliance.recording.synthetic import record_synthetic
 
     t0 = 10**12
-    rec_dir, out = tmp_path / "rec", tmp_path / "out"
+    rec_dir, out = tmp_path / "rec", tmp_path / "events of today"  # a space: the command quotes its paths
     out.mkdir()
     for cam in ("a", "wide"):
         record_synthetic(rec_dir, seed=1, n_frames=250, camera=cam, t0_ns=t0)  # 5 s at 50 fps
