@@ -528,7 +528,10 @@ class Supervisor:
                 return
             rec.state = "done"
             self._write_event(rec, {"kind": "verdict", **result})  # durable before it is announced
-            self._announce(_verdict_line(rec.id, result) + (" (pressed before the daemon restarted)" if rec.recovered else ""))
+            # a call the events log could not take is still called, and the operator is told
+            unsaved = "" if rec.event_written else f" (NOT SAVED: {self.events.path} could not be written; see the log)"
+            self._announce(_verdict_line(rec.id, result) + (" (pressed before the daemon restarted)" if rec.recovered else "")
+                           + unsaved)
             if not rec.recovered:  # the box's lights answer the press just made, not one from before a restart
                 self._led(LED_FOR_VERDICT.get(str(result.get("verdict")), "idle"))
             self._emit("verdict", {"id": rec.id, **result})

@@ -210,6 +210,30 @@ def test_a_recorder_paused_by_a_full_disk_is_announced_and_its_resumption_too(tm
     assert len([t for t in said if t.startswith("camera a: recording again after")]) == 1, said
 
 
+def test_a_call_the_events_log_cannot_take_is_still_announced_and_says_it_is_not_saved(tmp_path: Path, caplog) -> None:
+    import logging
+
+    from appliance.outputs.events import EventLogError
+
+    caplog.set_level(logging.INFO, logger="courtside.daemon")
+    with Daemon(tmp_path) as d:
+        real = d.sup.events.append
+
+        def append(event: dict[str, Any]) -> None:
+            if event.get("kind") == "verdict":
+                raise EventLogError("cannot write events.jsonl: No space left on device", hint="free space")
+            real(event)
+
+        d.sup.events.append = append
+        time.sleep(0.8)
+        n = request(d.sock, "trigger", source="cli")["id"]
+        d.wait_kind("verdict", 1)
+    said = [r.text for r in caplog.records if r.getMessage() == "announce" and r.text.startswith(f"#{n} ")]
+    assert len(said) == 1 and said[0].endswith("(NOT SAVED: " + str(tmp_path / "out" / "events.jsonl")
+                                               + " could not be written; see the log)"), said
+    assert not [e for e in read_events(tmp_path / "out") if e["kind"] == "verdict"]
+
+
 def test_controls_apply_live_and_sighup_reload_keeps_recording(tmp_path: Path) -> None:
     with Daemon(tmp_path) as d:
         applied = request(d.sock, "set", camera="a", name="gain_db", value=6.0)
