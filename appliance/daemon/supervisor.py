@@ -110,6 +110,7 @@ class Supervisor:
         self._dropped: dict[str, int] = {}
         self._worst_gap_ms: dict[str, float] = {}  # the longest wait between two frames read, since start
         self._not_recording: dict[str, tuple[float, int]] = {}  # camera -> (since, frames lost before): disk full
+        self._camera_down: dict[str, float] = {}  # camera -> since when it has not streamed (after it once did)
         self.listeners: list[Callable[[str, dict[str, Any]], None]] = []  # (kind, payload) for tests/console
 
     # ------------------------------------------------------------------ lifecycle
@@ -346,6 +347,7 @@ class Supervisor:
         self.worker.check()
         self._dispatch()
         self._note_drops()
+        self._note_cameras()
         self._note_recording()
         healthy, summary = self.health()
         if not self._ready_sent:
@@ -374,6 +376,23 @@ class Supervisor:
                           dropped=st.frames_dropped - before, total=st.frames_dropped,
                           longest_read_gap_ms=None if gap_ms is None else round(gap_ms, 1))
             self._dropped[name] = st.frames_dropped
+
+    def _note_cameras(self) -> None:
+        """A camera that stops streaming, and streams again, is announced on the console: the
+        operator learns it when it happens, not from the next call."""
+        for name in [n for n in self._camera_down if n not in self.captures]:
+            del self._camera_down[name]  # removed by a reload
+        for name, svc in list(self.captures.items()):
+            if not svc.ever_streamed.is_set():
+                continue  # still starting: READY and STATUS tell that
+            ok = svc.healthy
+            if not ok and name not in self._camera_down:
+                self._camera_down[name] = time.monotonic()
+                why = svc.status().last_error or f"no frames for {self.cfg.daemon.watchdog_no_frames_s:g} s"
+                self._announce(f"camera {name}: lost ({why}); reconnecting")
+            elif ok and name in self._camera_down:
+                down_s = time.monotonic() - self._camera_down.pop(name)
+                self._announce(f"camera {name}: streaming again after {down_s:.0f} s, recording into a new segment")
 
     def _note_recording(self) -> None:
         """A recorder paused by a full disk (the ring had nothing left it may prune) is announced

@@ -166,7 +166,10 @@ def test_triggers_queue_in_order_events_are_durable_and_cancel_is_recorded(tmp_p
         request(d.sock, "arm")
 
 
-def test_unplugged_camera_is_reopened_into_a_new_segment_and_the_next_trigger_works(tmp_path: Path) -> None:
+def test_unplugged_camera_is_reopened_into_a_new_segment_and_the_next_trigger_works(tmp_path: Path, caplog) -> None:
+    import logging
+
+    caplog.set_level(logging.INFO, logger="courtside.daemon")
     with Daemon(tmp_path) as d:
         time.sleep(1.0)
         PluggableCamera.plugged["a"] = False
@@ -182,6 +185,10 @@ def test_unplugged_camera_is_reopened_into_a_new_segment_and_the_next_trigger_wo
         (v,) = d.wait_kind("verdict", 1)
         ev = next(e for e in read_events(tmp_path / "out") if e.get("id") == v["id"] and e["kind"] == "verdict")
         assert ev["cameras"][0]["frames"] > 10
+    # the operator's console was told when it went and when it came back, once each
+    said = [r.text for r in caplog.records if r.getMessage() == "announce" and r.text.startswith("camera a:")]
+    assert len(said) == 2 and said[0].startswith("camera a: lost (") and said[0].endswith("); reconnecting"), said
+    assert said[1].startswith("camera a: streaming again after ") and said[1].endswith("recording into a new segment"), said
 
 
 def test_a_recorder_paused_by_a_full_disk_is_announced_and_its_resumption_too(tmp_path: Path, caplog) -> None:
