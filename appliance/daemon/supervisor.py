@@ -578,6 +578,8 @@ class Supervisor:
             body = {"error": msg.get("error"), "hint": msg.get("hint")}
             if rec is not None:
                 body["remake"] = self._window_by_hand(rec)["commands"]
+            self._announce(f"#{job_id} replay clip not made: {msg.get('error')} (the call stands; events.jsonl says "
+                           "how to make it)")
         if rec is None:
             body["resumed"] = True
         self._append_event({"kind": stage, "id": job_id, **body})

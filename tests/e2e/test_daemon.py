@@ -261,9 +261,13 @@ def test_controls_apply_live_and_sighup_reload_keeps_recording(tmp_path: Path) -
         assert request(d.sock, "status")["healthy"]
 
 
-def test_a_stop_records_the_triggers_it_did_not_measure_with_the_commands_that_measure_them(tmp_path: Path, capsys) -> None:
+def test_a_stop_records_the_triggers_it_did_not_measure_with_the_commands_that_measure_them(tmp_path: Path, capsys,
+                                                                                              caplog) -> None:
+    import logging
+
     from appliance.cli import main
 
+    caplog.set_level(logging.INFO, logger="courtside.daemon")
     with Daemon(tmp_path) as d:
         time.sleep(1.0)
         ids = [request(d.sock, "trigger", source="cli")["id"] for _ in range(3)]  # #2 and #3 wait behind #1
@@ -274,6 +278,8 @@ def test_a_stop_records_the_triggers_it_did_not_measure_with_the_commands_that_m
     assert [e["id"] for e in failed] == [ids[0], ids[1]]
     assert "courtside clip a --until " in failed[0]["remake"]
     assert "stopped" in failed[1]["error"] and "courtside clip a --until " in failed[1]["hint"]
+    said = [r.text for r in caplog.records if r.getMessage() == "announce" and "replay clip not made" in r.text]
+    assert said[0] == f"#{ids[0]} replay clip not made: renderer died (the call stands; events.jsonl says how to make it)"
     events = {e["id"]: e for e in read_events(tmp_path / "out") if e["kind"] == "verdict"}
     assert sorted(events) == ids  # every trigger has its line, measured or not
     unmeasured = [e for e in events.values() if e["verdict"] == "NOT_MEASURED"]
