@@ -62,6 +62,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         "(1/500, 2000us, 2ms)")
     parser.add_argument("--camera", help="the configured camera that shot the clip (its exposure_us is used "
                         "when the clip has no .idx and no --exposure-us is given)")
+    parser.add_argument("--press-ns", type=int, help="the trigger's moment on the sensor clock (t_trigger_ns in "
+                        "events.jsonl; the clips' .idx maps it): the call is on the last bounce before it, as the "
+                        "daemon calls a trigger's window (default: on the clip's last bounce)")
     parser.add_argument("--json", action="store_true", help="print one JSON object")
     parser.add_argument("--report", help="write the report PNG here")
     parser.add_argument("--replay", help="write the virtual replay clip of the bounce here (.mp4 or .ts; size and "
@@ -195,9 +198,11 @@ def run(args: argparse.Namespace) -> int:
 
         pool = FitPool(fit_processes)
         threading.Thread(target=pool.warm_up, name="fit-pool-start", daemon=True).start()  # while the clip decodes
+    presses = _presses(args.clip, args.press_ns)
     try:
-        measured = [measure_clip(c, cal, court, method=method, model_path=model, threads=threads, exposure_us=e.value, pool=pool)
-                    for c, cal, e in zip(args.clip, cals, exposures)]
+        measured = [measure_clip(c, cal, court, method=method, model_path=model, threads=threads, exposure_us=e.value, pool=pool,
+                                 press_ns=press)
+                    for c, cal, e, press in zip(args.clip, cals, exposures, presses)]
     finally:
         if pool is not None:
             pool.close()
@@ -315,6 +320,20 @@ def _run_several(args: argparse.Namespace, cfg: Any, court: Any, measured: list[
              "disagree": "their calls contradict each other"}.get(how, "one clip")
     print(line + (f" ({refused})" if refused else "") + (f": {fused.reason}" if fused.reason else ""))
     return EXIT_OK
+
+
+def _presses(clips: list[str], press_ns: int | None) -> list[int | None]:
+    """--press-ns on each clip's own frame times (its .idx says where they start on the sensor clock)."""
+    if press_ns is None:
+        return [None] * len(clips)
+    out: list[int | None] = []
+    for c in clips:
+        clock = _sensor_clock(c)
+        if clock is None:
+            raise UsageError(f"--press-ns needs the .idx beside {c} (it puts the clip's frames on the sensor clock)",
+                             hint="measure clips the daemon kept or courtside clip cut, with their .idx; or leave out --press-ns")
+        out.append(int(press_ns) - clock[1])
+    return out
 
 
 def _sensor_clock(clip: str | Path) -> tuple[bytes, int] | None:

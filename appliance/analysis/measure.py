@@ -328,6 +328,47 @@ def measure_detections(
     return measure_track(ball.points, calibration, court, method, params, timings)
 
 
+def measure_before_press(
+    detections: list[list[Any]],
+    t_ns: Sequence[int],
+    calibration: Calibration,
+    court: CourtGeometry,
+    method: str,
+    t_press_ns: int,
+    timings: dict[str, float] | None = None,
+    frames: Sequence[np.ndarray] | None = None,
+    exposure_us: Sequence[float] | float | None = None,
+    pool: Any = None,
+    params: BallisticParams | None = None,
+) -> Measurement:
+    """measure_detections with the call on the last bounce before the press at `t_press_ns`.
+
+    A trigger's window runs on after the press (to see the ball leave), and a rally's next bounce
+    often falls in it; measured alone, the clip's last bounce would be that one, which the operator
+    cannot have meant. Then the window is measured again up to that later contact (the points
+    after it belong to another arc), reusing the detections."""
+    timings = {} if timings is None else timings
+    m = measure_detections(detections, t_ns, calibration, court, method, params, timings,
+                           frames=frames, exposure_us=exposure_us, pool=pool)
+    later = [b for b in m.bounces if b.t_ns > t_press_ns]
+    if not later or (m.bounce is not None and m.bounce.t_ns <= t_press_ns):
+        return m
+    frame_ns = float(np.median(np.diff(t_ns))) if len(t_ns) > 1 else 20e6
+    cut = int(np.searchsorted(np.asarray(t_ns, np.int64), later[0].t_ns - 0.5 * frame_ns))
+    again: dict[str, float] = {}
+    per_frame = exposure_us is not None and np.ndim(exposure_us) > 0
+    m2 = measure_detections(detections[:cut], list(t_ns)[:cut], calibration, court, method, params, again,
+                            frames=None if frames is None else frames[:cut],
+                            exposure_us=list(exposure_us)[:cut] if per_frame else exposure_us, pool=pool)  # type: ignore[arg-type]
+    timings["remeasure"] = sum(again.values())
+    if m2.bounce is None or m2.bounce.t_ns > t_press_ns:
+        return m
+    log_event(log, "call_on_bounce_before_press", frame=m2.bounce.frame, distance_mm=round(m2.bounce.distance_to_line_mm, 2),
+              later_frame=later[0].frame, later_distance_mm=round(later[0].distance_to_line_mm, 2))
+    m2.timings_ms = timings
+    return m2
+
+
 # --------------------------------------------------------------------------- clips
 def _iter_clip(p: Path) -> Iterator[tuple[np.ndarray, int]]:
     """(gray frame, t_ns from the PTS) of a TS clip in decode order; a clip that breaks off after
@@ -389,10 +430,13 @@ def measure_clip(
     threads: int = 1,
     exposure_us: float | Sequence[float] | Callable[[np.ndarray], float | Sequence[float] | None] | None = None,
     pool: Any = None,
+    press_ns: int | None = None,
 ) -> tuple[Measurement, list[np.ndarray]]:
     """Decode and measure a clip; returns the measurement and the frames (for the report).
     `exposure_us` as measure_frames', or a function of the decoded frame times (ns) that gives
-    them (the clip's index knows each frame's shutter, matched by time); `pool` as measure_frames'."""
+    them (the clip's index knows each frame's shutter, matched by time); `pool` as measure_frames'.
+    `press_ns` (on the clip's own frame times): the call is on the last bounce before it, as the
+    daemon calls a trigger's window (measure_before_press); None: on the clip's last bounce."""
     timings: dict[str, float] = {}
     t0 = time.perf_counter()
     p = _clip_path(path)
@@ -406,7 +450,12 @@ def measure_clip(
         timings["detect"] = (time.perf_counter() - t1) * 1e3
     if callable(exposure_us):
         exposure_us = exposure_us(t_ns)
-    m = measure_detections(detections, t_ns, calibration, court, method, params, timings,
-                           frames=frames if exposure_us is not None else None, exposure_us=exposure_us, pool=pool)
+    if press_ns is None:
+        m = measure_detections(detections, t_ns, calibration, court, method, params, timings,
+                               frames=frames if exposure_us is not None else None, exposure_us=exposure_us, pool=pool)
+    else:
+        m = measure_before_press(detections, t_ns, calibration, court, method, int(press_ns), timings,
+                                 frames=frames if exposure_us is not None else None, exposure_us=exposure_us, pool=pool,
+                                 params=params)
     m.timings_ms["total"] = (time.perf_counter() - t0) * 1e3
     return m, frames

@@ -150,13 +150,9 @@ def _measure_camera(cfg: Config, cam: CameraConfig, job: AnalysisJob, detector: 
 def measure_window(frames: list[np.ndarray], t_ns: list[int], exposure_us: list[float] | None, cal: Any,
                    court: Any, method: str, detector: Any, t_press_ns: int, timings: dict[str, float],
                    pool: Any = None, detections: list[list[Any]] | None = None) -> Any:
-    """Measure a trigger's window with the call on the last bounce before the press.
-
-    The window runs on after the press (to see the ball leave), and a rally's next bounce often
-    falls in it; measured alone, the clip's last bounce would be that one, which the operator
-    cannot have meant. Then the window is measured again up to that later contact (the points
-    after it belong to another arc), reusing the detections."""
-    from appliance.analysis.measure import measure_detections
+    """Measure a trigger's window with the call on the last bounce before the press
+    (measure.measure_before_press), detecting the frames first unless `detections` are given."""
+    from appliance.analysis.measure import measure_before_press
 
     h, w = frames[0].shape[:2]
     cal.check_image_size(w, h)
@@ -164,24 +160,8 @@ def measure_window(frames: list[np.ndarray], t_ns: list[int], exposure_us: list[
         t0 = time.perf_counter()
         detections = detector.detect(frames)
         timings["detect"] = (time.perf_counter() - t0) * 1e3
-    m = measure_detections(detections, t_ns, cal, court, method, None, timings,
-                           frames=frames if exposure_us is not None else None, exposure_us=exposure_us, pool=pool)
-    later = [b for b in m.bounces if b.t_ns > t_press_ns]
-    if not later or (m.bounce is not None and m.bounce.t_ns <= t_press_ns):
-        return m
-    frame_ns = float(np.median(np.diff(t_ns))) if len(t_ns) > 1 else 20e6
-    cut = int(np.searchsorted(np.asarray(t_ns, np.int64), later[0].t_ns - 0.5 * frame_ns))
-    again: dict[str, float] = {}
-    m2 = measure_detections(detections[:cut], t_ns[:cut], cal, court, method, None, again,
-                            frames=frames[:cut] if exposure_us is not None else None,
-                            exposure_us=None if exposure_us is None else exposure_us[:cut], pool=pool)
-    timings["remeasure"] = sum(again.values())
-    if m2.bounce is None or m2.bounce.t_ns > t_press_ns:
-        return m
-    log_event(log, "call_on_bounce_before_press", frame=m2.bounce.frame, distance_mm=round(m2.bounce.distance_to_line_mm, 2),
-              later_frame=later[0].frame, later_distance_mm=round(later[0].distance_to_line_mm, 2))
-    m2.timings_ms = timings
-    return m2
+    return measure_before_press(detections, t_ns, cal, court, method, t_press_ns, timings,
+                                frames=frames if exposure_us is not None else None, exposure_us=exposure_us, pool=pool)
 
 
 def _usable_exposures(exposure_us: list[float]) -> list[float] | None:
@@ -284,7 +264,8 @@ def keep_window(cfg: Config, job: AnalysisJob, cameras: list[str], out_dir: Path
     """The "window" message: the trigger's window of each camera that recorded it, remuxed from
     the recording into out_dir (STEM_CAM.ts and its .idx, which holds every frame's sensor time
     and shutter), with a copy of the calibration it was measured with (STEM_CAM.calibration.json),
-    and the command that measures them again as the daemon did. The recording ring prunes by age
+    and the command that measures them again as the daemon did (the call on the last bounce before
+    the press, --press-ns on the sensor clock the .idx keeps). The recording ring prunes by age
     and size; these files are the call's evidence after it has. A camera whose window cannot be
     kept (a full disk, a corrupt segment) is named in "errors"; the call stands either way."""
     from appliance.recording.clip import write_clip
@@ -321,7 +302,7 @@ def keep_window(cfg: Config, job: AnalysisJob, cameras: list[str], out_dir: Path
                           + "".join(f" --calibration {shlex.quote(calibrations[c])}" for c in measured)
                           + f" --ball-diameter-mm {court.ball_diameter_mm:g} --line-width-mm {court.line_width_mm:g}"
                           + f" --contact-radius-mm {court.contact_radius_mm:g} --line-touch {court.line_touch}"
-                          + f" --method {cfg.analysis.method}")
+                          + f" --method {cfg.analysis.method} --press-ns {job.t_trigger_ns}")
     if errors:
         msg["errors"] = errors
         log_event(log, "window_not_kept", logging.WARNING, id=job.id, errors=errors)

@@ -254,3 +254,33 @@ def test_two_cameras_clips_are_called_together_as_the_daemon_calls_them(setup, c
     # a clip without its calibration is refused, saying what to give
     assert main(args[:5] + ["--ball-diameter-mm", str(2 * BALL_R)]) == 2
     assert "one --calibration per clip" in capsys.readouterr().err
+
+
+def test_press_ns_puts_the_trigger_on_each_clips_own_frame_times(setup, capsys, monkeypatch):
+    """--press-ns (the trigger's t_trigger_ns) reaches the measurement on the clip's own frame times,
+    which its .idx places on the sensor clock; a clip without its .idx is refused, saying why."""
+    import appliance.analysis.measure as measure
+    from appliance.recording.index import read_index
+
+    shot = Shot(4500.0, 35.0, np.array([9000.0, 800.0, -5000.0]), np.array([7200.0, 640.0, 3000.0]))
+    _clip(setup / "a.ts", shot, idx=True)
+    seen = []
+    real = measure.measure_before_press
+
+    def spy(detections, t_ns, cal, court, method, t_press_ns, *a, **kw):
+        seen.append((int(t_ns[0]), t_press_ns))
+        return real(detections, t_ns, cal, court, method, t_press_ns, *a, **kw)
+
+    monkeypatch.setattr(measure, "measure_before_press", spy)
+    press = 5_000_000_000 + 150_000_000  # 0.15 s after the contact, on the sensor clock
+    args = ["measure", str(setup / "a.ts"), "--calibration", str(setup / "calib.json"),
+            "--ball-diameter-mm", str(2 * BALL_R), "--json"]
+    assert main(args + ["--press-ns", str(press)]) == 0
+    doc = json.loads(capsys.readouterr().out)
+    assert abs(doc["bounce"]["distance_to_line_mm"] - 35.0) < 10.0  # the bounce before the press is called
+    (first_t, clip_press), = seen
+    first_sensor = int(read_index(setup / "a.idx").records["t_ns"][0])
+    assert abs((clip_press - first_t) - (press - first_sensor)) < 20_000  # the same moment, to the PTS tick
+    _clip(setup / "bare.ts", shot)
+    assert main(["measure", str(setup / "bare.ts")] + args[2:] + ["--press-ns", str(press)]) == 2
+    assert "--press-ns needs the .idx beside" in capsys.readouterr().err

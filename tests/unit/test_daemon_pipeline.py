@@ -157,7 +157,7 @@ def test_a_calls_window_is_kept_with_its_calibration_and_the_command_that_measur
         assert abs(int(t_ns[-1]) - (press + 5 * 10**8)) <= 20_000_000
     args = build_parser("measure").parse_args(shlex.split(msg["measure"])[1:])
     assert args.clip == [str(out / "000012_a.ts")] and args.calibration == [str(out / "000012_a.calibration.json")]
-    assert (args.line_touch, args.contact_radius_mm, args.method) == ("out", 10.0, "ballistic")
+    assert (args.line_touch, args.contact_radius_mm, args.method, args.press_ns) == ("out", 10.0, "ballistic", press)
 
 
 def test_a_window_is_not_kept_when_the_config_says_so(monkeypatch, tmp_path: Path) -> None:
