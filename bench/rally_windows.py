@@ -3,9 +3,10 @@
     .venv/bin/python -m pytest tests/e2e/test_daemon.py -k ten_rallies --basetemp=/tmp/r10
     .venv/bin/python -m bench.rally_windows /tmp/r10/test_ten_rallies_pressed_on_th0
 
-For every verdict in the run's events.jsonl and every camera, the press's window is cut out of the
-run's recording (as `courtside clip` does), measured as the daemon measured it (the same
-calibration, the index's exposures; the result matches the live one), and set beside the truth:
+For every verdict in the run's events.jsonl and every camera, the press's window (the one the daemon
+kept beside its call, else cut out of the run's recording as `courtside clip` does) is measured as
+the daemon measured it (the same calibration, the index's exposures; the result matches the live
+one), and set beside the truth:
 the bounce's distance, the centres' error on each tracked frame (the world's silhouette centre),
 and the same fit on the true centres of the same frames (what the calibration alone leaves). It
 says whether a miss comes from the centres, the calibration or the frames the camera saw.
@@ -26,18 +27,21 @@ def _row(e: dict, cam, cfg, court, det, clip_dir: Path, run: Path) -> str:
     from appliance.analysis.calibration import load_calibration
     from appliance.analysis.cli_measure import index_exposures
     from appliance.analysis.measure import decode_clip, measure_track
-    from appliance.daemon.pipeline import measure_window
     from appliance.analysis.tracker import TrackPoint
     from appliance.daemon import sim
+    from appliance.daemon.pipeline import measure_window
     from appliance.recording.clip import write_clip
     from appliance.recording.index import read_index
 
     world, t0 = sim.sim_world(cam), int(cam.sim.world_t0_ns)
-    t_from = e["t_trigger_ns"] - int(cfg.trigger.before_s * 1e9)
-    t_to = e["t_trigger_ns"] + int(cfg.trigger.after_s * 1e9)
-    clip = clip_dir / f"{e['id']:06d}_{cam.name}.ts"
-    rec_dir = run / "rec" if (run / "rec").is_dir() else Path(cfg.recording.dir)  # a run dir copied elsewhere
-    write_clip(rec_dir, cam.name, t_from, t_to, clip)
+    # the window the daemon kept beside its call (outputs.keep_window), else cut from the recording
+    clip = run / "out" / f"{e['id']:06d}_{cam.name}.ts"
+    if not (clip.is_file() and clip.with_suffix(".idx").is_file()):
+        t_from = e["t_trigger_ns"] - int(cfg.trigger.before_s * 1e9)
+        t_to = e["t_trigger_ns"] + int(cfg.trigger.after_s * 1e9)
+        clip = clip_dir / f"{e['id']:06d}_{cam.name}.ts"
+        rec_dir = run / "rec" if (run / "rec").is_dir() else Path(cfg.recording.dir)  # a run dir copied elsewhere
+        write_clip(rec_dir, cam.name, t_from, t_to, clip)
     frames, t_pts = decode_clip(clip)
     exposure = index_exposures(clip.with_suffix(".idx"), t_pts)
     t_ns = np.asarray(read_index(clip.with_suffix(".idx")).records["t_ns"], np.int64)  # the sensor clock
