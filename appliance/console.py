@@ -37,9 +37,9 @@ class ConsoleBackend(Protocol):
     (shown as "not available yet") or a CourtsideError (shown with its hint). Called from the
     console's thread.
 
-    status() -> {"armed": bool,
-                 "cameras": {name: {"fps", "drops", "exposure_us", "gain_db", "state"?}},
-                 "recording": {key: value}, "button_box": {key: value},
+    status() -> {"armed": bool, "summary": str?,
+                 "cameras": {name: {"fps", "drops", "exposure_us", "gain_db", "state"?, "recorder": str?}},
+                 "recording": {key: value}?, "analysis": str?, "button_box": {key: value},
                  "last_verdict": verdict | None}
     verdict  -> {"n": int, "call": "IN"|"OUT"|"TOO_CLOSE", "distance_mm": float (+ = out),
                  "interval_mm": [lo, hi], "camera": str?, "time": str?}
@@ -190,7 +190,11 @@ def drops_text(dropped: Any, longest_gap_ms: Any) -> str:
 
 
 def format_status(st: dict[str, Any]) -> list[str]:
+    """The console's `status`, laid out as `courtside status` (a line per part, a camera's recorder
+    under it), so a terminal of 80 columns wraps each fact on its own."""
     lines = []
+    if st.get("summary"):
+        lines.append(str(st["summary"]))
     if "armed" in st:
         lines.append("armed: " + ("yes" if st["armed"] else "no"))
     for name, cam in (st.get("cameras") or {}).items():
@@ -200,11 +204,16 @@ def format_status(st: dict[str, Any]) -> list[str]:
         state = f" [{cam['state']}]" if cam.get("state") else ""
         lines.append(f"camera {name}{state}: {_num(cam.get('fps'))} fps, {drops_text(cam.get('drops'), cam.get('longest_read_gap_ms'))}, "
                      f"shutter {shutter}, gain {_num(cam.get('gain_db'))} dB")
+        if cam.get("recorder"):
+            lines.append(f"  recorder: {cam['recorder']}")
     if not st.get("cameras"):
         lines.append("cameras: none")
-    for key, label in (("recording", "recording"), ("button_box", "button box")):
-        if key in st:
-            lines.append(f"{label}: {_kv(st[key])}")
+    if "recording" in st:
+        lines.append(f"recording: {_kv(st['recording'])}")
+    if st.get("analysis"):
+        lines.append(f"analysis: {st['analysis']}")
+    if "button_box" in st:
+        lines.append(f"button box: {_kv(st['button_box'])}")
     last = st.get("last_verdict")
     lines.append("last verdict: " + (format_verdict(last) if last else "none yet"))
     return lines

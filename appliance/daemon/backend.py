@@ -43,16 +43,13 @@ class SupervisorBackend:
         """The daemon's status in the console's shape: the same facts `courtside status` prints."""
         st = self.sup.status()
         cams = {}
-        recording: dict[str, Any] = {}
         for c in st["cameras"]:
             cams[c["name"]] = {"fps": c["fps"], "drops": c["frames_dropped"], "exposure_us": c["exposure_us"],
                                "gain_db": c["gain_db"], "state": camera_state(c),
                                "longest_read_gap_ms": c.get("longest_read_gap_ms")}
-            r = c.get("recorder") or {}
-            if r:
-                recording[c["name"]] = recorder_line(r)
-        recording["analysis"] = analysis_line(st["analysis"])
-        return {"armed": st["armed"], "cameras": cams, "recording": recording,
+            if c.get("recorder"):
+                cams[c["name"]]["recorder"] = recorder_line(c["recorder"])
+        return {"summary": st["summary"], "armed": st["armed"], "cameras": cams, "analysis": analysis_line(st["analysis"]),
                 "button_box": box_fields(st.get("button_box") or {}),
                 "last_verdict": self._console_verdict(st.get("last_verdict"))}
 

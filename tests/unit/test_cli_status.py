@@ -38,3 +38,20 @@ def test_the_console_shows_the_same_wait_beside_the_drops() -> None:
     assert any("3 dropped (longest wait between frames 912 ms), shutter 1/500 s" in line for line in console_status(st))
     st["cameras"]["a"].update(drops=0)
     assert any("0 dropped, shutter" in line for line in console_status(st))
+
+
+def test_the_console_lays_status_out_as_courtside_status_a_line_per_part() -> None:
+    from appliance.console import format_status as console_status
+
+    st = {"summary": "NOT RECORDING (a: disk full); 2/2 cameras streaming; queue 0", "armed": True,
+          "cameras": {n: {"fps": 50.0, "drops": 0, "exposure_us": 2000.0, "gain_db": 6.0, "state": "streaming",
+                          "recorder": f"segment /rec/{n}.ts, queue 0/50, written 10, dropped 0"} for n in ("a", "b")},
+          "analysis": "pid 7 alive, busy -, queue 0/16, done 1, restarts 0", "button_box": {"state": "connected"},
+          "last_verdict": None}
+    lines = console_status(st)
+    assert lines[0] == st["summary"]  # the daemon's own one-line state comes first, as in courtside status
+    a = next(i for i, line in enumerate(lines) if line.startswith("camera a "))
+    assert lines[a + 1] == "  recorder: segment /rec/a.ts, queue 0/50, written 10, dropped 0"  # under its camera
+    assert "analysis: pid 7 alive, busy -, queue 0/16, done 1, restarts 0" in lines
+    assert "button box: state=connected" in lines and lines[-1] == "last verdict: none yet"
+    assert not any(line.startswith("recording:") for line in lines)
