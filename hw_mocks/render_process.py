@@ -32,12 +32,17 @@ from drivers.base import CameraLost
 log = logging.getLogger("courtside.hw_mocks.render_process")
 
 READY_TIMEOUT_S = 60.0  # spawning Python, importing numpy/cv2 and building a world: ~1-3 s
+# A real camera's sensor never waits for the host's CPU; a mock one renders on it. Its process runs
+# this many nice steps above its parent where it may (root, or CAP_SYS_NICE), so a busy host (a CI
+# machine's other jobs, the analysis in its bursts) starves the product, never its cameras.
+SENSOR_PRIORITY_STEPS = 5
 
 
 def _child_main(make_world: Callable[[], Any], shm_name: str, shape: tuple[int, int], warm: tuple[float, float],
                 conn: Any) -> None:
     shm = shared_memory.SharedMemory(name=shm_name)
     out: np.ndarray | None = None
+    _raise_priority(SENSOR_PRIORITY_STEPS)
     try:
         world = make_world()
         # the world's static layers (per exposure and gain) and noise bank are built on the first
@@ -62,6 +67,16 @@ def _child_main(make_world: Callable[[], Any], shm_name: str, shape: tuple[int, 
     finally:
         del out  # the view must go before the segment closes
         shm.close()
+
+
+def _raise_priority(steps: int) -> None:
+    """This process `steps` nice levels above where it started, or as it is where that is not allowed."""
+    import os
+
+    try:
+        os.setpriority(os.PRIO_PROCESS, 0, max(-20, os.getpriority(os.PRIO_PROCESS, 0) - steps))
+    except OSError:  # an unprivileged user: the sensor shares the CPU as before
+        pass
 
 
 def _context() -> Any:

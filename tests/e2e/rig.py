@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import json
 import multiprocessing as mp
+import os
 import threading
 import time
 from pathlib import Path
@@ -142,6 +143,15 @@ class BoxProcess:
         self._proc.join(5)
 
 
+def unit_nice() -> int:
+    """The Nice= of systemd/courtside.service: the daemon's priority on the box."""
+    unit = Path(__file__).resolve().parents[2] / "systemd" / "courtside.service"
+    for line in unit.read_text().splitlines():
+        if line.startswith("Nice="):
+            return int(line.split("=", 1)[1])
+    return 0
+
+
 def model_available() -> bool:
     return Path(shipped_model_path()).is_file()
 
@@ -177,8 +187,17 @@ class Rig:
         self.sup = Supervisor(self.cfg, opener=self.sim.opener, notifier=Notifier(address=""))
         self.seen: list[tuple[float, str, dict[str, Any]]] = []
         self.sup.listeners.append(lambda kind, p: self.seen.append((time.monotonic(), kind, p)))
-        self.thread = threading.Thread(target=self.sup.run, name="supervisor", daemon=True)
+        self.thread = threading.Thread(target=self._run_as_deployed, name="supervisor", daemon=True)
         self.sock = str(tmp / "d.sock")
+
+    def _run_as_deployed(self) -> None:
+        """The supervisor at the unit's Nice= (its threads and the analysis process it starts inherit
+        it, as under systemd), where this user may raise a thread's priority; else as it is."""
+        try:
+            os.setpriority(os.PRIO_PROCESS, threading.get_native_id(), unit_nice())
+        except OSError:
+            pass
+        self.sup.run()
 
     def __enter__(self) -> "Rig":
         self.thread.start()

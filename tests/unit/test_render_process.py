@@ -86,3 +86,18 @@ def test_without_a_sensor_process_the_frames_render_in_the_reading_thread(monkey
     cam.open()
     cam.start()
     assert cam.read().data.shape == (180, 320)
+
+
+def test_the_sensor_runs_above_the_host_where_it_may(pair):
+    """A real sensor never waits for the host's CPU: the mock's process gets SENSOR_PRIORITY_STEPS
+    nice levels above the fork server it came from, where the user may raise priorities."""
+    from hw_mocks.render_process import SENSOR_PRIORITY_STEPS
+
+    _, cam = pair
+    cam.open()
+    pid = cam.sensor_pid
+    parent = int(open(f"/proc/{pid}/stat").read().rsplit(")", 1)[1].split()[1])  # the fork server
+    want = max(-20, os.getpriority(os.PRIO_PROCESS, parent) - SENSOR_PRIORITY_STEPS)
+    if os.geteuid() != 0:
+        pytest.skip("raising a process's priority needs root (or CAP_SYS_NICE)")
+    assert os.getpriority(os.PRIO_PROCESS, pid) == want
