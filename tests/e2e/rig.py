@@ -191,10 +191,12 @@ class Rig:
         self.sock = str(tmp / "d.sock")
 
     def _run_as_deployed(self) -> None:
-        """The supervisor at the unit's Nice= (its threads and the analysis process it starts inherit
-        it, as under systemd), where this user may raise a thread's priority; else as it is."""
+        """The supervisor the unit's Nice= steps above the tests (its threads and the analysis process
+        it starts inherit it, as under systemd), where this user may raise a thread's priority; else
+        as it is."""
+        tid = threading.get_native_id()
         try:
-            os.setpriority(os.PRIO_PROCESS, threading.get_native_id(), unit_nice())
+            os.setpriority(os.PRIO_PROCESS, tid, max(-20, os.getpriority(os.PRIO_PROCESS, tid) + unit_nice()))
         except OSError:
             pass
         self.sup.run()
