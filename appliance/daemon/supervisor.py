@@ -109,6 +109,7 @@ class Supervisor:
         self._clips_pending: set[int] = set()  # verdicts out whose replay clip is still being rendered
         self._dropped: dict[str, int] = {}
         self._worst_gap_ms: dict[str, float] = {}  # the longest wait between two frames read, since start
+        self._worst_gap_at_s: dict[str, float] = {}  # ... and when it ended, in seconds of uptime (to a tick)
         self._not_recording: dict[str, tuple[float, int]] = {}  # camera -> (since, frames lost before): disk full
         self._camera_down: dict[str, float] = {}  # camera -> since when it has not streamed (after it once did)
         self.listeners: list[Callable[[str, dict[str, Any]], None]] = []  # (kind, payload) for tests/console
@@ -367,7 +368,9 @@ class Supervisor:
             st = svc.status()
             gap_ms = svc.take_longest_read_gap_ms()  # over this tick, asked every tick
             if gap_ms is not None:
-                self._worst_gap_ms[name] = max(gap_ms, self._worst_gap_ms.get(name, 0.0))
+                if name not in self._worst_gap_ms or gap_ms > self._worst_gap_ms[name]:
+                    self._worst_gap_ms[name] = gap_ms
+                    self._worst_gap_at_s[name] = time.monotonic() - self._started_mono
             before = self._dropped.get(name, 0)
             if st.frames_dropped > before:
                 # the longest wait between two frames read: beyond what the camera's buffers hold,
@@ -649,6 +652,8 @@ class Supervisor:
             st["recorder"] = self.recorders.stats(name)
             gap = self._worst_gap_ms.get(name)
             st["longest_read_gap_ms"] = None if gap is None else round(gap, 1)
+            at = self._worst_gap_at_s.get(name)
+            st["longest_read_gap_at_s"] = None if at is None else round(at, 1)  # uptime: beside the triggers' times
             cams.append(st)
         bridge = None
         if self.bridge is not None:

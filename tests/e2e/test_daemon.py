@@ -20,6 +20,7 @@ from appliance.daemon.notify import Notifier
 from appliance.daemon.status_socket import DaemonError, request
 from appliance.daemon.supervisor import Supervisor
 from appliance.outputs.events import read_events
+from drivers.base import monotonic_ns
 from tests.e2e.fakes import PluggableCamera
 
 
@@ -389,6 +390,10 @@ def test_ten_rallies_pressed_on_the_button_are_all_called_right(tmp_path: Path, 
         rig.wait_kind("replay", len(measured), 60)
         rig.wait_kind("window", len(verdicts), 30)
         st = rig.sup.status()
+        # the presses in seconds of the daemon's uptime, beside a camera's longest wait if it dropped frames
+        press_s = [round(st["uptime_s"] - (monotonic_ns() - t) / 1e9, 1) for t in pressed]
+    assert all(c["longest_read_gap_at_s"] is not None and 0 < c["longest_read_gap_at_s"] <= st["uptime_s"]
+               for c in st["cameras"]), st["cameras"]
     # the clips render after their verdicts, on their own process; status counts those not yet written
     assert st["analysis"]["clips_pending"] == 0, st["analysis"]
     triggers = rig.payloads("trigger")
@@ -417,7 +422,8 @@ def test_ten_rallies_pressed_on_the_button_are_all_called_right(tmp_path: Path, 
     # No frame dropped by capture, none by the recorders (reported with the accuracy, last: either
     # must not hide the other).
     dropped = [f"camera {c['name']}: {c['frames_dropped']} frames dropped by capture (longest wait between two "
-               f"frames read {c['longest_read_gap_ms']} ms), recorder {c['recorder']}"
+               f"frames read {c['longest_read_gap_ms']} ms, ending {c['longest_read_gap_at_s']} s after the daemon's "
+               f"start; presses at {press_s}), recorder {c['recorder']}"
                for c in st["cameras"] if c["frames_dropped"] or c["recorder"]["dropped_by_queue"]
                or c["recorder"]["dropped_disk_full"]]
     # events.jsonl: one durable verdict per press with everything a reviewer needs, and its replay.
