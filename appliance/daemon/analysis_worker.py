@@ -44,6 +44,11 @@ class AnalysisJob:
     out_dir: str
     meta: dict[str, Any] = field(default_factory=dict)
 
+    @property
+    def window_ns(self) -> tuple[int, int]:
+        """The trigger's window on the sensor clock: before_s before the press to after_s after it."""
+        return self.t_trigger_ns - int(self.before_s * 1e9), self.t_trigger_ns + int(self.after_s * 1e9)
+
 
 def _child_main(cfg: Config, jobs: "mp.Queue[Any]", results: "mp.Queue[Any]", nice: int, parent: int | None = None) -> None:
     from appliance.analysis.fitpool import die_with_parent

@@ -104,8 +104,7 @@ def _measure_camera(cfg: Config, cam: CameraConfig, job: AnalysisJob, detector: 
 
     timings: dict[str, float] = {}
     t0 = time.perf_counter()
-    t_from = job.t_trigger_ns - int(job.before_s * 1e9)
-    t_to = job.t_trigger_ns + int(job.after_s * 1e9)
+    t_from, t_to = job.window_ns
     recorded = wait_until_recorded(cfg.recording.dir, cam.name, t_to, job.after_s + RECORD_WAIT_EXTRA_S)
     timings["wait_recorded"] = (time.perf_counter() - t0) * 1e3
     # The window's frames are detected while they decode (the detection is the same either way).
@@ -271,8 +270,7 @@ def keep_window(cfg: Config, job: AnalysisJob, cameras: list[str], out_dir: Path
     from appliance.recording.clip import write_clip
 
     t0 = time.perf_counter()
-    t_from = job.t_trigger_ns - int(job.before_s * 1e9)
-    t_to = job.t_trigger_ns + int(job.after_s * 1e9)
+    t_from, t_to = job.window_ns
     clips: dict[str, str] = {}
     calibrations: dict[str, str] = {}
     errors: dict[str, str] = {}
