@@ -49,6 +49,12 @@ class RecorderBank:
             return None
         return dataclasses.asdict(rec.stats())
 
+    def queue_capacity(self, camera: str) -> int:
+        """Frames the camera's recorder queues (its own, if one is running: a reload may have
+        changed recording.queue_frames since it started)."""
+        rec = self._recorders.get(camera)
+        return rec.queue_capacity if rec is not None else int(self.rec_cfg.queue_frames)
+
     def healthy(self, camera: str) -> bool:
         rec = self._recorders.get(camera)
         if rec is None:

@@ -108,8 +108,8 @@ class Supervisor:
         self.rejected_triggers = 0
         self._clips_pending: set[int] = set()  # verdicts out whose replay clip is still being rendered
         self._dropped: dict[str, int] = {}
-        self._worst_gap_ms: dict[str, float] = {}  # the longest wait between two frames read, since start
-        self._worst_gap_at_s: dict[str, float] = {}  # ... and when it ended, in seconds of uptime (to a tick)
+        # the longest wait between two frames read since start, and when it ended (uptime s, to a tick)
+        self._worst_gap: dict[str, tuple[float, float]] = {}
         self._not_recording: dict[str, tuple[float, int]] = {}  # camera -> (since, frames lost before): disk full
         self._camera_down: dict[str, float] = {}  # camera -> since when it has not streamed (after it once did)
         self.listeners: list[Callable[[str, dict[str, Any]], None]] = []  # (kind, payload) for tests/console
@@ -146,8 +146,7 @@ class Supervisor:
     def _default_opener(self, cam: CameraConfig) -> Any:
         """The product's camera for `cam`. Aravis frames view the camera's pooled buffers while the
         recorder's queue holds them, so the pool is sized beyond that camera's queue."""
-        rec = self.recorders.stats(cam.name)
-        return default_opener(cam, frames_held=rec["queue_capacity"] if rec else self.recorders.rec_cfg.queue_frames)
+        return default_opener(cam, frames_held=self.recorders.queue_capacity(cam.name))
 
     def _make_capture(self, cam: CameraConfig) -> CaptureService:
         recorder = self.recorders.add_camera(cam)  # before the camera streams: see sinks.py
@@ -367,10 +366,8 @@ class Supervisor:
         for name, svc in self.captures.items():
             st = svc.status()
             gap_ms = svc.take_longest_read_gap_ms()  # over this tick, asked every tick
-            if gap_ms is not None:
-                if name not in self._worst_gap_ms or gap_ms > self._worst_gap_ms[name]:
-                    self._worst_gap_ms[name] = gap_ms
-                    self._worst_gap_at_s[name] = time.monotonic() - self._started_mono
+            if gap_ms is not None and (name not in self._worst_gap or gap_ms > self._worst_gap[name][0]):
+                self._worst_gap[name] = (gap_ms, time.monotonic() - self._started_mono)
             before = self._dropped.get(name, 0)
             if st.frames_dropped > before:
                 # the longest wait between two frames read: beyond what the camera's buffers hold,
@@ -650,10 +647,9 @@ class Supervisor:
         for name, svc in self.captures.items():
             st = dataclasses.asdict(svc.status())
             st["recorder"] = self.recorders.stats(name)
-            gap = self._worst_gap_ms.get(name)
-            st["longest_read_gap_ms"] = None if gap is None else round(gap, 1)
-            at = self._worst_gap_at_s.get(name)
-            st["longest_read_gap_at_s"] = None if at is None else round(at, 1)  # uptime: beside the triggers' times
+            gap_ms, at_s = self._worst_gap.get(name, (None, None))
+            st["longest_read_gap_ms"] = None if gap_ms is None else round(gap_ms, 1)
+            st["longest_read_gap_at_s"] = None if at_s is None else round(at_s, 1)  # uptime: beside the triggers' times
             cams.append(st)
         bridge = None
         if self.bridge is not None:

@@ -124,6 +124,10 @@ class Recorder:
         log_event(log, "recorder_started", camera=self.camera_name, dir=str(self.cam_dir),
                   next_segment=self._next_number, preset=self.encoder.preset, gop_s=self.encoder.gop_s)
 
+    @property
+    def queue_capacity(self) -> int:
+        return self._queue.maxsize
+
     def submit(self, frame: object) -> bool:
         """Hand a driver Frame to the encoder; never blocks. False when the queue was full (counted).
 
@@ -167,7 +171,7 @@ class Recorder:
             seg_bytes = seg.bytes_written if seg else 0
             return RecorderStats(
                 camera=self.camera_name, segment_path=str(seg.files.ts) if seg else None,
-                queue_depth=self._queue.qsize(), queue_capacity=self._queue.maxsize,
+                queue_depth=self._queue.qsize(), queue_capacity=self.queue_capacity,
                 frames_submitted=n["submitted"], frames_written=n["written"],
                 dropped_by_queue=n["dropped_queue"], dropped_disk_full=n["dropped_disk"],
                 dropped_non_monotonic=n["dropped_nonmono"],
