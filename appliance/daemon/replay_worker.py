@@ -188,8 +188,12 @@ class ReplayRenderer:
                 self._waiting.append((job_id, inp, path, settings))
                 self._feed_locked()
                 return
-        msg = render_message(job_id, inp, path, settings)
-        _drop_job(path)  # a resumed clip rendered here: its job file must not bring it back at every start
+        self._render_here((job_id, inp, path, settings))
+
+    def _render_here(self, job: tuple[int, Any, str, Any]) -> None:
+        """A clip rendered in this process (no renderer process can be started)."""
+        msg = render_message(*job)
+        _drop_job(job[2])  # rendered here: its job file must not bring it back at every start
         self._deliver(msg)
 
     def _feed_locked(self) -> None:
@@ -247,9 +251,7 @@ class ReplayRenderer:
             self._feed_locked()
             stranded, self._waiting = (self._waiting, []) if self._inline else ([], self._waiting)
         for job in reversed(stranded):  # ... or, where none can be started any more, are rendered here
-            msg = render_message(*job)
-            _drop_job(job[2])
-            self._deliver(msg)
+            self._render_here(job)
 
     def close(self, timeout_s: float = 1.0) -> None:
         """Stop the renderer: a clip being rendered, or waiting, is abandoned; its job file stays
