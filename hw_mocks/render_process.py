@@ -42,7 +42,7 @@ def _child_main(make_world: Callable[[], Any], shm_name: str, shape: tuple[int, 
                 conn: Any) -> None:
     shm = shared_memory.SharedMemory(name=shm_name)
     out: np.ndarray | None = None
-    _raise_priority(SENSOR_PRIORITY_STEPS)
+    raise_priority(SENSOR_PRIORITY_STEPS)
     try:
         world = make_world()
         # the world's static layers (per exposure and gain) and noise bank are built on the first
@@ -69,13 +69,14 @@ def _child_main(make_world: Callable[[], Any], shm_name: str, shape: tuple[int, 
         shm.close()
 
 
-def _raise_priority(steps: int) -> None:
-    """This process `steps` nice levels above where it started, or as it is where that is not allowed."""
+def raise_priority(steps: int, who: int = 0) -> None:
+    """Process (or Linux thread id) `who`, 0 this one, `steps` nice levels above where it is; left
+    as it is where that is not allowed (an unprivileged user)."""
     import os
 
     try:
-        os.setpriority(os.PRIO_PROCESS, 0, max(-20, os.getpriority(os.PRIO_PROCESS, 0) - steps))
-    except OSError:  # an unprivileged user: the sensor shares the CPU as before
+        os.setpriority(os.PRIO_PROCESS, who, max(-20, os.getpriority(os.PRIO_PROCESS, who) - steps))
+    except OSError:
         pass
 
 

@@ -8,7 +8,6 @@ from __future__ import annotations
 
 import json
 import multiprocessing as mp
-import os
 import threading
 import time
 from pathlib import Path
@@ -23,7 +22,7 @@ from appliance.daemon.notify import Notifier
 from appliance.daemon.sim import SimCameras, TruthBounce, write_sim_calibration
 from appliance.daemon.supervisor import Supervisor
 from drivers.base import monotonic_ns
-from hw_mocks.render_process import prestart
+from hw_mocks.render_process import prestart, raise_priority
 
 SEED = 2  # a rally whose first shots are all seen by camera a, b or both (see sim.ball_seen)
 PRESS_AFTER_S = 0.25
@@ -194,11 +193,7 @@ class Rig:
         """The supervisor the unit's Nice= steps above the tests (its threads and the analysis process
         it starts inherit it, as under systemd), where this user may raise a thread's priority; else
         as it is."""
-        tid = threading.get_native_id()
-        try:
-            os.setpriority(os.PRIO_PROCESS, tid, max(-20, os.getpriority(os.PRIO_PROCESS, tid) + unit_nice()))
-        except OSError:
-            pass
+        raise_priority(-unit_nice(), threading.get_native_id())
         self.sup.run()
 
     def __enter__(self) -> "Rig":
