@@ -198,7 +198,8 @@ def run(args: argparse.Namespace) -> int:
 
         pool = FitPool(fit_processes)
         threading.Thread(target=pool.warm_up, name="fit-pool-start", daemon=True).start()  # while the clip decodes
-    presses = _presses(args.clip, args.press_ns)
+    clocks = [_sensor_clock(c) for c in args.clip]  # each clip's .idx: where its frame times lie on the sensor clock
+    presses = _presses(args.clip, clocks, args.press_ns)
     try:
         measured = [measure_clip(c, cal, court, method=method, model_path=model, threads=threads, exposure_us=e.value, pool=pool,
                                  press_ns=press)
@@ -207,7 +208,7 @@ def run(args: argparse.Namespace) -> int:
         if pool is not None:
             pool.close()
     if len(args.clip) > 1:
-        return _run_several(args, cfg, court, measured, cals, exposures)
+        return _run_several(args, cfg, court, measured, cals, exposures, clocks)
     (m, frames), cal, exposure = measured[0], cals[0], exposures[0]
     notes = list(exposure.notes)
     if args.report:
@@ -251,7 +252,7 @@ def _call_line(verdict: str, b: Any) -> str:
 
 
 def _run_several(args: argparse.Namespace, cfg: Any, court: Any, measured: list[tuple[Any, list[np.ndarray]]],
-                 cals: list[Any], exposures: list[ExposureSource]) -> int:
+                 cals: list[Any], exposures: list[ExposureSource], clocks: list[tuple[bytes, int] | None]) -> int:
     """Several cameras' clips of one moment, called together as the daemon calls its cameras."""
     from appliance.analysis.measure import bounce_json
     from appliance.daemon.fusion import CameraBounce, as_called, call_cameras, shown_camera
@@ -259,8 +260,7 @@ def _run_several(args: argparse.Namespace, cfg: Any, court: Any, measured: list[
     names = [Path(c).name for c in args.clip]
     notes = [f"{names[i]}: {note}" for i, e in enumerate(exposures) for note in e.notes]
     # A clip's frame times start at its own first frame; its .idx says when that was on the
-    # camera's sensor clock, the clock the cameras of one box share.
-    clocks = [_sensor_clock(c) for c in args.clip]
+    # camera's sensor clock (`clocks`), the clock the cameras of one box share.
     same_clock = all(c is not None for c in clocks) and len({c[0] for c in clocks}) == 1  # type: ignore[index]
     if same_clock:
         measured = [(_on_sensor_clock(m, c[1]), frames) for (m, frames), c in zip(measured, clocks)]  # type: ignore[index]
@@ -322,13 +322,12 @@ def _run_several(args: argparse.Namespace, cfg: Any, court: Any, measured: list[
     return EXIT_OK
 
 
-def _presses(clips: list[str], press_ns: int | None) -> list[int | None]:
-    """--press-ns on each clip's own frame times (its .idx says where they start on the sensor clock)."""
+def _presses(clips: list[str], clocks: list[tuple[bytes, int] | None], press_ns: int | None) -> list[int | None]:
+    """--press-ns on each clip's own frame times (`clocks`, from its .idx: where they start on the sensor clock)."""
     if press_ns is None:
         return [None] * len(clips)
     out: list[int | None] = []
-    for c in clips:
-        clock = _sensor_clock(c)
+    for c, clock in zip(clips, clocks):
         if clock is None:
             raise UsageError(f"--press-ns needs the .idx beside {c} (it puts the clip's frames on the sensor clock)",
                              hint="measure clips the daemon kept or courtside clip cut, with their .idx; or leave out --press-ns")
