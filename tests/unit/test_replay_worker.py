@@ -14,6 +14,7 @@ from appliance.outputs.replay import ReplayInput, ReplaySettings
 from tests.unit.test_replay import _rally
 
 SMALL = ReplaySettings(width=160, height=90, fps=25.0)
+LONG = ReplaySettings(width=640, height=360, fps=50.0, slow_factor=0.05)  # seconds of work: killed while it renders
 
 
 def _collect(box: "queue.Queue[dict]", n: int, timeout_s: float = 60.0) -> list[dict]:
@@ -67,8 +68,7 @@ def test_a_renderer_that_dies_reports_its_clip_and_the_next_clip_gets_a_fresh_on
     try:
         r.start()
         first = r.pid
-        long = ReplaySettings(width=640, height=360, fps=50.0, slow_factor=0.05)  # seconds of work
-        r.submit(1, _rally(10.0, "OUT"), str(tmp_path / "1.mp4"), long)
+        r.submit(1, _rally(10.0, "OUT"), str(tmp_path / "1.mp4"), LONG)
         time.sleep(1.0)
         os.kill(first, 9)
         got = _collect(box, 1)
@@ -147,8 +147,7 @@ def test_clips_waiting_when_the_renderer_dies_are_rendered_by_a_fresh_one(tmp_pa
     try:
         r.start()
         first = r.pid
-        long = ReplaySettings(width=640, height=360, fps=50.0, slow_factor=0.05)
-        r.submit(1, _rally(10.0, "OUT"), str(tmp_path / "1.mp4"), long)
+        r.submit(1, _rally(10.0, "OUT"), str(tmp_path / "1.mp4"), LONG)
         r.submit(2, _rally(20.0, "OUT"), str(tmp_path / "2.mp4"), SMALL)
         time.sleep(1.0)
         os.kill(first, 9)
