@@ -163,6 +163,10 @@ class OutputsConfig:
     replay_fps: float = _f(50.0, "replay clip frame rate", minimum=10.0, maximum=120.0)
     keep_window: bool = _f(True, "keep each call's footage beside its report (every camera's window as a TS clip "
                            "with its index, and the calibration used), after the recording ring has moved on")
+    # ~45 MB a call with two 720p cameras (their windows, the 1080p replay clip, the report):
+    # 50 GB holds ~1000 calls' footage, and their pictures and clips far longer (outputs.retention)
+    max_mb: int = _f(51200, "keep this directory under this many MB: the oldest calls' footage goes first, then "
+                     "their replay clips and reports; events.jsonl is never deleted (0 = no limit)", minimum=0)
 
 
 @dataclass

@@ -39,7 +39,7 @@ class ConsoleBackend(Protocol):
 
     status() -> {"armed": bool, "summary": str?,
                  "cameras": {name: {"fps", "drops", "exposure_us", "gain_db", "state"?, "recorder": str?}},
-                 "recording": {key: value}?, "analysis": str?, "button_box": {key: value},
+                 "recording": {key: value}?, "analysis": str?, "outputs": str?, "button_box": {key: value},
                  "last_verdict": verdict | None}
     verdict  -> {"n": int, "call": "IN"|"OUT"|"TOO_CLOSE", "distance_mm": float (+ = out),
                  "interval_mm": [lo, hi], "camera": str?, "time": str?}
@@ -212,6 +212,8 @@ def format_status(st: dict[str, Any]) -> list[str]:
         lines.append(f"recording: {_kv(st['recording'])}")
     if st.get("analysis"):
         lines.append(f"analysis: {st['analysis']}")
+    if st.get("outputs"):
+        lines.append(f"outputs: {st['outputs']}")
     if "button_box" in st:
         lines.append(f"button box: {_kv(st['button_box'])}")
     last = st.get("last_verdict")

@@ -12,6 +12,9 @@ in the supervisor, where it can be reported and a job cancelled); results come b
     {"id": -1, "stage": "restarted"}                a fresh process replaced a dead one
     {"id": -1, "stage": "clips_resumed", "ids": [...]}  clips an earlier process left unwritten,
                                                     rendering now (replay_worker.resume)
+    {"id", "stage": "outputs", "usage": {...}}      the outputs directory's size after each job (and
+                                                    at start, id -1), the oldest calls' files pruned
+                                                    to keep it under outputs.max_mb (retention)
 """
 
 from __future__ import annotations
@@ -70,6 +73,7 @@ def _child_main(cfg: Config, jobs: "mp.Queue[Any]", results: "mp.Queue[Any]", ni
     if resumed:
         results.put({"id": -1, "stage": "clips_resumed", "ids": resumed})
     warm_up(cfg)  # the first trigger must not pay for loading the model
+    _outputs(cfg, -1, results.put)
 
     while True:
         item = jobs.get()
@@ -79,6 +83,7 @@ def _child_main(cfg: Config, jobs: "mp.Queue[Any]", results: "mp.Queue[Any]", ni
         kind, payload = item
         if kind == "config":
             cfg = payload
+            _outputs(cfg, -1, results.put)  # a lowered outputs.max_mb applies now
             continue
         job: AnalysisJob = payload
         measured = False
@@ -100,7 +105,23 @@ def _child_main(cfg: Config, jobs: "mp.Queue[Any]", results: "mp.Queue[Any]", ni
             if cfg.outputs.keep_window and not measured and not isinstance(exc, NothingRecorded):
                 # a call that failed (no model, a broken calibration) is the one to measure again later
                 results.put({"id": job.id, **keep_window(cfg, job, job.cameras, Path(job.out_dir), f"{job.id:06d}")})
+        _outputs(cfg, job.id, results.put)  # after the call is out: its footage may push the oldest out
         results.put({"id": job.id, "stage": "done"})
+
+
+def _outputs(cfg: Config, job_id: int, put: Callable[[dict[str, Any]], None]) -> None:
+    """Keep the outputs directory under its limit and report its size; a failure is logged, never
+    the job's (the call is made and saved already)."""
+    from dataclasses import asdict
+
+    from appliance.outputs.retention import prune_outputs
+
+    try:
+        usage = prune_outputs(cfg.outputs.dir, cfg.outputs.max_mb * 1024 * 1024)
+    except OSError as exc:
+        log_event(log, "outputs_scan_failed", logging.WARNING, dir=cfg.outputs.dir, error=str(exc))
+        return
+    put({"id": job_id, "stage": "outputs", "usage": asdict(usage)})
 
 
 class AnalysisWorker:

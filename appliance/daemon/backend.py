@@ -27,6 +27,18 @@ def analysis_line(a: dict[str, Any]) -> str:
             + (f", clips pending {a['clips_pending']}" if a.get("clips_pending") is not None else ""))
 
 
+def outputs_line(o: dict[str, Any]) -> str:
+    """The outputs directory (reports, clips, kept footage) against its limit (outputs.max_mb)."""
+    mb = 1024 * 1024  # the unit of outputs.max_mb
+    limit = f" of {o['max_bytes'] / mb:.0f} MB" if o.get("max_bytes") else " MB (no limit)"
+    text = f"{o.get('bytes', 0) / mb:.0f}{limit}, {o.get('calls', 0)} calls"
+    if o.get("calls_pruned_since_start"):
+        text += f", {o['calls_pruned_since_start']} oldest calls pruned since start"
+    if o.get("max_bytes") and o.get("bytes", 0) > o["max_bytes"]:
+        text += " OVER LIMIT (nothing more may be deleted: see the log)"
+    return text
+
+
 def box_fields(box: dict[str, Any]) -> dict[str, Any]:
     """What both status views show of the button box."""
     out = {k: box[k] for k in BOX_KEYS if k in box and box[k] is not None}
@@ -50,6 +62,7 @@ class SupervisorBackend:
             if c.get("recorder"):
                 cams[c["name"]]["recorder"] = recorder_line(c["recorder"])
         return {"summary": st["summary"], "armed": st["armed"], "cameras": cams, "analysis": analysis_line(st["analysis"]),
+                **({"outputs": outputs_line(st["outputs"])} if st.get("outputs") else {}),
                 "button_box": box_fields(st.get("button_box") or {}),
                 "last_verdict": self._console_verdict(st.get("last_verdict"))}
 

@@ -107,6 +107,8 @@ class Supervisor:
         self.recent = _RecentLog()
         self.rejected_triggers = 0
         self._clips_pending: set[int] = set()  # verdicts out whose replay clip is still being rendered
+        self._outputs: dict[str, Any] | None = None  # the outputs directory's size, as the analysis process last saw it
+        self._pruned_calls = 0  # calls whose files it pruned since this start (outputs.max_mb)
         self._dropped: dict[str, int] = {}
         # the longest wait between two frames read since start, and when it ended (uptime s, to a tick)
         self._worst_gap: dict[str, tuple[float, float]] = {}
@@ -526,6 +528,9 @@ class Supervisor:
             with self._lock:
                 self._clips_pending.update(int(i) for i in msg.get("ids") or [])
             return
+        if stage == "outputs":
+            self._on_outputs(msg["usage"])
+            return
         rec = self.triggers.get(int(msg.get("id", -1)))
         if stage in ("replay", "replay_failed"):
             self._on_clip(int(msg["id"]), rec, msg)
@@ -565,6 +570,20 @@ class Supervisor:
             self._emit("error", {"id": rec.id, "error": rec.error})
         elif stage == "done":
             self._wake.set()
+
+    def _on_outputs(self, usage: dict[str, Any]) -> None:
+        """The outputs directory measured (and pruned to outputs.max_mb) by the analysis process:
+        what it deleted gets its own line in events.jsonl, so a call's missing files are explained."""
+        removed = list(usage.get("removed") or [])
+        with self._lock:
+            self._outputs = {k: usage.get(k) for k in ("dir", "bytes", "max_bytes", "calls")}
+            self._pruned_calls += len(usage.get("pruned_calls") or [])
+        if removed:
+            body = {"calls": usage.get("pruned_calls"), "files": [Path(f).name for f in removed],
+                    "freed_bytes": usage.get("freed_bytes"), "bytes": usage.get("bytes"),
+                    "max_bytes": usage.get("max_bytes"), "wall_time": time.time()}
+            self._append_event({"kind": "pruned", **body})
+            self._emit("pruned", body)
 
     def _on_clip(self, job_id: int, rec: TriggerRecord | None, msg: dict[str, Any]) -> None:
         """A replay clip written or failed (the verdict stands either way). `rec` None: a clip of
@@ -673,6 +692,7 @@ class Supervisor:
                          "done": self.worker.done, "restarts": self.worker.restarts,
                          "clips_pending": len(self._clips_pending),
                          "rejected": self.rejected_triggers},
+            "outputs": None if self._outputs is None else {**self._outputs, "calls_pruned_since_start": self._pruned_calls},
             "last_verdict": self.last_verdict(),
             "events": str(self.events.path),
         }

@@ -36,11 +36,12 @@ def _config(tmp: Path, **daemon: Any) -> dict[str, Any]:
 
 
 class Daemon:
-    def __init__(self, tmp: Path, notify_addr: str | None = None) -> None:
+    def __init__(self, tmp: Path, notify_addr: str | None = None, outputs: dict[str, Any] | None = None) -> None:
         PluggableCamera.plugged.clear()
         self.tmp = tmp
         self.cfg_path = tmp / "courtside.toml"
         self.data = _config(tmp)
+        self.data["outputs"].update(outputs or {})
         self.write_config()
         from appliance.config import load_config
 
@@ -165,6 +166,34 @@ def test_triggers_queue_in_order_events_are_durable_and_cancel_is_recorded(tmp_p
         with pytest.raises(DaemonError, match="disarmed"):
             request(d.sock, "trigger")
         request(d.sock, "arm")
+
+
+def test_the_oldest_calls_files_make_room_under_the_outputs_limit_and_status_shows_the_directory(tmp_path: Path) -> None:
+    from appliance.daemon.cli_status import format_status
+    from appliance.outputs.events import EventLog
+
+    out = tmp_path / "out"
+    log = EventLog(out)
+    for call in (1, 2, 3):  # an earlier season's calls, 1 MB of footage each
+        log.append({"kind": "verdict", "id": call, "verdict": "IN"})
+        (out / f"{call:06d}_a.ts").write_bytes(b"\0" * 1024 * 1024)
+        (out / f"{call:06d}_report.png").write_bytes(b"\0" * 1024)
+    with Daemon(tmp_path, outputs={"max_mb": 2}) as d:
+        # at start: 3 MB against 2 MB, so the two oldest calls' footage goes (their reports fit)
+        pruned = d.wait_kind("pruned", 1)[0]
+        assert pruned["calls"] == [1, 2] and pruned["files"] == ["000001_a.ts", "000002_a.ts"]
+        assert request(d.sock, "trigger", source="cli")["id"] == 4
+        d.wait_kind("window", 1)
+        _until(lambda: (request(d.sock, "status").get("outputs") or {}).get("calls") == 4, 20)
+        st = request(d.sock, "status")
+        assert st["outputs"]["bytes"] <= st["outputs"]["max_bytes"] == 2 * 1024 * 1024
+        assert st["outputs"]["calls_pruned_since_start"] == 2
+        assert "  outputs: 1 of 2 MB, 4 calls, 2 oldest calls pruned since start" in format_status(st)
+    lines = [e for e in read_events(out) if e["kind"] == "pruned"]
+    assert len(lines) == 1 and lines[0]["calls"] == [1, 2] and lines[0]["freed_bytes"] == 2 * 1024 * 1024
+    left = {p.name for p in out.iterdir()}
+    assert {"000001_report.png", "000002_report.png", "000003_a.ts", "000004_a.ts", "events.jsonl"} <= left
+    assert not {"000001_a.ts", "000002_a.ts"} & left
 
 
 def test_unplugged_camera_is_reopened_into_a_new_segment_and_the_next_trigger_works(tmp_path: Path, caplog) -> None:

@@ -78,8 +78,10 @@ class _NoRenderer:
         pass
 
 
-def _serve(monkeypatch, tmp_path, run_job, keep_window: bool = True) -> list[dict]:
-    """The analysis process's loop, in this process, over one job: its messages."""
+def _serve(monkeypatch, tmp_path, run_job, keep_window: bool = True, outputs: bool = False, max_mb: int = 51200,
+           ) -> list[dict]:
+    """The analysis process's loop, in this process, over one job: its messages (`outputs`: with
+    the outputs directory's measurements)."""
     import queue
 
     import appliance.daemon.pipeline as pipeline
@@ -99,7 +101,8 @@ def _serve(monkeypatch, tmp_path, run_job, keep_window: bool = True) -> list[dic
     monkeypatch.setattr(pipeline, "run_job", run_job)
     monkeypatch.setattr(replay_worker, "ReplayRenderer", _NoRenderer)
     monkeypatch.setattr(pipeline, "keep_window", lambda cfg, job, cams, out, stem: {"stage": "window", "cams": cams, "stem": stem})
-    cfg = parse_config({"cameras": [{"name": "a", "driver": "mock"}], "outputs": {"dir": str(tmp_path), "keep_window": keep_window}})
+    cfg = parse_config({"cameras": [{"name": "a", "driver": "mock"}],
+                        "outputs": {"dir": str(tmp_path), "keep_window": keep_window, "max_mb": max_mb}})
     jobs, results = queue.Queue(), queue.Queue()
     jobs.put(("job", AnalysisJob(4, 10**12, "button", ["a"], 1.0, 0.5, str(tmp_path))))
     jobs.put(None)
@@ -107,7 +110,7 @@ def _serve(monkeypatch, tmp_path, run_job, keep_window: bool = True) -> list[dic
     out = []
     while not results.empty():
         out.append(results.get())
-    return out
+    return [m for m in out if outputs or m["stage"] != "outputs"]
 
 
 def test_a_failed_call_keeps_its_window_to_be_measured_again(monkeypatch, tmp_path) -> None:
@@ -137,3 +140,24 @@ def test_nothing_recorded_and_a_failure_after_the_call_keep_no_second_window(mon
         raise RuntimeError("the report broke")
 
     assert [m["stage"] for m in _serve(monkeypatch, tmp_path, after_the_call)] == ["measured", "error", "done"]
+
+
+def test_the_outputs_directory_is_measured_at_start_and_after_each_job_and_kept_under_its_limit(monkeypatch, tmp_path) -> None:
+    mb = 1024 * 1024
+    for call in (1, 2, 3):
+        (tmp_path / f"{call:06d}_a.ts").write_bytes(b"\0" * mb)
+    (tmp_path / "events.jsonl").write_text("{}\n")
+
+    def a_call(job, cfg):
+        (tmp_path / f"{job.id:06d}_a.ts").write_bytes(b"\0" * mb)  # the job's own footage
+        yield {"stage": "measured", "result": {}}
+
+    msgs = _serve(monkeypatch, tmp_path, a_call, outputs=True, max_mb=3)
+    assert [m["stage"] for m in msgs] == ["outputs", "measured", "outputs", "done"]
+    start, after = msgs[0], msgs[2]
+    assert start["id"] == -1 and after["id"] == 4
+    # at start three calls of 1 MB and events.jsonl against 3 MB: the oldest goes; after the job's
+    # 1 MB the next oldest
+    assert start["usage"]["pruned_calls"] == [1] and after["usage"]["pruned_calls"] == [2]
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["000003_a.ts", "000004_a.ts", "events.jsonl"]
+    assert after["usage"]["bytes"] <= 3 * mb and after["usage"]["calls"] == 2
