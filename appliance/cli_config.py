@@ -6,6 +6,7 @@ import argparse
 
 from appliance.config import describe, load_config
 from appliance.errors import EXIT_OK
+from appliance.outputs.retention import disks_of
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -22,6 +23,8 @@ def _check(args: argparse.Namespace) -> int:
     cfg = load_config(path)  # ConfigError → exit 78 with the list, printed by the CLI
     cams = ", ".join(f"{c.name} ({c.driver})" for c in cfg.cameras) or "no cameras"
     print(f"{path}: OK — {cams}")
+    for warning in disks_of(cfg):  # advice for the installer, not an error: the box runs
+        print(f"warning: {warning}")
     return EXIT_OK
 
 

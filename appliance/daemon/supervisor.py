@@ -34,6 +34,7 @@ from appliance.daemon.watchdog import CaptureService, Opener, default_opener
 from appliance.errors import ConfigError, CourtsideError, UsageError
 from appliance.log import log_event
 from appliance.outputs.events import EventLog
+from appliance.outputs.retention import disks_of
 from appliance.recording.index import current_boot_id
 from drivers.base import monotonic_ns
 
@@ -121,6 +122,8 @@ class Supervisor:
         logging.getLogger().addHandler(self.recent)
         Path(self.cfg.outputs.dir).mkdir(parents=True, exist_ok=True)
         self._check_recordings_dir()
+        for warning in disks_of(self.cfg):
+            log_event(log, "disk_too_small", logging.WARNING, problem=warning)
         self._register_commands()  # before the socket listens: a client that connects at once gets answers
         self.socket.start()  # refuses a second daemon on the same socket: only then is the journal ours
         self._recover_triggers()

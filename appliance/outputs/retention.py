@@ -21,6 +21,7 @@ import re
 from dataclasses import dataclass, field
 from pathlib import Path
 
+from appliance.config import Config
 from appliance.log import log_event
 
 log = logging.getLogger("courtside.outputs.retention")
@@ -122,3 +123,54 @@ def prune_outputs(directory: str | os.PathLike[str], max_bytes: int) -> OutputsU
         log_event(log, "outputs_over_limit", logging.WARNING, dir=str(d), bytes=usage.bytes, max_bytes=usage.max_bytes,
                   hint="raise outputs.max_mb, or move events.jsonl and other files you keep there elsewhere")
     return usage
+
+
+def _existing(path: Path) -> Path:
+    """The path, or its nearest existing parent (a directory not made yet lives on that disk)."""
+    p = path.absolute()
+    while not p.exists() and p != p.parent:
+        p = p.parent
+    return p
+
+
+def disk_plan(recording_dir: str, max_recording_bytes: int, min_free_mb: int, outputs_dir: str, max_outputs_mb: int,
+              ) -> list[str]:
+    """What the configured limits ask of the disks they live on, as warnings for the technician
+    (empty when everything fits): the recording ring (recording.max_bytes and its free-space
+    floor) and the outputs directory (outputs.max_mb) on one filesystem, or each on its own."""
+    rec, out = _existing(Path(recording_dir)), _existing(Path(outputs_dir))
+    mb = 1024 * 1024
+    wants: dict[int, list[tuple[str, int]]] = {}
+    sizes: dict[int, tuple[Path, int]] = {}
+    for path, items in ((rec, [("recording.max_bytes", max_recording_bytes), ("recording.min_free_mb", min_free_mb * mb)]),
+                        (out, [("outputs.max_mb", max_outputs_mb * mb)])):
+        st = os.statvfs(path)
+        dev = os.stat(path).st_dev
+        sizes.setdefault(dev, (path, st.f_blocks * st.f_frsize))
+        wants.setdefault(dev, []).extend((k, v) for k, v in items if v)
+    warnings = []
+    for dev, items in wants.items():
+        path, size = sizes[dev]
+        need = sum(v for _, v in items)
+        if need <= size:
+            continue
+        parts = " + ".join(f"{k} {v / 1e9:.1f} GB" for k, v in items)
+        if any(k.startswith("recording.") for k, _ in items):
+            warnings.append(
+                f"the disk of {path} holds {size / 1e9:.1f} GB, less than {parts} = {need / 1e9:.1f} GB: the recording "
+                "ring will keep fewer hours than recording.max_bytes says, as it gives way to the calls' files; lower "
+                "recording.max_bytes or outputs.max_mb, or give the box a larger disk")
+        else:
+            warnings.append(
+                f"the disk of {path} holds {size / 1e9:.1f} GB, less than {parts}: the calls' files would fill it before "
+                "the oldest are deleted, and then no call could be saved; lower outputs.max_mb")
+    return warnings
+
+
+def disks_of(cfg: Config) -> list[str]:
+    """disk_plan on a config's directories and limits (`courtside config check`, the daemon's start)."""
+    try:
+        return disk_plan(cfg.recording.dir, cfg.recording.max_bytes, cfg.recording.min_free_mb, cfg.outputs.dir,
+                         cfg.outputs.max_mb)
+    except OSError as exc:  # a disk that cannot be asked: the daemon's start says what is wrong with it
+        return [f"cannot check the disks of recording.dir and outputs.dir: {exc.strerror}"]

@@ -121,3 +121,60 @@ def test_the_limit_is_a_config_key_that_names_itself(bad: int) -> None:
     with pytest.raises(ConfigError) as info:
         parse_config({"cameras": [{"name": "a", "driver": "mock"}], "outputs": {"max_mb": bad}})
     assert "outputs.max_mb" in str(info.value) + " ".join(info.value.problems)
+
+
+class _Disk:
+    """os.statvfs/os.stat for disk_plan: every path on one disk of `size_gb`, or `outputs` on another."""
+
+    def __init__(self, monkeypatch, size_gb: float, outputs: Path | None = None, outputs_gb: float = 0.0) -> None:
+        import os as _os
+
+        real_stat = _os.stat
+
+        class _Vfs:
+            def __init__(self, size: float) -> None:
+                self.f_frsize, self.f_blocks = 4096, int(size * 1e9 / 4096)
+
+        def on_outputs(p) -> bool:
+            return outputs is not None and Path(p).is_relative_to(outputs)
+
+        def stat(p, *a, **kw):
+            st = real_stat(p, *a, **kw)
+            if on_outputs(p):
+                return _os.stat_result((st.st_mode, st.st_ino, st.st_dev + 1) + tuple(st)[3:])
+            return st
+
+        import appliance.outputs.retention as retention
+
+        monkeypatch.setattr(retention.os, "statvfs", lambda p: _Vfs(outputs_gb if on_outputs(p) else size_gb))
+        monkeypatch.setattr(retention.os, "stat", stat)
+
+
+def test_the_disk_plan_warns_when_the_ring_and_the_calls_do_not_fit_on_their_disk(tmp_path: Path, monkeypatch) -> None:
+    from appliance.outputs.retention import disk_plan
+
+    gib = 1024**3
+    rec, out = tmp_path / "rec" / "not-made-yet", tmp_path / "events"
+    _Disk(monkeypatch, 500.0)
+    assert disk_plan(str(rec), 200 * gib, 1024, str(out), 51200) == []
+    _Disk(monkeypatch, 256.0)  # a 256 GB disk: 200 GiB + 50 GiB + 1 GiB are 269.5 GB
+    (w,) = disk_plan(str(rec), 200 * gib, 1024, str(out), 51200)
+    assert "holds 256.0 GB, less than recording.max_bytes 214.7 GB + recording.min_free_mb 1.1 GB + " \
+           "outputs.max_mb 53.7 GB = 269.5 GB" in w and "lower recording.max_bytes or outputs.max_mb" in w
+    assert disk_plan(str(rec), 200 * gib, 1024, str(out), 0) == []  # no limit on the calls: nothing to add up
+    out.mkdir()
+    _Disk(monkeypatch, 256.0, outputs=out, outputs_gb=32.0)  # the calls on a disk of their own
+    (w,) = disk_plan(str(rec), 200 * gib, 1024, str(out), 51200)
+    assert w.startswith(f"the disk of {out} holds 32.0 GB, less than outputs.max_mb 53.7 GB") and "lower outputs.max_mb" in w
+
+
+def test_config_check_prints_the_disk_plan_as_warnings_and_still_passes(tmp_path: Path, monkeypatch, capsys) -> None:
+    from appliance.cli import main
+
+    cfg = tmp_path / "c.toml"
+    cfg.write_text(f'[[cameras]]\nname = "a"\ndriver = "mock"\n[recording]\ndir = "{tmp_path}/rec"\n'
+                   f'[outputs]\ndir = "{tmp_path}/out"\n')
+    _Disk(monkeypatch, 100.0)
+    assert main(["config", "check", str(cfg)]) == 0
+    out = capsys.readouterr().out.splitlines()
+    assert out[0].endswith("OK — a (mock)") and out[1].startswith("warning: the disk of ") and len(out) == 2
