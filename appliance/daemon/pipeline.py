@@ -7,7 +7,6 @@ analysis_worker), and a "replay_request" that the analysis process hands to its 
 from __future__ import annotations
 
 import logging
-import shlex
 import shutil
 import threading
 import time
@@ -19,6 +18,7 @@ import numpy as np
 
 from appliance.config import CameraConfig, Config
 from appliance.daemon.analysis_worker import AnalysisJob
+from appliance.daemon.commands import measure_command
 from appliance.daemon.fusion import CameraBounce, as_called, call_cameras, shown_camera
 from appliance.errors import CourtsideError
 from appliance.log import log_event
@@ -295,12 +295,8 @@ def keep_window(cfg: Config, job: AnalysisJob, cameras: list[str], out_dir: Path
     msg: dict[str, Any] = {"stage": "window", "clips": clips, "calibrations": calibrations}
     measured = [c for c in clips if c in calibrations]
     if measured:
-        court = cfg.court
-        msg["measure"] = ("courtside measure " + " ".join(shlex.quote(clips[c]) for c in measured)
-                          + "".join(f" --calibration {shlex.quote(calibrations[c])}" for c in measured)
-                          + f" --ball-diameter-mm {court.ball_diameter_mm:g} --line-width-mm {court.line_width_mm:g}"
-                          + f" --contact-radius-mm {court.contact_radius_mm:g} --line-touch {court.line_touch}"
-                          + f" --method {cfg.analysis.method} --press-ns {job.t_trigger_ns}")
+        msg["measure"] = measure_command(cfg, [clips[c] for c in measured], [calibrations[c] for c in measured],
+                                         job.t_trigger_ns)
     if errors:
         msg["errors"] = errors
         log_event(log, "window_not_kept", logging.WARNING, id=job.id, errors=errors)

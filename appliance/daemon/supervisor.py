@@ -27,6 +27,7 @@ from typing import Any, Callable
 
 from appliance.config import CameraConfig, Config, load_config
 from appliance.daemon.analysis_worker import AnalysisJob, AnalysisWorker
+from appliance.daemon.commands import measure_command
 from appliance.daemon.notify import Notifier
 from appliance.daemon.sinks import RecorderBank
 from appliance.daemon.status_socket import StatusServer
@@ -337,10 +338,8 @@ class Supervisor:
                 measured.append((clip, cam.calibration))
         if measured:  # the calibrated cameras' clips measured together, as the daemon calls them
             stem = measured[0][0] if len(measured) == 1 else out / f"trigger_{rec.id:06d}.ts"
-            steps.append("courtside measure " + " ".join(shlex.quote(str(c)) for c, _ in measured)
-                         + "".join(f" --calibration {shlex.quote(str(cal))}" for _, cal in measured)
-                         + f" --report {shlex.quote(str(stem.with_suffix('.png')))}"
-                         + f" --replay {shlex.quote(str(stem.with_suffix('.mp4')))}")
+            steps.append(measure_command(self.cfg, [str(c) for c, _ in measured], [cal for _, cal in measured], rec.t_ns,
+                                         report=str(stem.with_suffix(".png")), replay=str(stem.with_suffix(".mp4"))))
         return {"until": until, "last_s": before_s + after_s, "cameras": [c.name for c in self.cfg.cameras],
                 "commands": "; ".join(steps)}
 

@@ -113,7 +113,8 @@ def test_the_by_hand_commands_measure_the_calibrated_cameras_together(tmp_path: 
     cams = [{"name": "a", "calibration": "/cal/a.json"}, {"name": "b", "calibration": "/cal/b.json"},
             {"name": "wide"}]  # not calibrated: cut, not measured
     cfg = parse_config({"cameras": [dict(c, driver="mock") for c in cams], "outputs": {"dir": str(tmp_path)}})
-    hint = Supervisor._window_by_hand(SimpleNamespace(cfg=cfg), TriggerRecord(7, 0, "button"), press_wall_s=1.8e9)
+    hint = Supervisor._window_by_hand(SimpleNamespace(cfg=cfg), TriggerRecord(7, 123_456_789_000, "button"),
+                                      press_wall_s=1.8e9)
     steps = [shlex.split(s) for s in hint["commands"].split("; ")]
     assert [s[:3] for s in steps[:3]] == [["courtside", "clip", n] for n in ("a", "b", "wide")]
     (measure,) = steps[3:]
@@ -121,6 +122,9 @@ def test_the_by_hand_commands_measure_the_calibrated_cameras_together(tmp_path: 
     assert args.clip == [str(tmp_path / "trigger_000007_a.ts"), str(tmp_path / "trigger_000007_b.ts")]
     assert args.calibration == ["/cal/a.json", "/cal/b.json"]
     assert args.report == str(tmp_path / "trigger_000007.png") and args.replay == str(tmp_path / "trigger_000007.mp4")
+    # the call on the last bounce before the press, with the court settings the daemon would use
+    assert args.press_ns == 123_456_789_000 and args.method == cfg.analysis.method
+    assert (args.ball_diameter_mm, args.line_width_mm) == (cfg.court.ball_diameter_mm, cfg.court.line_width_mm)
 
 
 def test_a_calls_window_is_kept_with_its_calibration_and_the_command_that_measures_it_again(tmp_path: Path) -> None:
