@@ -210,12 +210,12 @@ def format_status(st: dict[str, Any]) -> list[str]:
         lines.append("cameras: none")
     if "recording" in st:
         lines.append(f"recording: {_kv(st['recording'])}")
+    if "button_box" in st:
+        lines.append(f"button box: {_kv(st['button_box'])}")
     if st.get("analysis"):
         lines.append(f"analysis: {st['analysis']}")
     if st.get("outputs"):
         lines.append(f"outputs: {st['outputs']}")
-    if "button_box" in st:
-        lines.append(f"button box: {_kv(st['button_box'])}")
     last = st.get("last_verdict")
     lines.append("last verdict: " + (format_verdict(last) if last else "none yet"))
     return lines

@@ -31,7 +31,8 @@ def outputs_line(o: dict[str, Any]) -> str:
     """The outputs directory (reports, clips, kept footage) against its limit (outputs.max_mb)."""
     mb = 1024 * 1024  # the unit of outputs.max_mb
     limit = f" of {o['max_bytes'] / mb:.0f} MB" if o.get("max_bytes") else " MB (no limit)"
-    text = f"{o.get('bytes', 0) / mb:.0f}{limit}, {o.get('calls', 0)} calls"
+    calls = int(o.get("calls") or 0)
+    text = f"{o.get('bytes', 0) / mb:.0f}{limit}, {calls} call{'' if calls == 1 else 's'}"
     if o.get("calls_pruned_since_start"):
         text += f", {o['calls_pruned_since_start']} oldest calls pruned since start"
     if o.get("max_bytes") and o.get("bytes", 0) > o["max_bytes"]:

@@ -54,7 +54,8 @@ def test_the_console_lays_status_out_as_courtside_status_a_line_per_part() -> No
     assert lines[a + 1] == "  recorder: segment /rec/a.ts, queue 0/50, written 10, dropped 0"  # under its camera
     assert "analysis: pid 7 alive, busy -, queue 0/16, done 1, restarts 0" in lines
     assert lines[lines.index("analysis: pid 7 alive, busy -, queue 0/16, done 1, restarts 0") + 1] == "outputs: 812 of 51200 MB, 17 calls"
-    assert "button box: state=connected" in lines and lines[-1] == "last verdict: none yet"
+    assert lines.index("button box: state=connected") < lines.index("analysis: pid 7 alive, busy -, queue 0/16, done 1, restarts 0")
+    assert lines[-1] == "last verdict: none yet"
     assert not any(line.startswith("recording:") for line in lines)
 
 
@@ -65,6 +66,6 @@ def test_the_outputs_line_says_the_directory_against_its_limit_and_when_nothing_
     assert outputs_line({"bytes": 812 * mb, "max_bytes": 51200 * mb, "calls": 17}) == "812 of 51200 MB, 17 calls"
     assert outputs_line({"bytes": 812 * mb, "max_bytes": 0, "calls": 17}) == "812 MB (no limit), 17 calls"
     over = outputs_line({"bytes": 3 * mb, "max_bytes": 2 * mb, "calls": 1, "calls_pruned_since_start": 5})
-    assert over.startswith("3 of 2 MB, 1 calls, 5 oldest calls pruned since start OVER LIMIT")
+    assert over.startswith("3 of 2 MB, 1 call, 5 oldest calls pruned since start OVER LIMIT")
     text = format_status({**_status(0, None), "outputs": {"bytes": 812 * mb, "max_bytes": 51200 * mb, "calls": 17}})
     assert "\n  outputs: 812 of 51200 MB, 17 calls\n" in text
