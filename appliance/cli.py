@@ -31,6 +31,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "clip": ("appliance.recording.cli_clip", "cut a playable TS clip out of the recording"),
     "calibrate": ("appliance.analysis.cli_calibrate", "calibrate a camera against the court"),
     "measure": ("appliance.analysis.cli_measure", "measure the bounce in a clip and call it IN or OUT"),
+    "calls": ("appliance.outputs.cli_calls", "list the calls the box made, or show all about one (from events.jsonl)"),
     "button": ("firmware_bridge.cli_button", "talk to the trigger button box: handshake, status, LED, watch presses"),
     "sim": ("hw_mocks.cli_sim", "simulated hardware and the synthetic court world"),
 }

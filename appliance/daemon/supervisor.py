@@ -34,6 +34,7 @@ from appliance.daemon.status_socket import StatusServer
 from appliance.daemon.watchdog import CaptureService, Opener, default_opener
 from appliance.errors import ConfigError, CourtsideError, UsageError
 from appliance.log import log_event
+from appliance.outputs.calls import verdict_line
 from appliance.outputs.events import EventLog
 from appliance.outputs.retention import disks_of
 from appliance.recording.index import current_boot_id
@@ -556,7 +557,7 @@ class Supervisor:
             self._write_event(rec, {"kind": "verdict", **result})  # durable before it is announced
             # a call the events log could not take is still called, and the operator is told
             unsaved = "" if rec.event_written else f" (NOT SAVED: {self.events.path} could not be written; see the log)"
-            self._announce(_verdict_line(rec.id, result) + (" (pressed before the daemon restarted)" if rec.recovered else "")
+            self._announce(verdict_line(rec.id, result) + (" (pressed before the daemon restarted)" if rec.recovered else "")
                            + unsaved)
             if not rec.recovered:  # the box's lights answer the press just made, not one from before a restart
                 self._led(LED_FOR_VERDICT.get(str(result.get("verdict")), "idle"))
@@ -773,23 +774,6 @@ class Supervisor:
         self._led("armed" if armed else "idle")
         log_event(log, "armed" if armed else "disarmed")
         return {"armed": armed}
-
-
-def _verdict_line(trigger_id: int, result: dict[str, Any]) -> str:
-    from appliance.outputs.replay import verdict_text
-
-    verdict = str(result.get("verdict"))
-    d = result.get("distance_to_line_mm")
-    if d is None:
-        return f"#{trigger_id} {verdict}" + (f": {result['reason']}" if result.get("reason") else "")
-    ci = result.get("ci95_mm") or [None, None]
-    text = f"#{trigger_id} {verdict_text(verdict, float(d))}"
-    if ci[0] is not None:
-        cams = "+".join(result.get("called_by") or []) or result.get("camera", "")
-        text += f" (95% {ci[0]:+.0f}..{ci[1]:+.0f} mm, {cams})"
-    if result.get("reason"):  # e.g. the cameras disagree
-        text += f": {result['reason']}"
-    return text
 
 
 def _default_bridge_factory(trigger_cfg: Any, on_trigger: Callable[[Any], None], on_cancel: Callable[[Any], None]) -> Any:

@@ -1,0 +1,99 @@
+"""`courtside calls [ID]`: the calls the box made, from events.jsonl; with an ID, everything about
+one call (its press, the cameras' measurements, its files and the command that makes it again).
+Reads the outputs directory only: it works with the daemon stopped, or on a copy of the directory."""
+
+from __future__ import annotations
+
+import argparse
+import datetime
+import json
+from dataclasses import asdict
+from pathlib import Path
+
+from appliance.errors import UsageError
+from appliance.outputs.calls import Call, call_line, file_state, gather_calls, verdict_line
+from appliance.outputs.events import EVENTS_FILE, read_events
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("id", nargs="?", type=int, help="one call's number (#N on the console): all about it")
+    parser.add_argument("--dir", help="the outputs directory (default: outputs.dir of --config)")
+    parser.add_argument("--last", type=int, default=20, help="how many of the latest calls to list (default 20; 0 = all)")
+    parser.add_argument("--json", action="store_true", help="print the calls' events.jsonl lines as JSON")
+
+
+def _directory(args: argparse.Namespace) -> Path:
+    if args.dir:
+        return Path(args.dir)
+    from appliance.config import OutputsConfig, load_config
+
+    path = getattr(args, "config", None)
+    if path and Path(path).exists():
+        return Path(load_config(path).outputs.dir)
+    return Path(OutputsConfig().dir)
+
+
+def _when(wall_time: float | None) -> str:
+    if wall_time is None:
+        return "?"
+    return datetime.datetime.fromtimestamp(wall_time).astimezone().strftime("%Y-%m-%d %H:%M:%S")
+
+
+def run(args: argparse.Namespace) -> int:
+    d = _directory(args)
+    if not (d / EVENTS_FILE).is_file():
+        raise UsageError(f"no {EVENTS_FILE} in {d}",
+                         hint="give the outputs directory with --dir, or the daemon's config with --config")
+    calls = gather_calls(read_events(d / EVENTS_FILE))
+    if args.id is not None:
+        c = calls.get(args.id)
+        if c is None:
+            raise UsageError(f"no call #{args.id} in {d / EVENTS_FILE}", hint="`courtside calls` lists them")
+        print(json.dumps(asdict(c), indent=2, sort_keys=True) if args.json else "\n".join(describe(c)))
+        return 0
+    chosen = list(calls.values())[-args.last:] if args.last > 0 else list(calls.values())
+    if args.json:
+        print(json.dumps([asdict(c) for c in chosen], indent=2, sort_keys=True))
+        return 0
+    if not chosen:
+        print(f"no calls yet in {d / EVENTS_FILE}")
+    for c in chosen:
+        print(f"{_when(c.wall_time)}  {c.source:<7}  {call_line(c)}")
+    return 0
+
+
+def describe(c: Call) -> list[str]:
+    """All about one call, a line a fact."""
+    v = c.verdict or {}
+    lines = [verdict_line(c.id, v) if v else f"#{c.id} not called yet (the daemon may still be measuring it)"]
+    press = f"pressed {_when(c.wall_time)} ({c.source})"
+    if v.get("timings_ms", {}).get("trigger_to_verdict") is not None:
+        press += f", called {v['timings_ms']['trigger_to_verdict'] / 1e3:.1f} s later"
+    if v.get("recovered"):
+        press += ", by the daemon's next start"
+    lines.append("  " + press)
+    if v.get("hint") and v.get("verdict") in ("NOT_MEASURED", "ERROR"):
+        lines.append(f"  {v['hint']}")
+    for cam in v.get("cameras") or []:
+        b = cam.get("bounce") or {}
+        what = (f"{cam.get('verdict')} {b['distance_to_line_mm']:+.1f} mm "
+                f"(95% {b['ci95_mm'][0]:+.1f}..{b['ci95_mm'][1]:+.1f})" if b.get("distance_to_line_mm") is not None
+                else f"{cam.get('verdict')}" + (f": {cam['reason']}" if cam.get("reason") else ""))
+        lines.append(f"  camera {cam.get('camera')}: {cam.get('frames')} frames, {what}")
+    if v.get("joint_refused"):
+        lines.append(f"  joint fit refused: {v['joint_refused']}")
+    for cancel in c.cancels:
+        lines.append(f"  cancelled from the {cancel.get('source', '?')}")
+    for kind, paths in c.files().items():
+        state = file_state(c, paths)
+        lines.append(f"  {kind}: " + ", ".join(paths) + ("" if state == "here" else f"  ({state})"))
+    if c.replay and c.replay.get("kind") == "replay_failed":
+        lines.append(f"  replay clip not made: {c.replay.get('error')}"
+                     + (f"; make it with: {c.replay['remake']}" if c.replay.get("remake") else ""))
+    w = c.window or {}
+    for cam, err in (w.get("errors") or {}).items():
+        lines.append(f"  footage of camera {cam} not kept: {err}")
+    if w.get("measure"):
+        state = file_state(c, list((w.get("clips") or {}).values()))
+        lines.append("  measure it again: " + w["measure"] + ("" if state == "here" else f"  (its footage is {state})"))
+    return lines

@@ -1,0 +1,120 @@
+"""`courtside calls`: the calls of an events.jsonl gathered line by line, listed, and one shown whole."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import pytest
+
+from appliance.cli import main
+from appliance.outputs.calls import gather_calls
+from appliance.outputs.events import EventLog, read_events
+
+WALL = 1_797_000_000.0
+
+
+def _verdict(call: int, verdict: str, d_mm: float | None, **kw) -> dict:
+    body = {"kind": "verdict", "id": call, "source": "button", "verdict": verdict, "wall_time": WALL + call + 1}
+    if d_mm is not None:
+        body.update(distance_to_line_mm=d_mm, ci95_mm=[d_mm - 8, d_mm + 8], called_by=["a", "b"], camera="a",
+                    cameras=[{"camera": "a", "frames": 175, "verdict": verdict,
+                              "bounce": {"distance_to_line_mm": d_mm + 1, "ci95_mm": [d_mm - 9, d_mm + 11]}},
+                             {"camera": "b", "frames": 175, "verdict": "NO_BOUNCE", "reason": "ball out of view"}],
+                    timings_ms={"trigger_to_verdict": 1840.0})
+    return {**body, **kw}
+
+
+def _season(d: Path) -> None:
+    log = EventLog(d)
+    for call in (1, 2, 3, 4):
+        log.append({"kind": "trigger", "id": call, "source": "console" if call == 2 else "button", "wall_time": WALL + call,
+                    "t_trigger_ns": 10**12 * call})
+    for call, verdict, d_mm in ((1, "OUT", 12.4), (2, "IN", -30.0)):
+        clips = {cam: str(d / f"{call:06d}_{cam}.ts") for cam in "ab"}
+        cals = {cam: str(d / f"{call:06d}_{cam}.calibration.json") for cam in "ab"}
+        for path in [*clips.values(), *cals.values()]:
+            Path(path).write_text("x")
+        report = d / f"{call:06d}_report.png"
+        report.write_text("png")
+        log.append(_verdict(call, verdict, d_mm, report=str(report)))
+        log.append({"kind": "window", "id": call, "clips": clips, "calibrations": cals,
+                    "measure": f"courtside measure {clips['a']} {clips['b']} --press-ns {10**12 * call}"})
+    (d / "000001_replay.mp4").write_text("mp4")
+    log.append({"kind": "replay", "id": 1, "path": str(d / "000001_replay.mp4")})
+    log.append({"kind": "replay_failed", "id": 2, "error": "renderer died", "remake": "courtside measure … --replay r.mp4"})
+    log.append({"kind": "cancel", "id": 2, "source": "button"})
+    log.append(_verdict(3, "NOT_MEASURED", None, reason="daemon_stopped", hint="stopped; by hand: courtside clip a …"))
+    log.append(_verdict(3, "IN", -80.0, recovered=True))  # measured by the next start: it supersedes the line above
+    # the oldest call's footage made room (outputs.retention); #2's report was deleted by someone
+    for name in ("000001_a.ts", "000001_b.ts", "000001_a.calibration.json", "000001_b.calibration.json"):
+        (d / name).unlink()
+    log.append({"kind": "pruned", "calls": [1], "wall_time": WALL + 100,
+                "files": ["000001_a.ts", "000001_b.ts", "000001_a.calibration.json", "000001_b.calibration.json"]})
+    (d / "000002_report.png").unlink()
+
+
+def test_the_lines_of_each_call_are_gathered_and_a_later_verdict_supersedes_an_earlier(tmp_path: Path) -> None:
+    _season(tmp_path)
+    calls = gather_calls(read_events(tmp_path))
+    assert list(calls) == [1, 2, 3, 4]
+    assert calls[3].verdict["verdict"] == "IN" and calls[3].verdict["recovered"]
+    assert calls[2].cancelled and not calls[1].cancelled and calls[2].source == "console"
+    assert [name for name, _ in calls[1].pruned] == ["000001_a.ts", "000001_b.ts", "000001_a.calibration.json",
+                                                     "000001_b.calibration.json"]
+    assert calls[4].verdict is None and calls[4].wall_time == WALL + 4
+
+
+def test_the_list_says_each_call_and_which_of_its_files_are_there(tmp_path: Path, capsys) -> None:
+    _season(tmp_path)
+    assert main(["calls", "--dir", str(tmp_path)]) == 0
+    lines = capsys.readouterr().out.splitlines()
+    assert len(lines) == 4
+    assert lines[0].endswith("#1 OUT by 12 mm (95% +4..+20 mm, a+b)  [report, replay]  (footage pruned)")
+    assert lines[1].endswith("#2 IN by 30 mm (95% -38..-22 mm, a+b) CANCELLED  [footage]  (report missing)")
+    assert lines[2].endswith("#3 IN by 80 mm (95% -88..-72 mm, a+b)") and "button" in lines[2]
+    assert lines[3].endswith("#4 not called yet")
+    assert main(["calls", "--dir", str(tmp_path), "--last", "2"]) == 0
+    assert [line[-17:] for line in capsys.readouterr().out.splitlines()][-1].endswith("#4 not called yet")
+
+
+def test_one_call_shown_whole_with_its_cameras_files_and_the_command_that_makes_it_again(tmp_path: Path, capsys) -> None:
+    _season(tmp_path)
+    assert main(["calls", "--dir", str(tmp_path), "1"]) == 0
+    out = capsys.readouterr().out.splitlines()
+    assert out[0] == "#1 OUT by 12 mm (95% +4..+20 mm, a+b)"
+    assert out[1].startswith("  pressed ") and out[1].endswith("(button), called 1.8 s later")
+    assert "  camera a: 175 frames, OUT +13.4 mm (95% +3.4..+23.4)" in out
+    assert "  camera b: 175 frames, NO_BOUNCE: ball out of view" in out
+    assert f"  footage: {tmp_path}/000001_a.ts, {tmp_path}/000001_b.ts  (pruned)" in out
+    assert out[-1].startswith("  measure it again: courtside measure ") and out[-1].endswith("(its footage is pruned)")
+
+    assert main(["calls", "--dir", str(tmp_path), "2"]) == 0
+    out = capsys.readouterr().out.splitlines()
+    assert "  cancelled from the button" in out
+    assert "  replay clip not made: renderer died; make it with: courtside measure … --replay r.mp4" in out
+    assert f"  report: {tmp_path}/000002_report.png  (missing)" in out
+
+    assert main(["calls", "--dir", str(tmp_path), "3"]) == 0
+    assert "by the daemon's next start" in capsys.readouterr().out
+    assert main(["calls", "--dir", str(tmp_path), "3", "--json"]) == 0
+    assert json.loads(capsys.readouterr().out)["verdict"]["recovered"] is True
+
+
+def test_an_unknown_call_or_directory_is_a_usage_error_with_what_to_do(tmp_path: Path, capsys) -> None:
+    _season(tmp_path)
+    assert main(["calls", "--dir", str(tmp_path), "9"]) == 2
+    assert "no call #9" in capsys.readouterr().err
+    assert main(["calls", "--dir", str(tmp_path / "none")]) == 2
+    err = capsys.readouterr().err
+    assert "no events.jsonl in" in err and "--dir" in err
+
+
+@pytest.mark.parametrize("garbage", ['{"kind": "verdict", "id": "7"}', '{"kind": "pruned", "files": ["x_a.ts", 5]}',
+                                     '{"kind": "window"}', "[1, 2]"])
+def test_lines_another_tool_or_version_wrote_do_not_break_the_list(tmp_path: Path, capsys, garbage: str) -> None:
+    _season(tmp_path)
+    with open(tmp_path / "events.jsonl", "a") as f:
+        f.write(garbage + "\n")
+    assert main(["calls", "--dir", str(tmp_path)]) == 0
+    assert len(capsys.readouterr().out.splitlines()) == 4
