@@ -21,6 +21,7 @@ class Call:
     replay: dict[str, Any] | None = None  # the replay / replay_failed line
     cancels: list[dict[str, Any]] = field(default_factory=list)
     pruned: list[tuple[str, float | None]] = field(default_factory=list)  # (file name, wall time) deleted for room
+    lines: list[dict[str, Any]] = field(default_factory=list)  # every line of events.jsonl about it, in order
 
     @property
     def wall_time(self) -> float | None:
@@ -72,10 +73,13 @@ def gather_calls(events: Iterable[dict[str, Any]]) -> dict[int, Call]:
                 c = calls.get(int(m.group(1))) if m else None  # a call's files come after its lines
                 if c is not None:
                     c.pruned.append((name, ev.get("wall_time")))
+                    if not c.lines or c.lines[-1] is not ev:
+                        c.lines.append(ev)
             continue
         c = call(ev.get("id"))
         if c is None:
             continue
+        c.lines.append(ev)
         if kind == "trigger":
             c.trigger = ev
         elif kind == "verdict":

@@ -7,7 +7,6 @@ from __future__ import annotations
 import argparse
 import datetime
 import json
-from dataclasses import asdict
 from pathlib import Path
 
 from appliance.errors import UsageError
@@ -19,7 +18,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("id", nargs="?", type=int, help="one call's number (#N on the console): all about it")
     parser.add_argument("--dir", help="the outputs directory (default: outputs.dir of --config)")
     parser.add_argument("--last", type=int, default=20, help="how many of the latest calls to list (default 20; 0 = all)")
-    parser.add_argument("--json", action="store_true", help="print the calls' events.jsonl lines as JSON")
+    parser.add_argument("--json", action="store_true", help="print the calls' lines of events.jsonl, as a JSON list")
+    parser.add_argument("--export", metavar="DIR", help="with ID: copy the call's files and its events.jsonl lines "
+                        "into DIR (for an appeal: a USB stick, a mail), with the command that measures it again there")
 
 
 def _directory(args: argparse.Namespace) -> Path:
@@ -49,11 +50,16 @@ def run(args: argparse.Namespace) -> int:
         c = calls.get(args.id)
         if c is None:
             raise UsageError(f"no call #{args.id} in {d / EVENTS_FILE}", hint="`courtside calls` lists them")
-        print(json.dumps(asdict(c), indent=2, sort_keys=True) if args.json else "\n".join(describe(c)))
+        if args.export:
+            print("\n".join(export(c, d, Path(args.export))))
+            return 0
+        print(json.dumps(c.lines, indent=2, sort_keys=True) if args.json else "\n".join(describe(c)))
         return 0
+    if args.export:
+        raise UsageError("--export needs the number of the call to export", hint="courtside calls N --export DIR")
     chosen = list(calls.values())[-args.last:] if args.last > 0 else list(calls.values())
     if args.json:
-        print(json.dumps([asdict(c) for c in chosen], indent=2, sort_keys=True))
+        print(json.dumps([line for c in chosen for line in c.lines], indent=2, sort_keys=True))
         return 0
     if not chosen:
         print(f"no calls yet in {d / EVENTS_FILE}")
@@ -97,3 +103,59 @@ def describe(c: Call) -> list[str]:
         state = file_state(c, list((w.get("clips") or {}).values()))
         lines.append("  measure it again: " + w["measure"] + ("" if state == "here" else f"  (its footage is {state})"))
     return lines
+
+
+def export(c: Call, directory: Path, dest: Path) -> list[str]:
+    """Copy the call's files that are still there, and its lines of events.jsonl, into `dest`;
+    returns what to print: what was copied, what was not there, and the measure command with the
+    copies' paths."""
+    import shutil
+
+    from appliance.outputs.events import EventLog
+
+    if dest.exists() and any(dest.iterdir()):
+        raise UsageError(f"{dest} is not empty", hint="give a new or empty directory to export into")
+    try:
+        dest.mkdir(parents=True, exist_ok=True)
+        copied: dict[str, str] = {}
+        out = [f"#{c.id} exported to {dest}"]
+        for kind, paths in c.files().items():
+            for p in paths:
+                if Path(p).is_file():
+                    copied[p] = str(dest / Path(p).name)
+                    shutil.copy2(p, copied[p])
+                    out.append(f"  {kind}: {copied[p]}")
+                else:
+                    out.append(f"  {kind}: {p} is not there ({file_state(c, [p])})")
+        log = EventLog(dest)
+        for line in c.lines:  # the lines name the copies, so the exported directory stands on its own
+            log.append(_renamed(line, copied))
+    except OSError as exc:
+        raise UsageError(f"cannot export into {dest}: {exc.strerror}", hint="check the free space and that you may write there") from None
+    out.append(f"  events: {log.path} (the call's lines)")
+    measure = (c.window or {}).get("measure")
+    clips = list(((c.window or {}).get("clips") or {}).values())
+    if measure and clips and all(p in copied for p in clips):
+        out.append("  measure it again: " + _renamed(c.window or {}, copied)["measure"])
+    return out
+
+
+def _renamed(line: dict, copied: dict[str, str]) -> dict:
+    """The line with every path of a copied file (a value, or a word of a command) the copy's."""
+    import shlex
+
+    def swap(value):
+        if isinstance(value, str):
+            if value in copied:
+                return copied[value]
+            if value.startswith("courtside ") and any(p in value for p in copied):
+                return shlex.join(copied.get(t, t) for t in shlex.split(value))
+            return value
+        if isinstance(value, dict):
+            return {k: swap(v) for k, v in value.items()}
+        if isinstance(value, list):
+            return [swap(v) for v in value]
+        return value
+
+    return {**swap(line), **({"exported_from": str(Path(next(iter(copied))).parent)} if copied else {})}
+

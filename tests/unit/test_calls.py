@@ -39,7 +39,8 @@ def _season(d: Path) -> None:
         report.write_text("png")
         log.append(_verdict(call, verdict, d_mm, report=str(report)))
         log.append({"kind": "window", "id": call, "clips": clips, "calibrations": cals,
-                    "measure": f"courtside measure {clips['a']} {clips['b']} --press-ns {10**12 * call}"})
+                    "measure": f"courtside measure {clips['a']} {clips['b']} --calibration {cals['a']} "
+                               f"--calibration {cals['b']} --press-ns {10**12 * call}"})
     (d / "000001_replay.mp4").write_text("mp4")
     log.append({"kind": "replay", "id": 1, "path": str(d / "000001_replay.mp4")})
     log.append({"kind": "replay_failed", "id": 2, "error": "renderer died", "remake": "courtside measure … --replay r.mp4"})
@@ -98,7 +99,8 @@ def test_one_call_shown_whole_with_its_cameras_files_and_the_command_that_makes_
     assert main(["calls", "--dir", str(tmp_path), "3"]) == 0
     assert "by the daemon's next start" in capsys.readouterr().out
     assert main(["calls", "--dir", str(tmp_path), "3", "--json"]) == 0
-    assert json.loads(capsys.readouterr().out)["verdict"]["recovered"] is True
+    lines = json.loads(capsys.readouterr().out)  # its own lines of events.jsonl, in order
+    assert [(x["kind"], x.get("verdict")) for x in lines] == [("trigger", None), ("verdict", "NOT_MEASURED"), ("verdict", "IN")]
 
 
 def test_an_unknown_call_or_directory_is_a_usage_error_with_what_to_do(tmp_path: Path, capsys) -> None:
@@ -118,3 +120,41 @@ def test_lines_another_tool_or_version_wrote_do_not_break_the_list(tmp_path: Pat
         f.write(garbage + "\n")
     assert main(["calls", "--dir", str(tmp_path)]) == 0
     assert len(capsys.readouterr().out.splitlines()) == 4
+
+
+def test_a_call_exported_for_an_appeal_takes_its_files_its_lines_and_a_command_on_the_copies(tmp_path: Path, capsys) -> None:
+    import shlex
+
+    from appliance.cli import build_parser
+
+    out = tmp_path / "out"
+    out.mkdir()
+    _season(out)
+    stick = tmp_path / "stick" / "call2"
+    assert main(["calls", "--dir", str(out), "2", "--export", str(stick)]) == 0
+    said = capsys.readouterr().out.splitlines()
+    assert said[0] == f"#2 exported to {stick}"
+    assert f"  report: {out}/000002_report.png is not there (missing)" in said
+    assert sorted(p.name for p in stick.iterdir()) == ["000002_a.calibration.json", "000002_a.ts", "000002_b.calibration.json",
+                                                        "000002_b.ts", "events.jsonl"]
+    kinds = [e["kind"] for e in read_events(stick)]
+    assert kinds == ["trigger", "verdict", "window", "replay_failed", "cancel"]
+    # the copied lines name the copies: the exported directory stands on its own
+    assert main(["calls", "--dir", str(stick), "2"]) == 0
+    shown = capsys.readouterr().out
+    assert f"  footage: {stick}/000002_a.ts, {stick}/000002_b.ts\n" in shown and str(out) not in shown.replace(
+        f"{out}/000002_report.png", "")
+    command = said[-1].removeprefix("  measure it again: ")
+    args = build_parser("measure").parse_args(shlex.split(command)[1:])
+    assert args.clip == [str(stick / "000002_a.ts"), str(stick / "000002_b.ts")] and args.press_ns == 2 * 10**12
+    assert args.calibration == [str(stick / "000002_a.calibration.json"), str(stick / "000002_b.calibration.json")]
+
+    # the oldest call's footage was pruned: its pictures go, with no command that cannot run
+    assert main(["calls", "--dir", str(out), "1", "--export", str(tmp_path / "call1")]) == 0
+    said = capsys.readouterr().out
+    assert "is not there (pruned)" in said and "measure it again" not in said
+    assert [e["kind"] for e in read_events(tmp_path / "call1")][-1] == "pruned"
+    # never into a directory that holds something, nor without a call
+    assert main(["calls", "--dir", str(out), "2", "--export", str(stick)]) == 2
+    assert "is not empty" in capsys.readouterr().err
+    assert main(["calls", "--dir", str(out), "--export", str(tmp_path / "x")]) == 2
