@@ -43,7 +43,7 @@ def run(args: argparse.Namespace) -> int:
 
 
 def _line(v: dict) -> str:
-    from appliance.outputs.replay import verdict_text
+    from appliance.outputs.calls import verdict_text
 
     if v.get("state") != "done":
         return f"#{v['id']} {v.get('state')}: {v.get('error') or v.get('reason') or ''}".rstrip(": ")

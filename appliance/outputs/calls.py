@@ -8,7 +8,6 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Iterable
 
-from appliance.outputs.replay import verdict_text
 from appliance.outputs.retention import CALL_FILE
 
 
@@ -91,6 +90,15 @@ def gather_calls(events: Iterable[dict[str, Any]]) -> dict[int, Call]:
         elif kind == "cancel":
             c.cancels.append(ev)
     return calls
+
+
+def verdict_text(verdict: str, distance_mm: float) -> str:
+    """`OUT by 12 mm`, as the console, the report and the replay clip write a call."""
+    if verdict == "TOO_CLOSE_TO_CALL":
+        return f"TOO CLOSE TO CALL ({distance_mm:+.0f} mm)"
+    if verdict in ("IN", "OUT"):
+        return f"{verdict} by {abs(distance_mm):.0f} mm"
+    return verdict
 
 
 def verdict_line(call_id: int, result: dict[str, Any]) -> str:

@@ -21,6 +21,7 @@ import numpy as np
 
 from appliance.errors import CourtsideError
 from appliance.log import log_event
+from appliance.outputs.calls import verdict_text
 
 log = logging.getLogger("courtside.outputs.replay")
 
@@ -220,14 +221,6 @@ def replay_input(bounce: Any, verdict: str, distance_to_line_mm: float, ci95_mm:
     return ReplayInput(t_ns, xyz, int(bounce.t_ns), float(bounce.x_mm), float(bounce.y_mm), float(distance_to_line_mm),
                        (float(ci95_mm[0]), float(ci95_mm[1])), str(verdict), line_width_mm, ball_diameter_mm,
                        contact_radius_mm, title=title)
-
-
-def verdict_text(verdict: str, distance_mm: float) -> str:
-    if verdict == "TOO_CLOSE_TO_CALL":
-        return f"TOO CLOSE TO CALL ({distance_mm:+.0f} mm)"
-    if verdict in ("IN", "OUT"):
-        return f"{verdict} by {abs(distance_mm):.0f} mm"
-    return verdict
 
 
 # --------------------------------------------------------------------------- rendering

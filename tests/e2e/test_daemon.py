@@ -496,6 +496,16 @@ def test_ten_rallies_pressed_on_the_button_are_all_called_right(tmp_path: Path, 
         redo = json.loads(capsys.readouterr().out)
         assert redo["verdict"] == again["verdict"], (redo, again)
         assert abs(redo["bounce"]["distance_to_line_mm"] - again["distance_to_line_mm"]) < 1.0, (redo["bounce"], again)
+    # `courtside calls` lists every call of the run as the console announced it, with its files there
+    from appliance.cli import main as cli_main
+    from appliance.outputs.calls import verdict_line
+
+    capsys.readouterr()
+    assert cli_main(["calls", "--dir", str(tmp_path / "out")]) == 0
+    listed = capsys.readouterr().out.splitlines()
+    assert len(listed) == len(verdicts)
+    for line, e in zip(listed, by_kind["verdict"]):
+        assert f"  {verdict_line(e['id'], e)}  [" in line and "footage" in line and "(" not in line.rsplit("]", 1)[1], line
     assert not dropped, "\n".join(dropped)
     # Last, so that a measurement that is not accurate enough yet does not hide the checks above.
     accuracy_shortfall(problems)
