@@ -43,6 +43,7 @@ class ConsoleBackend(Protocol):
                  "last_verdict": verdict | None}
     verdict  -> {"n": int, "call": "IN"|"OUT"|"TOO_CLOSE", "distance_mm": float (+ = out),
                  "interval_mm": [lo, hi], "camera": str?, "time": str?}
+    recent_calls(n) -> the last n calls as lines, oldest first (outputs.calls.call_line)
     set_control(camera, name, value) with name in ("exposure_us", "gain_db", "frame_rate_hz")
     returns the value the camera applied.
     """
@@ -232,6 +233,7 @@ HELP = [
     "gain CAM 6           set a camera's gain in dB",
     "fps CAM 50           set a camera's frame rate",
     "replay [N]           show verdict N again (default: the last)",
+    "calls [N]            the last N calls (default 5), with their files",
     "log [N]              the last N warnings (default 10)",
 ]
 
@@ -256,6 +258,7 @@ class Shell:
             "gain": (self._control("gain_db"), "gain CAM 6"),
             "fps": (self._control("frame_rate_hz"), "fps CAM 50"),
             "replay": (self._replay, "replay [N]"),
+            "calls": (self._calls, "calls [N]"),
             "log": (self._log, "log [N]"),
         }
 
@@ -339,6 +342,12 @@ class Shell:
         n = self._int(args[0], 1, 10**9)
         v = self.backend.verdict(n)
         return [format_verdict(v) if v else f"no verdict #{n}"]
+
+    def _calls(self, args: list[str]) -> list[str]:
+        if len(args) > 1:
+            raise _Usage("at most one number")
+        n = self._int(args[0], 1, MAX_LOG_LINES) if args else 5
+        return [str(x) for x in self.backend.recent_calls(n)][-n:] or ["no calls yet"]
 
     def _log(self, args: list[str]) -> list[str]:
         if len(args) > 1:

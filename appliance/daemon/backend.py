@@ -83,6 +83,13 @@ class SupervisorBackend:
     def verdict(self, n: int) -> dict[str, Any] | None:
         return self._console_verdict(self.sup.verdict(int(n)))
 
+    def recent_calls(self, n: int) -> list[str]:
+        """The last n calls in events.jsonl (this run's and earlier ones), as `courtside calls` lists them."""
+        from appliance.outputs.calls import call_line, gather_calls
+
+        calls = list(gather_calls(self.sup.events.read()).values())[-int(n):]
+        return [call_line(c) for c in calls]
+
     def set_control(self, camera: str, name: str, value: float) -> float:
         return float(self.sup.set_control(camera, name, float(value)))
 

@@ -161,6 +161,11 @@ def test_triggers_queue_in_order_events_are_durable_and_cancel_is_recorded(tmp_p
         res = request(d.sock, "cancel", source="cli")
         assert res == {"id": 2, "was": "done"}
         assert any(e["kind"] == "cancel" and e["id"] == 2 for e in read_events(tmp_path / "out"))
+        # the console's `calls`: the last calls from events.jsonl, the cancelled one said so
+        from appliance.daemon.backend import SupervisorBackend
+
+        listed = SupervisorBackend(d.sup).recent_calls(5)
+        assert [line.split()[0] for line in listed] == ["#1", "#2"] and "CANCELLED" in listed[1], listed
         # Disarmed: a trigger is refused with a hint, not lost silently.
         request(d.sock, "disarm")
         with pytest.raises(DaemonError, match="disarmed"):

@@ -74,3 +74,7 @@ class FakeConsoleBackend:
     def recent_log(self, n: int) -> list[str]:
         self._check("recent_log")
         return self.log[-n:]
+
+    def recent_calls(self, n: int) -> list[str]:
+        self._check("recent_calls")
+        return [f"#{v['n']} {v['call']} by {abs(v['distance_mm']):.0f} mm  [report, replay, footage]" for v in self.verdicts][-n:]

@@ -57,7 +57,7 @@ def test_help_lists_every_command(session) -> None:
     op, _, _ = session
     out = run(op, "help")
     assert out.startswith("help\r\n")  # echoed
-    for cmd in ("status", "arm", "disarm", "trigger", "last", "shutter CAM", "gain CAM", "fps CAM", "replay", "log"):
+    for cmd in ("status", "arm", "disarm", "trigger", "last", "shutter CAM", "gain CAM", "fps CAM", "replay", "calls", "log"):
         assert cmd in out
 
 
@@ -97,6 +97,15 @@ def test_camera_controls_parse_units_and_show_applied_value(session) -> None:
     assert backend.controls["left"]["gain_db"] == 6.0  # errors changed nothing
 
 
+def test_calls_lists_the_last_calls_oldest_first(session) -> None:
+    op, backend, _ = session
+    out = run(op, "calls")
+    assert out.index("#1 IN by 31 mm") < out.index("#2 OUT by 12 mm  [report, replay, footage]")
+    assert "#1 " not in run(op, "calls 1") and "error: '-' is not a number" in run(op, "calls -")
+    backend.verdicts.clear()
+    assert "no calls yet" in run(op, "calls")
+
+
 def test_log_shows_recent_warnings(session) -> None:
     op, _, _ = session
     out = run(op, "log 3")
@@ -104,10 +113,10 @@ def test_log_shows_recent_warnings(session) -> None:
     assert "warning_20" in run(op, "log") and "out of range" in run(op, "log 100000")
 
 
-@pytest.mark.parametrize("session", [("recent_log", "set_control", "verdict", "last_verdict")], indirect=True)
+@pytest.mark.parametrize("session", [("recent_log", "set_control", "verdict", "last_verdict", "recent_calls")], indirect=True)
 def test_missing_parts_say_not_available_yet(session) -> None:
     op, _, _ = session
-    for line in ("log", "gain left 6", "replay 1", "last"):
+    for line in ("log", "gain left 6", "replay 1", "last", "calls"):
         assert "not available yet" in run(op, line)
     assert "camera left" in run(op, "status")
 
