@@ -25,6 +25,12 @@ def _check(args: argparse.Namespace) -> int:
     print(f"{path}: OK — {cams}")
     for warning in disks_of(cfg):  # advice for the installer, not an error: the box runs
         print(f"warning: {warning}")
+    from appliance.analysis.calibration import calibration_state
+
+    for cam in cfg.cameras:  # the daemon records without one, but calls nothing from that camera
+        st = calibration_state(cam.calibration, cam.width, cam.height)
+        if st["state"] == "unusable":
+            print(f"warning: camera {cam.name}: its calls cannot be measured: {st['error']} ({st['hint']})")
     return EXIT_OK
 
 

@@ -38,7 +38,8 @@ class ConsoleBackend(Protocol):
     console's thread.
 
     status() -> {"armed": bool, "summary": str?,
-                 "cameras": {name: {"fps", "drops", "exposure_us", "gain_db", "state"?, "recorder": str?}},
+                 "cameras": {name: {"fps", "drops", "exposure_us", "gain_db", "state"?, "recorder": str?,
+                                    "calibration": str?}},
                  "recording": {key: value}?, "analysis": str?, "outputs": str?, "button_box": {key: value},
                  "last_verdict": verdict | None}
     verdict  -> {"n": int, "call": "IN"|"OUT"|"TOO_CLOSE", "distance_mm": float (+ = out),
@@ -207,6 +208,8 @@ def format_status(st: dict[str, Any]) -> list[str]:
                      f"shutter {shutter}, gain {_num(cam.get('gain_db'))} dB")
         if cam.get("recorder"):
             lines.append(f"  recorder: {cam['recorder']}")
+        if cam.get("calibration"):
+            lines.append(f"  calibration: {cam['calibration']}")
     if not st.get("cameras"):
         lines.append("cameras: none")
     if "recording" in st:

@@ -222,6 +222,22 @@ def load_calibration(path: str | Path) -> Calibration:
     return calibration_from_json(data)
 
 
+def calibration_state(path: str, width: int, height: int) -> dict[str, Any]:
+    """Whether a camera's calibration file can measure its frames (the daemon checks every
+    camera's at start, on reload and after each call): {"state": "none"} without a file;
+    {"state": "ok", "path", "rms_px", "rms_mm", "created"}; or {"state": "unusable", "path",
+    "error", "hint"} for a file that is missing, corrupt or for another image size."""
+    if not path:
+        return {"state": "none"}
+    try:
+        cal = load_calibration(path)
+        cal.check_image_size(width, height)
+    except CalibrationError as exc:
+        return {"state": "unusable", "path": str(path), "error": exc.message, "hint": exc.hint}
+    return {"state": "ok", "path": str(path), "rms_px": round(float(cal.rms_px), 2),
+            "rms_mm": None if cal.rms_mm is None else round(float(cal.rms_mm), 1), "created": cal.created}
+
+
 def load_marks(path: str | Path) -> Marks:
     data = _read_json(path, "marks", "give the marks JSON clicked on the camera image", "check the JSON syntax")
     return marks_from_json(data)

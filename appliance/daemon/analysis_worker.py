@@ -15,6 +15,10 @@ in the supervisor, where it can be reported and a job cancelled); results come b
     {"id", "stage": "outputs", "usage": {...}}      the outputs directory's size after each job (and
                                                     at start, id -1), the oldest calls' files pruned
                                                     to keep it under outputs.max_mb (retention)
+    {"id", "stage": "calibrations", "cameras": {name: {...}}}  whether each camera's calibration
+                                                    can measure its frames (calibration_state), at
+                                                    the same moments: a file replaced by a new
+                                                    calibration, removed or broken is seen
 """
 
 from __future__ import annotations
@@ -73,7 +77,7 @@ def _child_main(cfg: Config, jobs: "mp.Queue[Any]", results: "mp.Queue[Any]", ni
     if resumed:
         results.put({"id": -1, "stage": "clips_resumed", "ids": resumed})
     warm_up(cfg)  # the first trigger must not pay for loading the model
-    _outputs(cfg, -1, results.put)
+    _report(cfg, -1, results.put)
 
     while True:
         item = jobs.get()
@@ -83,7 +87,7 @@ def _child_main(cfg: Config, jobs: "mp.Queue[Any]", results: "mp.Queue[Any]", ni
         kind, payload = item
         if kind == "config":
             cfg = payload
-            _outputs(cfg, -1, results.put)  # a lowered outputs.max_mb applies now
+            _report(cfg, -1, results.put)  # a lowered outputs.max_mb applies now; new calibrations are checked
             continue
         job: AnalysisJob = payload
         measured = False
@@ -105,17 +109,20 @@ def _child_main(cfg: Config, jobs: "mp.Queue[Any]", results: "mp.Queue[Any]", ni
             if cfg.outputs.keep_window and not measured and not isinstance(exc, NothingRecorded):
                 # a call that failed (no model, a broken calibration) is the one to measure again later
                 results.put({"id": job.id, **keep_window(cfg, job, job.cameras, Path(job.out_dir), f"{job.id:06d}")})
-        _outputs(cfg, job.id, results.put)  # after the call is out: its footage may push the oldest out
+        _report(cfg, job.id, results.put)  # after the call is out: its footage may push the oldest out
         results.put({"id": job.id, "stage": "done"})
 
 
-def _outputs(cfg: Config, job_id: int, put: Callable[[dict[str, Any]], None]) -> None:
-    """Keep the outputs directory under its limit and report its size; a failure is logged, never
-    the job's (the call is made and saved already)."""
+def _report(cfg: Config, job_id: int, put: Callable[[dict[str, Any]], None]) -> None:
+    """The state the daemon shows beside the calls: each camera's calibration, and the outputs
+    directory kept under its limit. A failure is logged, never the job's (its call is out)."""
     from dataclasses import asdict
 
+    from appliance.analysis.calibration import calibration_state
     from appliance.outputs.retention import prune_outputs
 
+    put({"id": job_id, "stage": "calibrations",
+         "cameras": {c.name: calibration_state(c.calibration, c.width, c.height) for c in cfg.cameras}})
     try:
         usage = prune_outputs(cfg.outputs.dir, cfg.outputs.max_mb * 1024 * 1024)
     except OSError as exc:

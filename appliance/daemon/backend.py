@@ -21,6 +21,18 @@ def recorder_line(r: dict[str, Any]) -> str:
             f"disk free {(r.get('disk_free_bytes') or 0) / 1e9:.1f} GB" + (" DISK FULL" if r.get("disk_full") else ""))
 
 
+def calibration_line(c: dict[str, Any]) -> str:
+    """A camera's calibration as the analysis process last checked it (calibration_state)."""
+    if c.get("state") == "none":
+        return "none (its calls are not measured; courtside calibrate makes one)"
+    if c.get("state") == "unusable":
+        return f"UNUSABLE: {c.get('error')} ({c.get('hint')})"
+    text = f"{c.get('path')}, RMS {c.get('rms_px')} px"
+    if c.get("rms_mm") is not None:
+        text += f" ({c['rms_mm']} mm on the court)"
+    return text + (f", made {c['created']}" if c.get("created") else "")
+
+
 def analysis_line(a: dict[str, Any]) -> str:
     return (f"pid {a['pid']} {'alive' if a['alive'] else 'DOWN'}, busy {a['busy'] or '-'}, "
             f"queue {a['queue']}/{a['queue_capacity']}, done {a['done']}, restarts {a['restarts']}"
@@ -62,6 +74,8 @@ class SupervisorBackend:
                                "longest_read_gap_ms": c.get("longest_read_gap_ms")}
             if c.get("recorder"):
                 cams[c["name"]]["recorder"] = recorder_line(c["recorder"])
+            if c.get("calibration"):
+                cams[c["name"]]["calibration"] = calibration_line(c["calibration"])
         return {"summary": st["summary"], "armed": st["armed"], "cameras": cams, "analysis": analysis_line(st["analysis"]),
                 **({"outputs": outputs_line(st["outputs"])} if st.get("outputs") else {}),
                 "button_box": box_fields(st.get("button_box") or {}),

@@ -112,6 +112,7 @@ class Supervisor:
         self._clips_pending: set[int] = set()  # verdicts out whose replay clip is still being rendered
         self._outputs: dict[str, Any] | None = None  # the outputs directory's size, as the analysis process last saw it
         self._pruned_calls = 0  # calls whose files it pruned since this start (outputs.max_mb)
+        self._calibrations: dict[str, dict[str, Any]] = {}  # each camera's, as the analysis process last checked it
         self._dropped: dict[str, int] = {}
         # the longest wait between two frames read since start, and when it ended (uptime s, to a tick)
         self._worst_gap: dict[str, tuple[float, float]] = {}
@@ -439,6 +440,9 @@ class Supervisor:
         if degraded:
             text += " (reconnecting: " + ", ".join(degraded) + ")"
         text += f"; queue {len(self.pending)}"
+        unusable = sorted(n for n, st in self._calibrations.items() if st.get("state") == "unusable" and n in self.captures)
+        if unusable:  # no fault for the watchdog either: a restart mends no calibration file
+            text = f"CANNOT MEASURE ({', '.join(unusable)}: calibration unusable); " + text
         if self._not_recording:
             # not a fault for the watchdog: a restart frees no disk, and the recorders resume by themselves
             text = f"NOT RECORDING ({', '.join(sorted(self._not_recording))}: disk full); " + text
@@ -534,6 +538,9 @@ class Supervisor:
         if stage == "outputs":
             self._on_outputs(msg["usage"])
             return
+        if stage == "calibrations":
+            self._on_calibrations(msg.get("cameras") or {})
+            return
         rec = self.triggers.get(int(msg.get("id", -1)))
         if stage in ("replay", "replay_failed"):
             self._on_clip(int(msg["id"]), rec, msg)
@@ -587,6 +594,21 @@ class Supervisor:
                     "max_bytes": usage.get("max_bytes"), "wall_time": time.time()}
             self._append_event({"kind": "pruned", **body})
             self._emit("pruned", body)
+
+    def _on_calibrations(self, cameras: dict[str, dict[str, Any]]) -> None:
+        """Each camera's calibration as checked by the analysis process: one that cannot measure
+        its frames (missing, corrupt, another image size) is announced when it is found, not at
+        the first press, and again when it is usable."""
+        with self._lock:
+            before, self._calibrations = self._calibrations, dict(cameras)
+        for name, st in cameras.items():
+            was = (before.get(name) or {}).get("state")
+            if st.get("state") == "unusable" and (was != "unusable" or before[name].get("error") != st.get("error")):
+                log_event(log, "calibration_unusable", logging.WARNING, camera=name, path=st.get("path"),
+                          error=st.get("error"))
+                self._announce(f"camera {name}: CALLS CANNOT BE MEASURED: {st.get('error')} ({st.get('hint')})")
+            elif st.get("state") == "ok" and was == "unusable":
+                self._announce(f"camera {name}: calibration usable again ({st.get('path')})")
 
     def _on_clip(self, job_id: int, rec: TriggerRecord | None, msg: dict[str, Any]) -> None:
         """A replay clip written or failed (the verdict stands either way). `rec` None: a clip of
@@ -669,6 +691,7 @@ class Supervisor:
         for name, svc in self.captures.items():
             st = dataclasses.asdict(svc.status())
             st["recorder"] = self.recorders.stats(name)
+            st["calibration"] = self._calibrations.get(name)
             gap_ms, at_s = self._worst_gap.get(name, (None, None))
             st["longest_read_gap_ms"] = None if gap_ms is None else round(gap_ms, 1)
             st["longest_read_gap_at_s"] = None if at_s is None else round(at_s, 1)  # uptime: beside the triggers' times

@@ -36,12 +36,14 @@ def _config(tmp: Path, **daemon: Any) -> dict[str, Any]:
 
 
 class Daemon:
-    def __init__(self, tmp: Path, notify_addr: str | None = None, outputs: dict[str, Any] | None = None) -> None:
+    def __init__(self, tmp: Path, notify_addr: str | None = None, outputs: dict[str, Any] | None = None,
+                 camera: dict[str, Any] | None = None) -> None:
         PluggableCamera.plugged.clear()
         self.tmp = tmp
         self.cfg_path = tmp / "courtside.toml"
         self.data = _config(tmp)
         self.data["outputs"].update(outputs or {})
+        self.data["cameras"][0].update(camera or {})
         self.write_config()
         from appliance.config import load_config
 
@@ -199,6 +201,32 @@ def test_the_oldest_calls_files_make_room_under_the_outputs_limit_and_status_sho
     left = {p.name for p in out.iterdir()}
     assert {"000001_report.png", "000002_report.png", "000003_a.ts", "000004_a.ts", "events.jsonl"} <= left
     assert not {"000001_a.ts", "000002_a.ts"} & left
+
+
+def test_a_calibration_that_cannot_measure_the_camera_is_announced_at_start_not_at_the_first_press(tmp_path: Path,
+                                                                                                    caplog) -> None:
+    import logging
+
+    from appliance.daemon.cli_status import format_status
+
+    caplog.set_level(logging.INFO, logger="courtside.daemon")
+    missing = tmp_path / "calib_a.json"
+    with Daemon(tmp_path, camera={"calibration": str(missing)}) as d:
+        _until(lambda: (request(d.sock, "status")["cameras"][0].get("calibration") or {}).get("state") == "unusable", 20)
+        st = request(d.sock, "status")
+        assert st["summary"].startswith("CANNOT MEASURE (a: calibration unusable); 1/1 cameras streaming"), st["summary"]
+        assert f"    calibration: UNUSABLE: no calibration file at {missing} (run courtside calibrate" in format_status(st)
+        said = [r.text for r in caplog.records if r.getMessage() == "announce" and "CANNOT BE MEASURED" in r.text]
+        assert said == [f"camera a: CALLS CANNOT BE MEASURED: no calibration file at {missing} "
+                        "(run courtside calibrate --marks marks.json --out calib.json)"]
+        assert st["healthy"]  # no fault for the watchdog: a restart mends no calibration file
+        # a broken file put in its place is found at the next check (after a call), and said once more
+        missing.write_text("{}")
+        request(d.sock, "trigger", source="cli")
+        _until(lambda: any(k in ("verdict", "error") for _, k, _ in d.seen), 20)  # its camera not measured
+        _until(lambda: len([r for r in caplog.records if r.getMessage() == "announce"
+                            and "CANNOT BE MEASURED" in r.text]) == 2, 20)
+        assert "calibration" in request(d.sock, "status")["cameras"][0]["calibration"]["error"]
 
 
 def test_unplugged_camera_is_reopened_into_a_new_segment_and_the_next_trigger_works(tmp_path: Path, caplog) -> None:

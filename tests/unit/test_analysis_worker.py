@@ -110,7 +110,7 @@ def _serve(monkeypatch, tmp_path, run_job, keep_window: bool = True, outputs: bo
     out = []
     while not results.empty():
         out.append(results.get())
-    return [m for m in out if outputs or m["stage"] != "outputs"]
+    return [m for m in out if outputs or m["stage"] not in ("outputs", "calibrations")]
 
 
 def test_a_failed_call_keeps_its_window_to_be_measured_again(monkeypatch, tmp_path) -> None:
@@ -152,7 +152,7 @@ def test_the_outputs_directory_is_measured_at_start_and_after_each_job_and_kept_
         (tmp_path / f"{job.id:06d}_a.ts").write_bytes(b"\0" * mb)  # the job's own footage
         yield {"stage": "measured", "result": {}}
 
-    msgs = _serve(monkeypatch, tmp_path, a_call, outputs=True, max_mb=3)
+    msgs = [m for m in _serve(monkeypatch, tmp_path, a_call, outputs=True, max_mb=3) if m["stage"] != "calibrations"]
     assert [m["stage"] for m in msgs] == ["outputs", "measured", "outputs", "done"]
     start, after = msgs[0], msgs[2]
     assert start["id"] == -1 and after["id"] == 4

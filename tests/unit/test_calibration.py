@@ -128,3 +128,34 @@ def test_overlay_draws_the_line_where_it_projects():
     u, v = cam.project(np.array([[4500.0, 0.0, 0.0]]))[0]
     patch = img[int(v) - 3:int(v) + 4, int(u) - 3:int(u) + 4]
     assert patch[..., 2].max() > 200  # red outer edge drawn there
+
+
+def test_calibration_state_says_whether_a_cameras_file_can_measure_its_frames(tmp_path) -> None:
+    import json as _json
+
+    from appliance.analysis.calibration import calibration_state
+
+    assert calibration_state("", 1280, 720) == {"state": "none"}
+    missing = calibration_state(str(tmp_path / "a.json"), 1280, 720)
+    assert missing["state"] == "unusable" and "no calibration file" in missing["error"] and "courtside calibrate" in missing["hint"]
+    (tmp_path / "bad.json").write_text("{not json")
+    assert calibration_state(str(tmp_path / "bad.json"), 1280, 720)["state"] == "unusable"
+    (tmp_path / "odd.json").write_text(_json.dumps({"version": 1}))
+    assert calibration_state(str(tmp_path / "odd.json"), 1280, 720)["state"] == "unusable"
+    cal = calibrate_from_marks(court_marks(true_camera(), np.random.default_rng(5)))
+    cal.save(tmp_path / "good.json")
+    ok = calibration_state(str(tmp_path / "good.json"), 1280, 720)
+    assert ok["state"] == "ok" and ok["rms_px"] == round(cal.rms_px, 2) and ok["created"] == cal.created
+    other = calibration_state(str(tmp_path / "good.json"), 640, 360)  # the camera records another size
+    assert other["state"] == "unusable" and "1280x720" in other["error"] and "640x360" in other["error"]
+
+
+def test_config_check_warns_of_a_calibration_that_cannot_measure_its_camera(tmp_path, capsys) -> None:
+    from appliance.cli import main
+
+    cfg = tmp_path / "c.toml"
+    cfg.write_text(f'[[cameras]]\nname = "a"\ndriver = "mock"\ncalibration = "{tmp_path}/a.json"\n'
+                   f'[recording]\ndir = "{tmp_path}/rec"\n[outputs]\ndir = "{tmp_path}/out"\nmax_mb = 10\n')
+    assert main(["config", "check", str(cfg)]) == 0  # the box records without it
+    out = capsys.readouterr().out
+    assert f"warning: camera a: its calls cannot be measured: no calibration file at {tmp_path}/a.json" in out

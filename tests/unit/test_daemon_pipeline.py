@@ -195,3 +195,30 @@ def test_a_window_that_cannot_be_written_is_named_and_the_call_stands(monkeypatc
                                tmp_path, "000003")
     assert msg["stage"] == "window" and msg["clips"] == {} and "measure" not in msg
     assert msg["errors"]["a"].startswith("No space left on device") and "muxer failed" in msg["errors"]["b"]
+
+
+def test_a_calibration_is_announced_when_it_becomes_unusable_when_its_fault_changes_and_when_it_is_mended() -> None:
+    import threading
+    from types import SimpleNamespace
+
+    from appliance.daemon.supervisor import Supervisor
+
+    said: list[str] = []
+    sup = SimpleNamespace(_lock=threading.Lock(), _calibrations={}, _announce=said.append)
+    bad = {"state": "unusable", "path": "/c/a.json", "error": "no calibration file at /c/a.json", "hint": "calibrate"}
+    ok = {"state": "ok", "path": "/c/a.json", "rms_px": 0.4, "rms_mm": 3.1, "created": "2026-12-18"}
+    for cams in ({"a": bad, "b": {"state": "none"}}, {"a": bad}, {"a": {**bad, "error": "corrupt"}}, {"a": ok}, {"a": ok}):
+        Supervisor._on_calibrations(sup, cams)
+    assert said == ["camera a: CALLS CANNOT BE MEASURED: no calibration file at /c/a.json (calibrate)",
+                    "camera a: CALLS CANNOT BE MEASURED: corrupt (calibrate)",
+                    "camera a: calibration usable again (/c/a.json)"]
+    assert sup._calibrations == {"a": ok}
+
+
+def test_the_status_views_show_each_cameras_calibration() -> None:
+    from appliance.daemon.backend import calibration_line
+
+    assert calibration_line({"state": "ok", "path": "/c/a.json", "rms_px": 0.4, "rms_mm": 3.1, "created": "2026-12-18"}) \
+        == "/c/a.json, RMS 0.4 px (3.1 mm on the court), made 2026-12-18"
+    assert calibration_line({"state": "none"}).startswith("none (its calls are not measured")
+    assert calibration_line({"state": "unusable", "error": "corrupt", "hint": "calibrate"}) == "UNUSABLE: corrupt (calibrate)"
