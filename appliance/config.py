@@ -48,6 +48,8 @@ class SimConfig:
     viewpoint: str = _f("a", "which simulated camera position", choices=("a", "b"))
     period_s: float = _f(4.0, "seconds between simulated shots", minimum=1.0, maximum=60.0)
     world_t0_ns: int = _f(0, "CLOCK_MONOTONIC ns of the world's time 0, shared by every mock camera (0: when the first one starts)", minimum=0)
+    knock_deg: float = _f(0.0, "the camera's mount knocked by this much (degrees, tipped about its x axis) since its "
+                          "calibration was made: what the line check must find", minimum=-10.0, maximum=10.0)
 
 
 @dataclass
@@ -151,6 +153,11 @@ class AnalysisConfig:
     joint_fit: bool = _f(True, "fit one flight to the centres of every camera that saw the bounce (false: average the cameras' own calls)")
     camera_sync_ms: float = _f(1.0, "how far apart the cameras' frame clocks may be; the joint fit allows an offset this size",
                                minimum=0.01, maximum=20.0)
+    # On the begira scenes the check reads +0.4..+0.8 mm on a camera as calibrated (its spread over
+    # ~100 edges: 2.5-3.7 mm), and -6, -13 and -44 mm after a tilt of 0.05, 0.1 and 0.3 degrees.
+    line_moved_mm: float = _f(5.0, "after each call, check that the painted line lies where the calibration puts it; "
+                              "a camera whose line is farther off than this is announced as moved (0 = no check)",
+                              minimum=0.0, maximum=500.0)
 
 
 @dataclass

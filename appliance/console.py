@@ -39,7 +39,7 @@ class ConsoleBackend(Protocol):
 
     status() -> {"armed": bool, "summary": str?,
                  "cameras": {name: {"fps", "drops", "exposure_us", "gain_db", "state"?, "recorder": str?,
-                                    "calibration": str?}},
+                                    "calibration": str?, "line": str?}},
                  "recording": {key: value}?, "analysis": str?, "outputs": str?, "button_box": {key: value},
                  "last_verdict": verdict | None}
     verdict  -> {"n": int, "call": "IN"|"OUT"|"TOO_CLOSE", "distance_mm": float (+ = out),
@@ -210,6 +210,8 @@ def format_status(st: dict[str, Any]) -> list[str]:
             lines.append(f"  recorder: {cam['recorder']}")
         if cam.get("calibration"):
             lines.append(f"  calibration: {cam['calibration']}")
+        if cam.get("line"):
+            lines.append(f"  line: {cam['line']}")
     if not st.get("cameras"):
         lines.append("cameras: none")
     if "recording" in st:

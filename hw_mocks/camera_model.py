@@ -193,6 +193,14 @@ class PinholeCamera:
         K = np.array([[focal_px, 0.0, (width - 1) / 2.0], [0.0, focal_px, (height - 1) / 2.0], [0.0, 0.0, 1.0]])
         return cls(K=K, dist=np.zeros(5) if dist is None else dist, rvec=rvec, tvec=tvec, width=width, height=height)
 
+    def tilted(self, deg: float) -> "PinholeCamera":
+        """The same camera, its mount knocked: turned `deg` degrees about its own x axis (the view
+        tips down for positive degrees), from the same place."""
+        dR = cv2.Rodrigues(np.array([-np.deg2rad(deg), 0.0, 0.0]))[0]
+        R = dR @ self._R
+        return PinholeCamera(K=self.K, dist=self.dist, rvec=cv2.Rodrigues(R)[0].ravel(), tvec=-R @ self.center_mm,
+                             width=self.width, height=self.height)
+
     def to_dict(self) -> dict[str, Any]:
         return {
             "K": self.K.tolist(),

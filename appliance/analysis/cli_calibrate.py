@@ -73,6 +73,15 @@ def run(args: argparse.Namespace) -> int:
         cal.check_image_size(img.shape[1], img.shape[0])
         cv2.imwrite(args.check_out, cb.draw_overlay(cal, img, args.line_width_mm))
         print(f"overlay -> {args.check_out} (RMS {cal.rms_px:.2f} px = {cal.rms_mm:.1f} mm on the court)")
+        from appliance.analysis.line_check import check_line
+
+        gray = cv2.cvtColor(img, cv2.COLOR_BGR2GRAY) if img.ndim == 3 else img
+        lc = check_line(cal, gray, args.line_width_mm)
+        if lc.offset_mm is None:
+            print(f"the painted line: not found well enough ({lc.edges} of {lc.tried} edge places); look at the overlay")
+        else:  # the bias every call of this camera would carry
+            print(f"the painted line: {lc.offset_mm:+.1f} mm from where the calibration puts it (+ = towards OUT; "
+                  f"{lc.edges} edges, spread {lc.spread_mm:.1f} mm)")
         return EXIT_OK
     if not args.marks or not args.out:
         raise UsageError("calibrate needs --marks and --out (or an action: intrinsics, check)",

@@ -33,6 +33,15 @@ def calibration_line(c: dict[str, Any]) -> str:
     return text + (f", made {c['created']}" if c.get("created") else "")
 
 
+def line_check_text(c: dict[str, Any]) -> str:
+    """A camera's last line check: where the painted line lies against its calibration."""
+    if c.get("error"):
+        return f"not checked in #{c.get('id')}: {c['error']}"
+    if c.get("offset_mm") is None:
+        return f"not seen well enough in #{c.get('id')} ({c.get('edges', 0)} of {c.get('tried', 0)} edge places)"
+    return f"{c['offset_mm']:+.1f} mm from its calibrated place in #{c.get('id')} ({c.get('edges')} edges)"
+
+
 def analysis_line(a: dict[str, Any]) -> str:
     return (f"pid {a['pid']} {'alive' if a['alive'] else 'DOWN'}, busy {a['busy'] or '-'}, "
             f"queue {a['queue']}/{a['queue_capacity']}, done {a['done']}, restarts {a['restarts']}"
@@ -76,6 +85,8 @@ class SupervisorBackend:
                 cams[c["name"]]["recorder"] = recorder_line(c["recorder"])
             if c.get("calibration"):
                 cams[c["name"]]["calibration"] = calibration_line(c["calibration"])
+            if c.get("line_check"):
+                cams[c["name"]]["line"] = line_check_text(c["line_check"])
         return {"summary": st["summary"], "armed": st["armed"], "cameras": cams, "analysis": analysis_line(st["analysis"]),
                 **({"outputs": outputs_line(st["outputs"])} if st.get("outputs") else {}),
                 "button_box": box_fields(st.get("button_box") or {}),

@@ -29,7 +29,7 @@ def format_status(st: dict[str, Any]) -> str:
     from appliance.console import drops_text, format_verdict
     from appliance.units import format_shutter
     from appliance.daemon.backend import (SupervisorBackend, analysis_line, box_fields, calibration_line, camera_state,
-                                          outputs_line, recorder_line)
+                                          line_check_text, outputs_line, recorder_line)
 
     lines = [f"courtside: {st['summary']}  (pid {st['pid']}, up {st['uptime_s']:.0f} s, "
              f"{'armed' if st.get('armed') else 'DISARMED'})"]
@@ -43,6 +43,8 @@ def format_status(st: dict[str, Any]) -> str:
             lines.append(f"    recorder: {recorder_line(c['recorder'])}")
         if c.get("calibration"):
             lines.append(f"    calibration: {calibration_line(c['calibration'])}")
+        if c.get("line_check"):
+            lines.append(f"    line: {line_check_text(c['line_check'])}")
     box = box_fields(st.get("button_box") or {})
     lines.append("  button box: " + ", ".join(f"{k}={v}" for k, v in box.items()))
     lines.append(f"  analysis: {analysis_line(st['analysis'])}")

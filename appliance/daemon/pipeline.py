@@ -255,8 +255,31 @@ def run_job(job: AnalysisJob, cfg: Config) -> Iterator[dict[str, Any]]:
         # What to render, not the rendering: the analysis process hands it to the replay renderer
         # (replay_worker) and serves the next trigger meanwhile.
         yield {"stage": "replay_request", "input": inp, "path": str(replay_path), "settings": s}
+    lines = check_lines(cfg, job, per_camera) if cfg.analysis.line_moved_mm > 0 else None
+    if lines and lines["cameras"]:
+        yield lines
     if cfg.outputs.keep_window:
         yield keep_window(cfg, job, [r["camera"] for r in per_camera if r.get("frames")], out_dir, stem)
+
+
+def check_lines(cfg: Config, job: AnalysisJob, per_camera: list[dict[str, Any]]) -> dict[str, Any]:
+    """The "line_check" message: for each camera that recorded the window, how far the painted line
+    lies from where its calibration puts it (line_check), after the call is out. A camera knocked
+    since its calibration moves every call by about that much."""
+    from appliance.analysis.line_check import check_line
+
+    t0 = time.perf_counter()
+    cams: dict[str, Any] = {}
+    for r in per_camera:
+        if r.get("_cal") is None or not r.get("_frames"):
+            continue
+        try:
+            cams[r["camera"]] = check_line(r["_cal"], r["_frames"], cfg.court.line_width_mm).to_json()
+        except Exception as exc:  # the call is out: a check that breaks is logged, never the job's error
+            log.warning("line_check_failed", exc_info=True, extra={"id_": job.id})
+            cams[r["camera"]] = {"error": repr(exc)}
+    return {"stage": "line_check", "cameras": cams, "limit_mm": cfg.analysis.line_moved_mm,
+            "ms": round((time.perf_counter() - t0) * 1e3, 1)}
 
 
 def keep_window(cfg: Config, job: AnalysisJob, cameras: list[str], out_dir: Path, stem: str) -> dict[str, Any]:

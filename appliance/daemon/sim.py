@@ -33,12 +33,19 @@ CLICK_NOISE_PX = 0.5
 BOARD_FOCAL_ERROR = 0.003  # relative error of f from a lab board calibration
 BOARD_K1_ERROR = 0.003
 
-def sim_world(cam: CameraConfig) -> Any:
-    """The CourtWorld a mock camera shows (same arguments everywhere, so calibration and camera agree)."""
-    from hw_mocks.presets import make_world
+def sim_world(cam: CameraConfig, as_calibrated: bool = False) -> Any:
+    """The CourtWorld a mock camera shows (same arguments everywhere, so calibration and camera
+    agree); `as_calibrated`: as it stood when its calibration was made, before any knock (sim.knock_deg)."""
+    import dataclasses
 
-    return make_world(cam.sim.preset, cam.sim.seed, camera=cam.sim.viewpoint, period_s=cam.sim.period_s,
-                      width=cam.width, height=cam.height)
+    from hw_mocks.presets import make_world
+    from hw_mocks.scene import CourtWorld
+
+    world = make_world(cam.sim.preset, cam.sim.seed, camera=cam.sim.viewpoint, period_s=cam.sim.period_s,
+                       width=cam.width, height=cam.height)
+    if cam.sim.knock_deg and not as_calibrated:
+        world = CourtWorld(dataclasses.replace(world.config, camera=world.camera.tilted(cam.sim.knock_deg)))
+    return world
 
 
 @dataclass(frozen=True)
@@ -141,7 +148,7 @@ def write_sim_calibration(cam: CameraConfig, path: str | Path, seed: int = 0, wo
     """Calibrate a mock camera as an installer would and save calib.json; returns the Calibration."""
     from appliance.analysis.calibration import calibrate_from_marks, marks_from_json
 
-    world = world or sim_world(cam)
+    world = world or sim_world(cam, as_calibrated=True)
     rng = calibration_rng(cam, seed)
     doc = world.marks(CLICK_NOISE_PX, rng, include_intrinsics=True)
     K = np.array(doc["intrinsics"]["K"], float)

@@ -113,6 +113,8 @@ class Supervisor:
         self._outputs: dict[str, Any] | None = None  # the outputs directory's size, as the analysis process last saw it
         self._pruned_calls = 0  # calls whose files it pruned since this start (outputs.max_mb)
         self._calibrations: dict[str, dict[str, Any]] = {}  # each camera's, as the analysis process last checked it
+        self._lines: dict[str, dict[str, Any]] = {}  # each camera's last line check (pipeline.check_lines), with its call's id
+        self._moved: dict[str, float] = {}  # cameras whose line lies off its calibrated place (analysis.line_moved_mm): mm
         self._dropped: dict[str, int] = {}
         # the longest wait between two frames read since start, and when it ended (uptime s, to a tick)
         self._worst_gap: dict[str, tuple[float, float]] = {}
@@ -440,6 +442,9 @@ class Supervisor:
         if degraded:
             text += " (reconnecting: " + ", ".join(degraded) + ")"
         text += f"; queue {len(self.pending)}"
+        moved = sorted(n for n in self._moved if n in self.captures)
+        if moved:
+            text = "CAMERA MOVED? (" + ", ".join(f"{n}: line {self._moved[n]:+.0f} mm off" for n in moved) + "); " + text
         unusable = sorted(n for n, st in self._calibrations.items() if st.get("state") == "unusable" and n in self.captures)
         if unusable:  # no fault for the watchdog either: a restart mends no calibration file
             text = f"CANNOT MEASURE ({', '.join(unusable)}: calibration unusable); " + text
@@ -545,6 +550,9 @@ class Supervisor:
         if stage in ("replay", "replay_failed"):
             self._on_clip(int(msg["id"]), rec, msg)
             return
+        if stage == "line_check":  # the line where the calibration puts it? (pipeline.check_lines)
+            self._on_line_check(int(msg["id"]), msg)
+            return
         if stage == "window":  # the call's footage kept beside its report (pipeline.keep_window)
             body = {k: v for k, v in msg.items() if k not in ("id", "stage")}
             self._append_event({"kind": "window", "id": int(msg["id"]), **body})
@@ -609,6 +617,33 @@ class Supervisor:
                 self._announce(f"camera {name}: CALLS CANNOT BE MEASURED: {st.get('error')} ({st.get('hint')})")
             elif st.get("state") == "ok" and was == "unusable":
                 self._announce(f"camera {name}: calibration usable again ({st.get('path')})")
+
+    def _on_line_check(self, call_id: int, msg: dict[str, Any]) -> None:
+        """Each camera's line as seen in a call's window against its calibration: kept in
+        events.jsonl beside the call (the calibration held, or did not, when it was made); a camera
+        whose line lies off by more than the limit is announced as moved, and when it is back."""
+        limit = float(msg.get("limit_mm") or 0.0)
+        cams = msg.get("cameras") or {}
+        self._append_event({"kind": "line_check", "id": call_id, "cameras": cams, "limit_mm": limit, "ms": msg.get("ms")})
+        for name, check in cams.items():
+            off = check.get("offset_mm")
+            with self._lock:
+                self._lines[name] = {**check, "id": call_id}
+            if off is None:
+                continue  # too few edges seen (the line hidden, the picture too dark): no news either way
+            if abs(off) > limit:
+                first = name not in self._moved
+                self._moved[name] = off
+                if not first:
+                    continue
+                log_event(log, "camera_moved", logging.WARNING, camera=name, offset_mm=off, id=call_id)
+                self._announce(f"camera {name}: the line lies {off:+.0f} mm from where its calibration puts it (seen in "
+                               f"#{call_id}): the camera may have moved, and its calls with it; check it with courtside "
+                               "calibrate check and calibrate it again")
+            elif name in self._moved:
+                del self._moved[name]
+                self._announce(f"camera {name}: the line is back where its calibration puts it ({off:+.1f} mm in #{call_id})")
+        self._emit("line_check", {"id": call_id, "cameras": cams, "limit_mm": limit})
 
     def _on_clip(self, job_id: int, rec: TriggerRecord | None, msg: dict[str, Any]) -> None:
         """A replay clip written or failed (the verdict stands either way). `rec` None: a clip of
@@ -692,6 +727,7 @@ class Supervisor:
             st = dataclasses.asdict(svc.status())
             st["recorder"] = self.recorders.stats(name)
             st["calibration"] = self._calibrations.get(name)
+            st["line_check"] = self._lines.get(name)
             gap_ms, at_s = self._worst_gap.get(name, (None, None))
             st["longest_read_gap_ms"] = None if gap_ms is None else round(gap_ms, 1)
             st["longest_read_gap_at_s"] = None if at_s is None else round(at_s, 1)  # uptime: beside the triggers' times

@@ -18,6 +18,7 @@ class Call:
     verdict: dict[str, Any] | None = None  # the last verdict line: a recovered call's supersedes NOT_MEASURED
     window: dict[str, Any] | None = None  # the footage kept beside it, with the command that measures it again
     replay: dict[str, Any] | None = None  # the replay / replay_failed line
+    line_check: dict[str, Any] | None = None  # each camera's line against its calibration in this call's window
     cancels: list[dict[str, Any]] = field(default_factory=list)
     pruned: list[tuple[str, float | None]] = field(default_factory=list)  # (file name, wall time) deleted for room
     lines: list[dict[str, Any]] = field(default_factory=list)  # every line of events.jsonl about it, in order
@@ -89,6 +90,8 @@ def gather_calls(events: Iterable[dict[str, Any]]) -> dict[int, Call]:
             c.replay = ev
         elif kind == "cancel":
             c.cancels.append(ev)
+        elif kind == "line_check":
+            c.line_check = ev
     return calls
 
 

@@ -86,6 +86,11 @@ def describe(c: Call) -> list[str]:
                 f"(95% {b['ci95_mm'][0]:+.1f}..{b['ci95_mm'][1]:+.1f})" if b.get("distance_to_line_mm") is not None
                 else f"{cam.get('verdict')}" + (f": {cam['reason']}" if cam.get("reason") else ""))
         lines.append(f"  camera {cam.get('camera')}: {cam.get('frames')} frames, {what}")
+    checks = (c.line_check or {}).get("cameras") or {}
+    if checks:
+        lines.append("  the line against each camera's calibration: " + ", ".join(
+            f"{cam} {ck['offset_mm']:+.1f} mm" if ck.get("offset_mm") is not None else f"{cam} not seen"
+            for cam, ck in checks.items()))
     if v.get("joint_refused"):
         lines.append(f"  joint fit refused: {v['joint_refused']}")
     for cancel in c.cancels:

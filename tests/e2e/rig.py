@@ -76,12 +76,15 @@ def toml_text(data: dict[str, Any]) -> str:
 
 def sim_config(tmp: Path, epoch_ns: int, *, cameras: tuple[str, ...] = ("a", "b"), button: str = "",
                console: str = "", period_s: float = 2.5, before_s: float = 1.0, after_s: float = 0.3,
-               replay: bool = True) -> dict[str, Any]:
+               replay: bool = True, knock_deg: dict[str, float] | None = None) -> dict[str, Any]:
+    """`knock_deg`: cameras whose mount was knocked (degrees) after their calibration."""
+    knock_deg = knock_deg or {}
     return {
         "cameras": [{"name": n, "driver": "mock", "width": SIM_SIZE[0], "height": SIM_SIZE[1], "fps": 50.0,
                      "calibration": str(tmp / f"calib_{n}.json"),
                      "sim": {"preset": "rally", "seed": SEED, "viewpoint": n, "period_s": period_s,
-                             "world_t0_ns": epoch_ns}} for n in cameras],
+                             "world_t0_ns": epoch_ns, **({"knock_deg": knock_deg[n]} if n in knock_deg else {})}}
+                    for n in cameras],
         "recording": {"dir": str(tmp / "rec"), "segment_s": 30.0, "preset": "ultrafast"},
         "trigger": {"port": button, "before_s": before_s, "after_s": after_s},
         "console": {"port": console},

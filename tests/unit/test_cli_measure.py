@@ -156,6 +156,7 @@ def test_calibrate_cli_writes_and_checks(setup, capsys):
     cv2.imwrite(str(setup / "frame.png"), np.full((H, W), 60, np.uint8))
     rc = main(["calibrate", "check", "--calibration", str(setup / "c.json"), str(setup / "frame.png"), "--out", str(setup / "o.png")])
     assert rc == 0 and cv2.imread(str(setup / "o.png")) is not None
+    assert "the painted line: not found well enough" in capsys.readouterr().out  # a blank frame shows no line
     rc = main(["calibrate", "--marks", str(setup / "marks.json"), "--out", str(setup / "c2.json"), "--image-size", "1920x1080"])
     assert rc != 0 and "1920x1080" in capsys.readouterr().err
 
