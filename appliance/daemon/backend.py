@@ -69,28 +69,33 @@ def box_fields(box: dict[str, Any]) -> dict[str, Any]:
     return out or {"state": "not configured"}
 
 
+def console_view(st: dict[str, Any]) -> dict[str, Any]:
+    """The daemon's status document (Supervisor.status) in the shape the console's `status` lays
+    out (appliance.console.format_status); `courtside status` lays out the same."""
+    cams = {}
+    for c in st["cameras"]:
+        cams[c["name"]] = {"fps": c["fps"], "drops": c["frames_dropped"], "exposure_us": c["exposure_us"],
+                           "gain_db": c["gain_db"], "state": camera_state(c),
+                           "longest_read_gap_ms": c.get("longest_read_gap_ms")}
+        if c.get("recorder"):
+            cams[c["name"]]["recorder"] = recorder_line(c["recorder"])
+        if c.get("calibration"):
+            cams[c["name"]]["calibration"] = calibration_line(c["calibration"])
+        if c.get("line_check"):
+            cams[c["name"]]["line"] = line_check_text(c["line_check"])
+    return {"summary": st["summary"], "armed": st["armed"], "cameras": cams, "analysis": analysis_line(st["analysis"]),
+            **({"outputs": outputs_line(st["outputs"])} if st.get("outputs") else {}),
+            "button_box": box_fields(st.get("button_box") or {}),
+            "last_verdict": SupervisorBackend._console_verdict(st.get("last_verdict"))}
+
+
 class SupervisorBackend:
     def __init__(self, supervisor: Any) -> None:
         self.sup = supervisor
 
     def status(self) -> dict[str, Any]:
         """The daemon's status in the console's shape: the same facts `courtside status` prints."""
-        st = self.sup.status()
-        cams = {}
-        for c in st["cameras"]:
-            cams[c["name"]] = {"fps": c["fps"], "drops": c["frames_dropped"], "exposure_us": c["exposure_us"],
-                               "gain_db": c["gain_db"], "state": camera_state(c),
-                               "longest_read_gap_ms": c.get("longest_read_gap_ms")}
-            if c.get("recorder"):
-                cams[c["name"]]["recorder"] = recorder_line(c["recorder"])
-            if c.get("calibration"):
-                cams[c["name"]]["calibration"] = calibration_line(c["calibration"])
-            if c.get("line_check"):
-                cams[c["name"]]["line"] = line_check_text(c["line_check"])
-        return {"summary": st["summary"], "armed": st["armed"], "cameras": cams, "analysis": analysis_line(st["analysis"]),
-                **({"outputs": outputs_line(st["outputs"])} if st.get("outputs") else {}),
-                "button_box": box_fields(st.get("button_box") or {}),
-                "last_verdict": self._console_verdict(st.get("last_verdict"))}
+        return console_view(self.sup.status())
 
     def arm(self) -> None:
         self.sup._set_armed(True)
