@@ -27,9 +27,9 @@ def calibration_line(c: dict[str, Any]) -> str:
         return "none (its calls are not measured; courtside calibrate makes one)"
     if c.get("state") == "unusable":
         return f"UNUSABLE: {c.get('error')} ({c.get('hint')})"
+    # the marks' RMS in px only: in mm it is ruled by the farthest marks, not by the line (whose own
+    # check is the camera's `line:`)
     text = f"{c.get('path')}, RMS {c.get('rms_px')} px"
-    if c.get("rms_mm") is not None:
-        text += f" ({c['rms_mm']} mm on the court)"
     return text + (f", made {c['created']}" if c.get("created") else "")
 
 

@@ -219,6 +219,6 @@ def test_the_status_views_show_each_cameras_calibration() -> None:
     from appliance.daemon.backend import calibration_line
 
     assert calibration_line({"state": "ok", "path": "/c/a.json", "rms_px": 0.4, "rms_mm": 3.1, "created": "2026-12-18"}) \
-        == "/c/a.json, RMS 0.4 px (3.1 mm on the court), made 2026-12-18"
+        == "/c/a.json, RMS 0.4 px, made 2026-12-18"
     assert calibration_line({"state": "none"}).startswith("none (its calls are not measured")
     assert calibration_line({"state": "unusable", "error": "corrupt", "hint": "calibrate"}) == "UNUSABLE: corrupt (calibrate)"
