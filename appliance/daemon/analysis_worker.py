@@ -15,6 +15,10 @@ in the supervisor, where it can be reported and a job cancelled); results come b
     {"id", "stage": "outputs", "usage": {...}}      the outputs directory's size after each job (and
                                                     at start, id -1), the oldest calls' files pruned
                                                     to keep it under outputs.max_mb (retention)
+    {"id": -1, "stage": "line_check", "cameras", "limit_mm", "wall_time", "ms"}  between calls: each
+                                                    camera's line on the live recording (every
+                                                    analysis.line_check_every_s; after a call it
+                                                    comes with the call's id, pipeline.check_lines)
     {"id", "stage": "calibrations", "cameras": {name: {...}}}  whether each camera's calibration
                                                     can measure its frames (calibration_state), at
                                                     the same moments: a file replaced by a new
@@ -38,6 +42,8 @@ from appliance.config import Config
 from appliance.log import log_event
 
 log = logging.getLogger("courtside.daemon.analysis")
+# the first idle line check: once the cameras have recorded its window (pipeline.IDLE_CHECK_WINDOW_S)
+FIRST_LINE_CHECK_S = 6.0
 
 
 @dataclass
@@ -68,7 +74,8 @@ def _child_main(cfg: Config, jobs: "mp.Queue[Any]", results: "mp.Queue[Any]", ni
     from appliance.log import setup_logging
 
     setup_logging(cfg.logging.level, cfg.logging.modules)
-    from appliance.daemon.pipeline import NothingRecorded, keep_window, run_job, warm_up  # heavy imports: in the child
+    from appliance.daemon.pipeline import (NothingRecorded, check_recorded_lines, keep_window, run_job,  # heavy: in the child
+                                           warm_up)
     from appliance.daemon.replay_worker import ReplayRenderer
 
     renderer = ReplayRenderer(results.put, logging_setup=(cfg.logging.level, cfg.logging.modules))
@@ -78,9 +85,20 @@ def _child_main(cfg: Config, jobs: "mp.Queue[Any]", results: "mp.Queue[Any]", ni
         results.put({"id": -1, "stage": "clips_resumed", "ids": resumed})
     warm_up(cfg)  # the first trigger must not pay for loading the model
     _report(cfg, -1, results.put)
+    next_line_check = time.monotonic() + FIRST_LINE_CHECK_S
 
     while True:
-        item = jobs.get()
+        try:
+            wait_s = None
+            if cfg.analysis.line_check_every_s > 0 and cfg.analysis.line_moved_mm > 0:
+                wait_s = max(0.0, next_line_check - time.monotonic())
+            item = jobs.get(timeout=wait_s)
+        except queue.Empty:  # idle: is every camera's line still where its calibration puts it?
+            msg = check_recorded_lines(cfg, stop=lambda: not jobs.empty())
+            if msg is not None:
+                results.put({"id": -1, **msg})
+            next_line_check = time.monotonic() + cfg.analysis.line_check_every_s
+            continue
         if item is None:
             renderer.close()
             return

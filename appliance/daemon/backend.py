@@ -35,11 +35,12 @@ def calibration_line(c: dict[str, Any]) -> str:
 
 def line_check_text(c: dict[str, Any]) -> str:
     """A camera's last line check: where the painted line lies against its calibration."""
+    where = f"in #{c['id']}" if c.get("id") is not None else f"at {c.get('seen', '?')}"  # a call's window, or between calls
     if c.get("error"):
-        return f"not checked in #{c.get('id')}: {c['error']}"
+        return f"not checked {where}: {c['error']}"
     if c.get("offset_mm") is None:
-        return f"not seen well enough in #{c.get('id')} ({c.get('edges', 0)} of {c.get('tried', 0)} edge places)"
-    return f"{c['offset_mm']:+.1f} mm from its calibrated place in #{c.get('id')} ({c.get('edges')} edges)"
+        return f"not seen well enough {where} ({c.get('edges', 0)} of {c.get('tried', 0)} edge places)"
+    return f"{c['offset_mm']:+.1f} mm from its calibrated place {where} ({c.get('edges')} edges)"
 
 
 def analysis_line(a: dict[str, Any]) -> str:

@@ -262,6 +262,40 @@ def run_job(job: AnalysisJob, cfg: Config) -> Iterator[dict[str, Any]]:
         yield keep_window(cfg, job, [r["camera"] for r in per_camera if r.get("frames")], out_dir, stem)
 
 
+IDLE_CHECK_WINDOW_S = 2.5  # of recording the idle line check looks at: players walk out of its median
+IDLE_CHECK_LAG_S = 1.0  # behind the live edge, so the window is on disk
+
+
+def check_recorded_lines(cfg: Config, stop: Callable[[], bool] = lambda: False) -> dict[str, Any] | None:
+    """The "line_check" message of the live recording between calls (no call id): each calibrated
+    camera's last IDLE_CHECK_WINDOW_S, as check_lines looks at a call's window. `stop()` true
+    before a camera: the rest wait for the next time (a trigger came in). None: nothing to check."""
+    from appliance.analysis.line_check import check_line
+    from appliance.errors import CourtsideError
+    from appliance.recording.reader import iter_extract
+    from drivers.base import monotonic_ns
+
+    t0 = time.perf_counter()
+    cams: dict[str, Any] = {}
+    for cam in cfg.cameras:
+        if not cam.calibration or stop():
+            continue
+        t_to = monotonic_ns() - int(IDLE_CHECK_LAG_S * 1e9)
+        try:
+            cal = _calibration(cam)
+            frames = [d.gray for d in iter_extract(cfg.recording.dir, cam.name, t_to - int(IDLE_CHECK_WINDOW_S * 1e9), t_to)]
+            cal.check_image_size(frames[0].shape[1], frames[0].shape[0])
+            cams[cam.name] = check_line(cal, frames, cfg.court.line_width_mm).to_json()
+        except CourtsideError as exc:  # nothing recorded yet, a calibration that cannot be used (said elsewhere)
+            log_event(log, "line_check_skipped", camera=cam.name, reason=exc.message)
+        except Exception:
+            log.warning("line_check_failed", exc_info=True)
+    if not cams:
+        return None
+    return {"stage": "line_check", "cameras": cams, "limit_mm": cfg.analysis.line_moved_mm, "wall_time": time.time(),
+            "ms": round((time.perf_counter() - t0) * 1e3, 1)}
+
+
 def check_lines(cfg: Config, job: AnalysisJob, per_camera: list[dict[str, Any]]) -> dict[str, Any]:
     """The "line_check" message: for each camera that recorded the window, how far the painted line
     lies from where its calibration puts it (line_check), after the call is out. A camera knocked

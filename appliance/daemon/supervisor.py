@@ -550,8 +550,8 @@ class Supervisor:
         if stage in ("replay", "replay_failed"):
             self._on_clip(int(msg["id"]), rec, msg)
             return
-        if stage == "line_check":  # the line where the calibration puts it? (pipeline.check_lines)
-            self._on_line_check(int(msg["id"]), msg)
+        if stage == "line_check":  # the line where the calibration puts it? (pipeline.check_lines; id -1: between calls)
+            self._on_line_check(int(msg["id"]) if int(msg.get("id", -1)) > 0 else None, msg)
             return
         if stage == "window":  # the call's footage kept beside its report (pipeline.keep_window)
             body = {k: v for k, v in msg.items() if k not in ("id", "stage")}
@@ -618,17 +618,21 @@ class Supervisor:
             elif st.get("state") == "ok" and was == "unusable":
                 self._announce(f"camera {name}: calibration usable again ({st.get('path')})")
 
-    def _on_line_check(self, call_id: int, msg: dict[str, Any]) -> None:
-        """Each camera's line as seen in a call's window against its calibration: kept in
-        events.jsonl beside the call (the calibration held, or did not, when it was made); a camera
-        whose line lies off by more than the limit is announced as moved, and when it is back."""
+    def _on_line_check(self, call_id: int | None, msg: dict[str, Any]) -> None:
+        """Each camera's line as seen in a call's window (or, `call_id` None, in the live recording
+        between calls) against its calibration: kept in events.jsonl beside the call (the
+        calibration held, or did not, when it was made); a camera whose line lies off by more than
+        the limit is announced as moved, and when it is back."""
         limit = float(msg.get("limit_mm") or 0.0)
         cams = msg.get("cameras") or {}
-        self._append_event({"kind": "line_check", "id": call_id, "cameras": cams, "limit_mm": limit, "ms": msg.get("ms")})
+        wall = float(msg["wall_time"]) if msg.get("wall_time") is not None else time.time()
+        where = f"#{call_id}" if call_id is not None else datetime.datetime.fromtimestamp(wall).strftime("%H:%M:%S")
+        self._append_event({"kind": "line_check", **({"id": call_id} if call_id is not None else {}), "wall_time": wall,
+                            "cameras": cams, "limit_mm": limit, "ms": msg.get("ms")})
         for name, check in cams.items():
             off = check.get("offset_mm")
             with self._lock:
-                self._lines[name] = {**check, "id": call_id}
+                self._lines[name] = {**check, "id": call_id, "seen": where}
             if off is None:
                 continue  # too few edges seen (the line hidden, the picture too dark): no news either way
             if abs(off) > limit:
@@ -637,12 +641,13 @@ class Supervisor:
                 if not first:
                     continue
                 log_event(log, "camera_moved", logging.WARNING, camera=name, offset_mm=off, id=call_id)
-                self._announce(f"camera {name}: the line lies {off:+.0f} mm from where its calibration puts it (seen in "
-                               f"#{call_id}): the camera may have moved, and its calls with it; check it with courtside "
-                               "calibrate check and calibrate it again")
+                self._announce(f"camera {name}: the line lies {off:+.0f} mm from where its calibration puts it (seen "
+                               f"{'in' if call_id is not None else 'at'} {where}): the camera may have moved, and its calls "
+                               "with it; check it with courtside calibrate check and calibrate it again")
             elif name in self._moved:
                 del self._moved[name]
-                self._announce(f"camera {name}: the line is back where its calibration puts it ({off:+.1f} mm in #{call_id})")
+                self._announce(f"camera {name}: the line is back where its calibration puts it ({off:+.1f} mm "
+                               f"{'in' if call_id is not None else 'at'} {where})")
         self._emit("line_check", {"id": call_id, "cameras": cams, "limit_mm": limit})
 
     def _on_clip(self, job_id: int, rec: TriggerRecord | None, msg: dict[str, Any]) -> None:

@@ -225,6 +225,12 @@ class Rig:
         assert window_start > monotonic_ns(), f"shot {k} began before the test reached it (machine too slow?)"
         return b
 
+    def next_shot(self) -> TruthBounce:
+        """The first shot whose window has not begun yet (after the test waited for something else)."""
+        period_s = self.cfg.cameras[0].sim.period_s
+        ahead_s = (monotonic_ns() - self.epoch_ns) / 1e9 + self.cfg.trigger.before_s - PRESS_AFTER_S + 0.2
+        return self.shot(max(self.first_shot, int(np.ceil(ahead_s / period_s))))
+
     def press_after(self, b: TruthBounce, delay_s: float = PRESS_AFTER_S) -> int:
         """Press the button `delay_s` after the bounce; returns when the pin changed (CLOCK_MONOTONIC)."""
         t = b.t_ns + int(delay_s * 1e9)

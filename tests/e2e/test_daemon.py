@@ -513,8 +513,8 @@ def test_ten_rallies_pressed_on_the_button_are_all_called_right(tmp_path: Path, 
     assert all(Path(e["path"]).stat().st_size > 0 for e in by_kind["replay"])
     # the line where each camera's calibration puts it, in every call's window: no camera was knocked
     limit = rig.cfg.analysis.line_moved_mm
-    assert sorted(e["id"] for e in by_kind["line_check"]) == [e["id"] for e in by_kind["verdict"]]
-    for e in by_kind["line_check"]:
+    assert sorted(e["id"] for e in by_kind["line_check"] if "id" in e) == [e["id"] for e in by_kind["verdict"]]
+    for e in by_kind["line_check"]:  # the calls' and any made between calls on the live recording
         assert set(e["cameras"]) == {"a", "b"}
         assert all(ck["offset_mm"] is not None and abs(ck["offset_mm"]) <= limit for ck in e["cameras"].values()), e
     # each call's footage, kept beside its report with the calibration it was measured with

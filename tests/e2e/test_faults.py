@@ -63,25 +63,29 @@ def test_a_press_during_an_analysis_is_queued_and_served_after_it(tmp_path: Path
 
 
 @needs_model
-def test_a_camera_knocked_since_its_calibration_is_found_at_the_next_call_and_said(tmp_path: Path, caplog) -> None:
+def test_a_camera_knocked_since_its_calibration_is_found_before_the_next_call_and_said(tmp_path: Path, caplog) -> None:
     import logging
 
     caplog.set_level(logging.INFO, logger="courtside.daemon")
     with Rig(tmp_path, replay=False, knock_deg={"a": 0.3}) as rig:  # camera a tipped 0.3° on its mount
-        rig.press_after(rig.shot(rig.first_shot))
-        (check,) = rig.wait_kind("line_check", 1, 90)
+        # between calls, soon after the start, the live recording shows it
+        (idle,) = rig.wait_kind("line_check", 1, 30)
         st = rig.sup.status()
-    a, b = check["cameras"]["a"], check["cameras"]["b"]
+        rig.press_after(rig.next_shot())
+        call = rig.wait_kind("line_check", 2, 90)[1]  # ... and the call's own window too
     limit = rig.cfg.analysis.line_moved_mm
-    assert abs(a["offset_mm"]) > 5 * limit, a  # 0.3° there is ~40 mm across the line
-    assert abs(b["offset_mm"]) <= limit, b  # the other camera stands as calibrated
+    for check in (idle, call):
+        a, b = check["cameras"]["a"], check["cameras"]["b"]
+        assert abs(a["offset_mm"]) > 5 * limit, check  # 0.3° there is ~40 mm across the line
+        assert abs(b["offset_mm"]) <= limit, check  # the other camera stands as calibrated
+    assert idle["id"] is None and call["id"] == rig.payloads("verdict")[0]["id"]
     said = [r.text for r in caplog.records if r.getMessage() == "announce" and "may have moved" in r.text]
-    assert len(said) == 1 and said[0].startswith(f"camera a: the line lies {a['offset_mm']:+.0f} mm from where its "
-                                                 f"calibration puts it (seen in #{check['id']})"), said
-    assert st["summary"].startswith(f"CAMERA MOVED? (a: line {a['offset_mm']:+.0f} mm off); "), st["summary"]
-    assert st["cameras"][0]["line_check"]["id"] == check["id"]
+    off = idle["cameras"]["a"]["offset_mm"]
+    assert len(said) == 1 and said[0].startswith(f"camera a: the line lies {off:+.0f} mm from where its calibration "
+                                                 "puts it (seen at "), said  # said once, before the call
+    assert st["summary"].startswith(f"CAMERA MOVED? (a: line {off:+.0f} mm off); "), st["summary"]
     lines = [e for e in read_events(tmp_path / "out") if e["kind"] == "line_check"]
-    assert [e["id"] for e in lines] == [check["id"]] and lines[0]["cameras"]["a"] == a
+    assert [e.get("id") for e in lines] == [None, call["id"]] and lines[1]["cameras"]["a"] == call["cameras"]["a"]
 
 
 @needs_model

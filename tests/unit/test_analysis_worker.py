@@ -161,3 +161,48 @@ def test_the_outputs_directory_is_measured_at_start_and_after_each_job_and_kept_
     assert start["usage"]["pruned_calls"] == [1] and after["usage"]["pruned_calls"] == [2]
     assert sorted(p.name for p in tmp_path.iterdir()) == ["000003_a.ts", "000004_a.ts", "events.jsonl"]
     assert after["usage"]["bytes"] <= 3 * mb and after["usage"]["calls"] == 2
+
+
+def test_between_calls_the_line_is_checked_on_the_live_recording_and_a_trigger_stops_it(monkeypatch, tmp_path) -> None:
+    import queue
+    import threading
+
+    import appliance.analysis.fitpool as fitpool
+    import appliance.daemon.analysis_worker as analysis_worker
+    import appliance.daemon.pipeline as pipeline
+    import appliance.daemon.replay_worker as replay_worker
+    import appliance.log
+    from appliance.config import parse_config
+
+    monkeypatch.setattr(appliance.log, "setup_logging", lambda *a: None)
+    monkeypatch.setattr(fitpool, "die_with_parent", lambda **kw: None)
+    monkeypatch.setattr(analysis_worker, "os", _NoNice(analysis_worker.os))
+    monkeypatch.setattr(pipeline, "warm_up", lambda cfg: None)
+    monkeypatch.setattr(replay_worker, "ReplayRenderer", _NoRenderer)
+    monkeypatch.setattr(analysis_worker, "FIRST_LINE_CHECK_S", 0.05)
+    stops = []
+
+    def check(cfg, stop):
+        stops.append(stop())
+        return {"stage": "line_check", "cameras": {"a": {"offset_mm": 0.5}}, "limit_mm": 5.0, "wall_time": 1.0}
+
+    monkeypatch.setattr(pipeline, "check_recorded_lines", check)
+    cfg = parse_config({"cameras": [{"name": "a", "driver": "mock"}], "outputs": {"dir": str(tmp_path)},
+                        "analysis": {"line_check_every_s": 0.1}})
+    jobs, results = queue.Queue(), queue.Queue()
+    threading.Timer(0.45, lambda: jobs.put(None)).start()
+    analysis_worker._child_main(cfg, jobs, results, 0)
+    got = []
+    while not results.empty():
+        m = results.get()
+        if m["stage"] == "line_check":
+            got.append(m)
+    assert 2 <= len(got) <= 6 and all(m["id"] == -1 and m["cameras"]["a"]["offset_mm"] == 0.5 for m in got)
+    assert stops and not any(stops)  # nothing was waiting: each check went ahead
+    # no idle checks where they are off
+    cfg = parse_config({"cameras": [{"name": "a", "driver": "mock"}], "outputs": {"dir": str(tmp_path)},
+                        "analysis": {"line_check_every_s": 0}})
+    jobs, results = queue.Queue(), queue.Queue()
+    threading.Timer(0.3, lambda: jobs.put(None)).start()
+    analysis_worker._child_main(cfg, jobs, results, 0)
+    assert not any(results.get()["stage"] == "line_check" for _ in range(results.qsize()))

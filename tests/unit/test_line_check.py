@@ -75,7 +75,11 @@ def test_the_daemon_announces_a_moved_camera_once_and_when_it_is_back() -> None:
                     "have moved, and its calls with it; check it with courtside calibrate check and calibrate it again",
                     "camera a: the line is back where its calibration puts it (+0.3 mm in #5)"]
     assert [e["id"] for e in events] == [1, 2, 3, 4, 5] and emitted == ["line_check"] * 5
-    assert sup._lines["a"] == {"offset_mm": 0.3, "edges": 90, "id": 5} and sup._moved == {}
+    assert sup._lines["a"] == {"offset_mm": 0.3, "edges": 90, "id": 5, "seen": "#5"} and sup._moved == {}
+    # between calls (the live recording): the line is said with the time it was seen
+    Supervisor._on_line_check(sup, None, {"cameras": {"a": {"offset_mm": 9.0}}, "limit_mm": 5.0, "wall_time": 0.0})
+    assert said[-1].startswith("camera a: the line lies +9 mm from where its calibration puts it (seen at ")
+    assert "id" not in events[-1] and events[-1]["wall_time"] == 0.0
 
 
 def test_calibrate_check_tells_the_installer_where_the_line_lies(court, tmp_path, capsys) -> None:
