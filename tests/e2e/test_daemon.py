@@ -515,7 +515,8 @@ def test_ten_rallies_pressed_on_the_button_are_all_called_right(tmp_path: Path, 
     limit = rig.cfg.analysis.line_moved_mm
     assert sorted(e["id"] for e in by_kind["line_check"] if "id" in e) == [e["id"] for e in by_kind["verdict"]]
     for e in by_kind["line_check"]:  # the calls' and any made between calls on the live recording
-        assert set(e["cameras"]) == {"a", "b"}
+        # (one between calls gives way to a trigger before its next camera)
+        assert set(e["cameras"]) == {"a", "b"} or ("id" not in e and set(e["cameras"]) <= {"a", "b"}), e
         assert all(ck["offset_mm"] is not None and abs(ck["offset_mm"]) <= limit for ck in e["cameras"].values()), e
     # each call's footage, kept beside its report with the calibration it was measured with
     assert sorted(e["id"] for e in by_kind["window"]) == [e["id"] for e in by_kind["verdict"]]
