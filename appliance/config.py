@@ -153,8 +153,8 @@ class AnalysisConfig:
     joint_fit: bool = _f(True, "fit one flight to the centres of every camera that saw the bounce (false: average the cameras' own calls)")
     camera_sync_ms: float = _f(1.0, "how far apart the cameras' frame clocks may be; the joint fit allows an offset this size",
                                minimum=0.01, maximum=20.0)
-    # On the begira scenes the check reads +0.4..+1.0 mm on a camera as calibrated (its spread over
-    # ~100 edges: 2.5-3.7 mm), and -6, -13 and -44 mm after a tilt of 0.05, 0.1 and 0.3 degrees.
+    # On the begira scenes (bench_line_check) the check reads 0.5 mm on average on a camera as
+    # calibrated, and a mount tipped 0.02, 0.05 and 0.1 degrees moves it by 2.3, 6.7 and 14 mm.
     line_moved_mm: float = _f(5.0, "after each call, check that the painted line lies where the calibration puts it; "
                               "a camera whose line is farther off than this is announced as moved (0 = no check)",
                               minimum=0.0, maximum=500.0)
