@@ -366,7 +366,16 @@ def _patch_data(frames: Sequence[np.ndarray], index: int, u0: float, v0: float, 
     cur = _patch(frames[index], x0, y0, size).ravel().astype(np.float64)
     bg = np.median(np.stack([_patch(frames[j], x0, y0, size) for j in nb]), axis=0).ravel().astype(np.float64)
     gy, gx = np.mgrid[y0 : y0 + size, x0 : x0 + size]
-    return gx.ravel().astype(np.float64), gy.ravel().astype(np.float64), cur - bg, bg
+    gx, gy = gx.ravel(), gy.ravel()
+    h, w = frames[index].shape[:2]
+    inside = (gx >= 0) & (gx < w) & (gy >= 0) & (gy < h)
+    if not inside.all():
+        # A ball at the border: only the pixels the camera saw. The replicated edge _patch pads
+        # with would look like the ball smeared outwards and pull the fit's centre (1-3 px).
+        if inside.sum() < size:
+            return None
+        gx, gy, cur, bg = gx[inside], gy[inside], cur[inside], bg[inside]
+    return gx.astype(np.float64), gy.astype(np.float64), cur - bg, bg
 
 
 def _sphere_directions(n: int) -> np.ndarray:

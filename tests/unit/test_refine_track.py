@@ -107,6 +107,16 @@ def test_the_clips_light_is_found_from_the_shading_of_its_balls() -> None:
     assert estimate_light(frames, small, SphereFitParams()) is None
 
 
+@pytest.mark.parametrize("cut", [183, 181, 180])
+def test_a_ball_cut_by_the_image_border_is_fitted_on_what_the_camera_saw(cut: int) -> None:
+    frames, truth = shaded_clip(r=4.0, n=11, seed=3)
+    u, v = truth[5]  # u = 180: the frame's right border at `cut` takes up to half of the ball
+    cropped = [f[:, :cut] for f in frames]
+    f = fit_sphere(cropped, 5, u + 0.6, v - 0.5, 4.0, (6.0, 0.6))
+    # with the border's pixels replicated beyond it the centre was pulled 1.7-3.2 px
+    assert f.ok and np.hypot(f.u - u, f.v - v) < 0.3, (f.u - u, f.v - v)
+
+
 def test_a_fit_on_empty_court_keeps_the_detector_point() -> None:
     frames, truth = shaded_clip(seed=3)
     f = fit_sphere(frames, 5, 200.0, 60.0, 4.0, (6.0, 0.6))
