@@ -353,11 +353,21 @@ def _sphere_basis_many(xs: np.ndarray, ys: np.ndarray, u: np.ndarray, v: np.ndar
     return out
 
 
+def _patch_half(r0: float, blur_uv: tuple[float, float], margin_px: int, geom: OutlineGeometry) -> int:
+    """Half the side of the square patch around a ball of radius r0 smeared by blur_uv."""
+    return int(math.ceil(r0 * 1.3 * geom.sec**2 + 0.5 * max(abs(blur_uv[0]), abs(blur_uv[1])) + margin_px))
+
+
+def _patch_inside(shape: tuple[int, ...], u0: float, v0: float, half: int) -> bool:
+    """Whether the whole patch around (u0, v0) lies inside an image of `shape`."""
+    x0, y0 = int(round(u0)) - half, int(round(v0)) - half
+    return x0 >= 0 and y0 >= 0 and x0 + 2 * half < shape[1] and y0 + 2 * half < shape[0]
+
+
 def _patch_data(frames: Sequence[np.ndarray], index: int, u0: float, v0: float, r0: float, blur_uv: tuple[float, float],
                 margin_px: int, geom: OutlineGeometry) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray] | None:
     """Pixel coordinates, frame − background and background (flat float64) of the patch around a ball."""
-    bu, bv = blur_uv
-    half = int(math.ceil(r0 * 1.3 * geom.sec**2 + 0.5 * max(abs(bu), abs(bv)) + margin_px))
+    half = _patch_half(r0, blur_uv, margin_px, geom)
     size = 2 * half + 1
     x0, y0 = int(round(u0)) - half, int(round(v0)) - half
     nb = background_indices(index, len(frames))
@@ -437,7 +447,12 @@ def estimate_light(frames: Sequence[np.ndarray], fits: Sequence[tuple[int, "Sphe
     floodlights do not move). A coarse lattice, then a finer one around its best; None when too few
     balls are large enough to show their shading. `run` maps light_costs over the balls (a
     FitPool's map puts them on several cores)."""
-    good = sorted([f for f in fits if f[1].ok and f[1].radius_px >= params.light_min_radius_px], key=lambda f: -f[1].radius_px)[:n_points]
+    def whole(index: int, f: "SphereFit", g: OutlineGeometry) -> bool:  # a ball cut by the border shows too little shading
+        return _patch_inside(frames[index].shape, f.u, f.v, _patch_half(f.radius_px, (f.blur_u_px, f.blur_v_px),
+                                                                         params.margin_px, g))
+
+    good = sorted([f for f in fits if f[1].ok and f[1].radius_px >= params.light_min_radius_px and whole(*f)],
+                  key=lambda f: -f[1].radius_px)[:n_points]
     if len(good) < 3:
         return None
     balls = []
