@@ -67,7 +67,7 @@ def test_a_camera_knocked_since_its_calibration_is_found_before_the_next_call_an
     import logging
 
     caplog.set_level(logging.INFO, logger="courtside.daemon")
-    with Rig(tmp_path, replay=False, knock_deg={"a": 0.3}) as rig:  # camera a tipped 0.3° on its mount
+    with Rig(tmp_path, replay=False, knock_deg={"a": 0.3}, line_check_every_s=600.0) as rig:  # camera a tipped 0.3°
         # between calls, soon after the start, the live recording shows it
         (idle,) = rig.wait_kind("line_check", 1, 30)
         st = rig.sup.status()
