@@ -627,6 +627,7 @@ class Supervisor:
         cams = msg.get("cameras") or {}
         wall = float(msg["wall_time"]) if msg.get("wall_time") is not None else time.time()
         where = f"#{call_id}" if call_id is not None else datetime.datetime.fromtimestamp(wall).strftime("%H:%M:%S")
+        seen = f"in {where}" if call_id is not None else f"at {where}"  # a call's window, or the live recording
         self._append_event({"kind": "line_check", **({"id": call_id} if call_id is not None else {}), "wall_time": wall,
                             "cameras": cams, "limit_mm": limit, "ms": msg.get("ms")})
         for name, check in cams.items():
@@ -642,12 +643,11 @@ class Supervisor:
                     continue
                 log_event(log, "camera_moved", logging.WARNING, camera=name, offset_mm=off, id=call_id)
                 self._announce(f"camera {name}: the line lies {off:+.0f} mm from where its calibration puts it (seen "
-                               f"{'in' if call_id is not None else 'at'} {where}): the camera may have moved, and its calls "
-                               "with it; check it with courtside calibrate check and calibrate it again")
+                               f"{seen}): the camera may have moved, and its calls with it; check it with courtside "
+                               "calibrate check and calibrate it again")
             elif name in self._moved:
                 del self._moved[name]
-                self._announce(f"camera {name}: the line is back where its calibration puts it ({off:+.1f} mm "
-                               f"{'in' if call_id is not None else 'at'} {where})")
+                self._announce(f"camera {name}: the line is back where its calibration puts it ({off:+.1f} mm {seen})")
         self._emit("line_check", {"id": call_id, "cameras": cams, "limit_mm": limit})
 
     def _on_clip(self, job_id: int, rec: TriggerRecord | None, msg: dict[str, Any]) -> None:

@@ -105,7 +105,7 @@ def describe(c: Call) -> list[str]:
     for cam, err in (w.get("errors") or {}).items():
         lines.append(f"  footage of camera {cam} not kept: {err}")
     if w.get("measure"):
-        state = file_state(c, list((w.get("clips") or {}).values()))
+        state = file_state(c, c.files().get("footage", []))
         lines.append("  measure it again: " + w["measure"] + ("" if state == "here" else f"  (its footage is {state})"))
     return lines
 
@@ -139,7 +139,7 @@ def export(c: Call, directory: Path, dest: Path) -> list[str]:
         raise UsageError(f"cannot export into {dest}: {exc.strerror}", hint="check the free space and that you may write there") from None
     out.append(f"  events: {log.path} (the call's lines)")
     measure = (c.window or {}).get("measure")
-    clips = list(((c.window or {}).get("clips") or {}).values())
+    clips = c.files().get("footage", [])
     if measure and clips and all(p in copied for p in clips):
         out.append("  measure it again: " + _renamed(c.window or {}, copied)["measure"])
     return out
