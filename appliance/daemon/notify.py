@@ -86,6 +86,14 @@ class Notifier:
         now = time.monotonic() if now is None else now
         return now - self._last_watchdog >= self.watchdog_interval_s
 
+    def watchdog_wait_s(self, now: float | None = None) -> float | None:
+        """Seconds until the next ping is due (0 when it is), None without a watchdog: the loop
+        wakes for it, so a ping's lateness is the loop's latency, not the phase of its tick."""
+        if self.watchdog_interval_s is None:
+            return None
+        now = time.monotonic() if now is None else now
+        return max(0.0, self._last_watchdog + self.watchdog_interval_s - now)
+
     def watchdog(self, now: float | None = None) -> bool:
         self._last_watchdog = time.monotonic() if now is None else now
         return self.send("WATCHDOG=1")

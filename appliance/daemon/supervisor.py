@@ -43,6 +43,7 @@ from drivers.base import monotonic_ns
 log = logging.getLogger("courtside.daemon")
 
 LED_FOR_VERDICT = {"IN": "in", "OUT": "out", "TOO_CLOSE_TO_CALL": "too_close"}
+TICK_S = 0.25  # the supervisor loop's beat
 READY_GRACE_S = 60.0  # READY=1 anyway after this, degraded, so one dead camera cannot block the rest
 
 
@@ -106,6 +107,7 @@ class Supervisor:
         self._reload = threading.Event()
         self._wake = threading.Event()
         self._ready_sent = False
+        self._healthy = False  # as the last tick found it
         self._started_mono = time.monotonic()
         self.recent = _RecentLog()
         self.rejected_triggers = 0
@@ -206,11 +208,20 @@ class Supervisor:
             self.start()  # a part that cannot start (recordings dir, a busy camera) still gets shut down
             while not self._stop.is_set():
                 self._tick()
-                self._wake.wait(0.25)
+                self._wake.wait(self._sleep_s())
                 self._wake.clear()
         finally:
             self.shutdown()
         return 0
+
+    def _sleep_s(self) -> float:
+        """Until the next tick: TICK_S, or sooner when the watchdog's ping falls due before it
+        (a tick on a fixed 0.25 s beat sent pings up to a quarter second late, 0.5-0.75 s apart,
+        which left a stall of the loop little room under WatchdogSec)."""
+        due = self.notifier.watchdog_wait_s()
+        if due is None or not self._healthy:  # an unhealthy daemon sends no ping to wake for
+            return TICK_S
+        return min(TICK_S, due + 0.005)
 
     def _install_signals(self) -> None:
         if threading.current_thread() is not threading.main_thread():
@@ -358,6 +369,7 @@ class Supervisor:
         self._note_cameras()
         self._note_recording()
         healthy, summary = self.health()
+        self._healthy = healthy
         if not self._ready_sent:
             streaming = all(s.ever_streamed.is_set() for s in self.captures.values())
             if streaming or time.monotonic() - self._started_mono > READY_GRACE_S:

@@ -32,6 +32,8 @@ def test_ready_status_watchdog_stopping_arrive(tmp_path: Path, abstract: bool) -
     assert n.watchdog(now=100.0)
     assert srv.recv(4096) == b"WATCHDOG=1"
     assert not n.watchdog_due(now=101.0) and n.watchdog_due(now=102.0)
+    # the loop wakes when the next ping falls due, never later
+    assert n.watchdog_wait_s(now=101.25) == pytest.approx(0.75) and n.watchdog_wait_s(now=103.0) == 0.0
     assert n.reloading()
     msg = srv.recv(4096).decode()
     assert msg.startswith("RELOADING=1\nMONOTONIC_USEC=") and int(msg.rsplit("=", 1)[1]) > 0
@@ -44,7 +46,7 @@ def test_ready_status_watchdog_stopping_arrive(tmp_path: Path, abstract: bool) -
 def test_without_notify_socket_everything_is_a_no_op() -> None:
     n = Notifier(address="", watchdog_usec="", watchdog_pid="")
     assert not n.enabled and not n.ready() and not n.watchdog() and n.watchdog_interval_s is None
-    assert not n.watchdog_due()
+    assert not n.watchdog_due() and n.watchdog_wait_s() is None
 
 
 def test_watchdog_for_another_pid_is_ignored() -> None:
