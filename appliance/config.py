@@ -158,10 +158,9 @@ class AnalysisConfig:
     line_moved_mm: float = _f(5.0, "after each call, check that the painted line lies where the calibration puts it; "
                               "a camera whose line is farther off than this is announced as moved (0 = no check)",
                               minimum=0.0, maximum=500.0)
-    # Off by default: with it on, the daemon's supervisor loop was seen to miss a watchdog tick
-    # (a 1.04 s gap against 0.5 s) in 2 of 8 runs of the READY/watchdog e2e test, even with no
-    # calibrated camera to check; the cause is not found yet (issue 7's note).
-    line_check_every_s: float = _f(0.0, "between calls, check the line on the live recording this often (and soon "
+    # It decodes only the last seconds' keyframes (5 frames a camera), and a trigger stops it
+    # between cameras: a press waits for at most one camera's few frames.
+    line_check_every_s: float = _f(600.0, "between calls, check the line on the live recording this often (and soon "
                                    "after start), so a camera knocked meanwhile is said before the next call "
                                    "(0 = only after calls)", minimum=0.0, maximum=86400.0)
 

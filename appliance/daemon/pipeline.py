@@ -263,12 +263,13 @@ def run_job(job: AnalysisJob, cfg: Config) -> Iterator[dict[str, Any]]:
 
 
 IDLE_CHECK_WINDOW_S = 2.5  # of recording the idle line check looks at: players walk out of its median
+IDLE_CHECK_KEYFRAMES = 5  # its frames: the window grows to hold this many at a longer recording.gop_s
 IDLE_CHECK_LAG_S = 1.0  # behind the live edge, so the window is on disk
 
 
 def check_recorded_lines(cfg: Config, stop: Callable[[], bool] = lambda: False) -> dict[str, Any] | None:
-    """The "line_check" message of the live recording between calls (no call id): each calibrated
-    camera's last IDLE_CHECK_WINDOW_S, as check_lines looks at a call's window. `stop()` true
+    """The "line_check" message of the live recording between calls (no call id): the keyframes of
+    each calibrated camera's last IDLE_CHECK_WINDOW_S, as check_lines looks at a call's window. `stop()` true
     before a camera: the rest wait for the next time (a trigger came in). None: nothing to check."""
     from appliance.analysis.line_check import check_line
     from appliance.errors import CourtsideError
@@ -281,9 +282,13 @@ def check_recorded_lines(cfg: Config, stop: Callable[[], bool] = lambda: False) 
         if not cam.calibration or stop():
             continue
         t_to = monotonic_ns() - int(IDLE_CHECK_LAG_S * 1e9)
+        span_s = max(IDLE_CHECK_WINDOW_S, IDLE_CHECK_KEYFRAMES * cfg.recording.gop_s)
         try:
             cal = _calibration(cam)
-            frames = [d.gray for d in iter_extract(cfg.recording.dir, cam.name, t_to - int(IDLE_CHECK_WINDOW_S * 1e9), t_to)]
+            # the window's keyframes (one per recording.gop_s) are the frames the check takes the
+            # median of: decoding the ~120 frames between them cost ~0.5 s of CPU a 720p camera
+            frames = [d.gray for d in iter_extract(cfg.recording.dir, cam.name, t_to - int(span_s * 1e9), t_to,
+                                                   keyframes_only=True)]
             cal.check_image_size(frames[0].shape[1], frames[0].shape[0])
             cams[cam.name] = check_line(cal, frames, cfg.court.line_width_mm).to_json()
         except CourtsideError as exc:  # nothing recorded yet, a calibration that cannot be used (said elsewhere)

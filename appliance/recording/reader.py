@@ -157,11 +157,14 @@ def extract(
 
 
 def iter_extract(
-    recordings_dir: str | os.PathLike[str], camera_name: str, t_from_ns: int, t_to_ns: int, *, by_wall: bool = False
+    recordings_dir: str | os.PathLike[str], camera_name: str, t_from_ns: int, t_to_ns: int, *, by_wall: bool = False,
+    keyframes_only: bool = False,
 ) -> Iterator[DecodedFrame]:
     """`extract` as a generator: each frame as soon as it is decoded, so a consumer can start on
     the first frames of a window while the rest decode. The segments stay held (the ring cannot
-    delete them) until the generator is exhausted or closed."""
+    delete them) until the generator is exhausted or closed. `keyframes_only`: the window's
+    keyframes alone (one per `gop_s`), each decoded on its own, for a look at the scene that needs
+    a few frames spread over time and not the motion between them (the line check)."""
     parts = plan_window(recordings_dir, camera_name, t_from_ns, t_to_ns, by_wall=by_wall)
     n = 0
     with ExitStack() as stack:
@@ -170,7 +173,7 @@ def iter_extract(
             if fd is None:
                 continue
             try:
-                for frame in _decode_part(part, fd):
+                for frame in _decode_part(part, fd, keyframes_only):
                     n += 1
                     yield frame
             except (av.error.FFmpegError, OSError, ValueError) as exc:
@@ -238,18 +241,21 @@ def _access_units(part: WindowPart, fd: int) -> Iterator[AccessUnit]:
         yield from access_units(data, video_pid)
 
 
-def _decode_part(part: WindowPart, fd: int) -> Iterator[DecodedFrame]:
+def _decode_part(part: WindowPart, fd: int, keyframes_only: bool = False) -> Iterator[DecodedFrame]:
     clipped = clip_to_file(part, fd)
     if clipped is None:
         return
     part = clipped
     recs = part.index.records
     by_pts = {int(p): i for i, p in enumerate(recs["pts"][part.first : part.stop], start=part.first)}
+    key_pts = {int(p) for p in recs["pts"][part.index.keyframes]} if keyframes_only else None
     ctx = av.CodecContext.create("h264", "r")
     ctx.thread_type = DECODE_THREADS
     for unit in itertools.chain(_access_units(part, fd), [None]):  # None flushes what threads hold
         if unit is None:
             packet = None
+        elif key_pts is not None and unit.pts not in key_pts:
+            continue  # a keyframe (IDR, headers repeated) decodes without the frames between
         else:
             packet = av.Packet(unit.data)
             packet.pts = unit.pts

@@ -76,10 +76,11 @@ def toml_text(data: dict[str, Any]) -> str:
 
 def sim_config(tmp: Path, epoch_ns: int, *, cameras: tuple[str, ...] = ("a", "b"), button: str = "",
                console: str = "", period_s: float = 2.5, before_s: float = 1.0, after_s: float = 0.3,
-               replay: bool = True, knock_deg: dict[str, float] | None = None, line_check_every_s: float = 0.0,
+               replay: bool = True, knock_deg: dict[str, float] | None = None, line_check_every_s: float | None = None,
                ) -> dict[str, Any]:
     """`knock_deg`: cameras whose mount was knocked (degrees) after their calibration;
-    `line_check_every_s`: the line check between calls (analysis.line_check_every_s)."""
+    `line_check_every_s`: the line check between calls (analysis.line_check_every_s; None: the
+    product's default)."""
     knock_deg = knock_deg or {}
     return {
         "cameras": [{"name": n, "driver": "mock", "width": SIM_SIZE[0], "height": SIM_SIZE[1], "fps": 50.0,
@@ -90,7 +91,8 @@ def sim_config(tmp: Path, epoch_ns: int, *, cameras: tuple[str, ...] = ("a", "b"
         "recording": {"dir": str(tmp / "rec"), "segment_s": 30.0, "preset": "ultrafast"},
         "trigger": {"port": button, "before_s": before_s, "after_s": after_s},
         "console": {"port": console},
-        "analysis": {"max_queue": 16, "line_check_every_s": line_check_every_s},
+        "analysis": {"max_queue": 16,
+                     **({} if line_check_every_s is None else {"line_check_every_s": line_check_every_s})},
         "outputs": {"dir": str(tmp / "out"), "replay": replay, "replay_width": 320, "replay_height": 180,
                     "replay_fps": 25.0},
         "daemon": {"socket": str(tmp / "d.sock"), "watchdog_no_frames_s": 1.0, "reopen_backoff_max_s": 1.0},

@@ -122,7 +122,8 @@ def test_ready_status_and_watchdog_only_while_healthy(tmp_path: Path) -> None:
         pings = [t for t, m in healthy if m == "WATCHDOG=1"]
         # WATCHDOG_USEC = 1 s → a ping every 0.5 s (the loop ticks at 4 Hz).
         assert 4 <= len(pings) <= 8, pings
-        assert max(b - a for a, b in zip(pings, pings[1:])) < 0.9
+        # the loop wakes for each ping (Supervisor._sleep_s): 0.5 s apart, however its ticks fall
+        assert max(b - a for a, b in zip(pings, pings[1:])) < 0.9, [round(b - a, 3) for a, b in zip(pings, pings[1:])]
         # A dead capture thread is a part that no longer works: no more pings, STATUS says why.
         t_dead = time.monotonic()
         d.sup.captures["a"]._stop.set()
@@ -130,12 +131,12 @@ def test_ready_status_and_watchdog_only_while_healthy(tmp_path: Path) -> None:
         t1 = time.monotonic() + 0.3
         time.sleep(2.0)
         later = [m for t, m in got if t >= t1]
-        assert "WATCHDOG=1" not in later
+        assert "WATCHDOG=1" not in later, later
         assert any(m.startswith("STATUS=UNHEALTHY") and "a capture thread dead" in m
-                   for t, m in got if t >= t_dead)
+                   for t, m in got if t >= t_dead), [m for t, m in got if t >= t_dead]
     stop.set()
     listener.join(2)
-    assert got[-1][1] == "STOPPING=1"
+    assert got[-1][1] == "STOPPING=1", got[-3:]
     mgr.close()
 
 

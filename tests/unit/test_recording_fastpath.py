@@ -223,3 +223,16 @@ def test_iter_extract_yields_early_and_holds_the_segment_until_closed(recorded):
         os.close(fd)
     with pytest.raises(NoRecording):
         next(iter_extract(d, "cam0", src.t_ns(1000), src.t_ns(1001)))
+
+
+def test_keyframes_only_decodes_each_keyframe_alone_and_like_the_full_decode(recorded):
+    from appliance.recording.reader import iter_extract
+
+    d, src = recorded
+    full = {f.record.seq: f for f in iter_extract(d, "cam0", src.t_ns(130), src.t_ns(260))}
+    keys = list(iter_extract(d, "cam0", src.t_ns(130), src.t_ns(260), keyframes_only=True))
+    # one a gop (0.5 s at 50 fps: every 25th frame), across the segments the window spans, none before it
+    assert [f.record.seq for f in keys] == [150, 175, 200, 225, 250]
+    assert all(f.record.keyframe for f in keys)
+    for f in keys:  # the same picture as in the full decode: a keyframe needs nothing before it
+        assert np.array_equal(f.gray, full[f.record.seq].gray)
