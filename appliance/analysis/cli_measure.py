@@ -26,6 +26,7 @@ from typing import Any, Callable, Sequence
 
 import numpy as np
 
+from appliance.config import AnalysisConfig
 from appliance.errors import EXIT_OK, UsageError
 from appliance.log import log_event
 
@@ -58,6 +59,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--line-touch", choices=("in", "out"))
     parser.add_argument("--method", choices=("ballistic", "begira2d"))
     parser.add_argument("--model", help="ONNX ball detector (default: the shipped one)")
+    parser.add_argument("--no-refine", action="store_true", help="leave the detector's centres unrefined "
+                        "(as analysis.refine_track = false)")
+    parser.add_argument("--no-joint-fit", action="store_true", help="several clips: average the cameras' own calls "
+                        "instead of fitting one flight to them all (as analysis.joint_fit = false)")
+    parser.add_argument("--camera-sync-ms", type=float, help="several clips: how far apart the cameras' frame "
+                        "clocks may be in the joint fit (default: analysis.camera_sync_ms, else 1.0)")
     parser.add_argument("--exposure-us", help="shutter of the clip's frames when it has no .idx beside it "
                         "(1/500, 2000us, 2ms)")
     parser.add_argument("--camera", help="the configured camera that shot the clip (its exposure_us is used "
@@ -183,12 +190,16 @@ def run(args: argparse.Namespace) -> int:
                          hint="measure clips cut by courtside clip (their .idx has the exposure), or pass --exposure-us")
     if len(set(args.clip)) != len(args.clip):
         raise UsageError("the same clip is given twice", hint="give each camera's clip once")
+    if args.camera_sync_ms is not None and not 0.01 <= args.camera_sync_ms <= 20.0:
+        raise UsageError(f"--camera-sync-ms {args.camera_sync_ms:g}: allowed 0.01 to 20 ms",
+                         hint="give how far apart the cameras' frame clocks may be, as analysis.camera_sync_ms")
     cals = [load_calibration(c) for c in args.calibration]
     if args.camera and cfg is None:
         raise UsageError("--camera needs a configuration", hint="pass --config FILE, or --exposure-us")
     exposures = [exposure_source(c, args.exposure_us, cfg, args.camera) for c in args.clip]
-    if cfg is not None and not cfg.analysis.refine_track:
-        exposures = [ExposureSource("off", None, notes=["track refinement off (analysis.refine_track = false)"])] * len(args.clip)
+    if args.no_refine or (cfg is not None and not cfg.analysis.refine_track):
+        why = "--no-refine" if args.no_refine else "analysis.refine_track = false"
+        exposures = [ExposureSource("off", None, notes=[f"track refinement off ({why})"])] * len(args.clip)
     fit_processes = cfg.analysis.fit_processes if cfg else 0
     pool = None
     if fit_processes != 1 and any(e.value is not None for e in exposures):
@@ -267,11 +278,12 @@ def _run_several(args: argparse.Namespace, cfg: Any, court: Any, measured: list[
     else:
         notes.append("the clips' frame times cannot be put on one clock (each needs the .idx courtside clip writes "
                      "beside it, all of one boot): their calls are averaged, not fitted as one flight")
-    joint_on = same_clock and (cfg is None or cfg.analysis.joint_fit)
+    joint_on = same_clock and not args.no_joint_fit and (cfg is None or cfg.analysis.joint_fit)
+    sync_ms = (args.camera_sync_ms if args.camera_sync_ms is not None else cfg.analysis.camera_sync_ms if cfg
+               else AnalysisConfig.camera_sync_ms)
     fused, joint, refused = call_cameras([CameraBounce(n, m, cal) for n, (m, _), cal in zip(names, measured, cals)],
                                          court.line_width_mm, court.contact_radius_mm, court.line_touch,
-                                         court.ball_diameter_mm / 2.0,
-                                         (cfg.analysis.camera_sync_ms if cfg else 1.0) * 1e-3 if joint_on else None)
+                                         court.ball_diameter_mm / 2.0, sync_ms * 1e-3 if joint_on else None)
     # the report and the replay: the most certain clip's frames, with the call as made
     shown = shown_camera([m for m, _ in measured])
     if shown is None:  # no clip found a bounce: the first one's frames

@@ -213,6 +213,8 @@ def test_measure_takes_the_exposure_from_the_index_option_or_config_and_says_whe
     doc = _measure_json(setup, capsys, "--config", str(setup / "off.toml"), "--exposure-us", "2ms")
     assert doc["exposure"]["refined"] is False and "refine" not in doc["timings_ms"]
     assert any("refine_track = false" in n for n in doc["notes"])
+    doc = _measure_json(setup, capsys, "--no-refine", "--exposure-us", "2ms")  # the same from the command line
+    assert doc["exposure"]["refined"] is False and any("--no-refine" in n for n in doc["notes"])
     # the index beside the clip wins over both
     _write_idx(setup / "clip.idx", 24, [800.0] * 24, 90_000)
     doc = _measure_json(setup, capsys, "--exposure-us", "2ms", "--config", str(setup / "c.toml"))
@@ -244,6 +246,13 @@ def test_two_cameras_clips_are_called_together_as_the_daemon_calls_them(setup, c
     assert main([args[0], args[1], str(setup / "late.ts")] + args[3:] + ["--json"]) == 0
     late = json.loads(capsys.readouterr().out)
     assert late["joint"] is False and "clock" in late["joint_refused"] and late["bounce"]["method"] == "average"
+    # ... which a wider allowance (a daemon's analysis.camera_sync_ms, given by its command) fits jointly
+    assert main([args[0], args[1], str(setup / "late.ts")] + args[3:] + ["--json", "--camera-sync-ms", "10"]) == 0
+    assert json.loads(capsys.readouterr().out)["joint"] is True
+    assert main(args + ["--json", "--no-joint-fit"]) == 0  # analysis.joint_fit = false: the averaged call
+    off = json.loads(capsys.readouterr().out)
+    assert off["joint"] is False and off["bounce"]["method"] == "average"
+    assert main(args + ["--camera-sync-ms", "0"]) == 2 and "0.01 to 20 ms" in capsys.readouterr().err
     # clips without their .idx: no common clock, so averaged, saying so
     _clip(setup / "bare.ts", shot, eye=OTHER_END, phase=0.71)
     assert main([args[0], args[1], str(setup / "bare.ts")] + args[3:] + ["--json"]) == 0

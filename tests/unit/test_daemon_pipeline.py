@@ -162,6 +162,28 @@ def test_a_calls_window_is_kept_with_its_calibration_and_the_command_that_measur
     args = build_parser("measure").parse_args(shlex.split(msg["measure"])[1:])
     assert args.clip == [str(out / "000012_a.ts")] and args.calibration == [str(out / "000012_a.calibration.json")]
     assert (args.line_touch, args.contact_radius_mm, args.method, args.press_ns) == ("out", 10.0, "ballistic", press)
+    # the defaults need no flag; the analysis settings that change a call are given where they differ
+    assert not (args.no_refine or args.no_joint_fit) and args.model is None and args.camera_sync_ms is None
+
+
+def test_the_measure_command_carries_the_analysis_settings_that_change_a_call() -> None:
+    import shlex
+
+    from appliance.cli import build_parser
+    from appliance.config import parse_config
+    from appliance.daemon.commands import measure_command
+
+    def parsed(analysis: dict[str, Any], clips: list[str]) -> Any:
+        cfg = parse_config({"cameras": [{"name": "a", "driver": "mock"}], "analysis": analysis})
+        cmd = measure_command(cfg, clips, ["/c/" + c + ".json" for c in clips], 5)
+        return build_parser("measure").parse_args(shlex.split(cmd)[1:])
+
+    args = parsed({"model": "/opt/ball v2.onnx", "refine_track": False, "camera_sync_ms": 3.0}, ["a.ts", "b.ts"])
+    assert (args.model, args.no_refine, args.no_joint_fit, args.camera_sync_ms) == ("/opt/ball v2.onnx", True, False, 3.0)
+    args = parsed({"joint_fit": False, "camera_sync_ms": 3.0}, ["a.ts", "b.ts"])
+    assert args.no_joint_fit and args.camera_sync_ms is None  # no joint fit: no allowance to give
+    args = parsed({"joint_fit": False, "camera_sync_ms": 3.0}, ["a.ts"])  # one camera: nothing to fit jointly
+    assert not args.no_joint_fit and args.camera_sync_ms is None
 
 
 def test_a_window_is_not_kept_when_the_config_says_so(monkeypatch, tmp_path: Path) -> None:
