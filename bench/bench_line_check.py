@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import copy
 import dataclasses
+import resource
 import time
 
 import numpy as np
@@ -26,6 +27,65 @@ def _exact(cal, cam):
     out = copy.copy(cal)
     out.K, out.dist, out.rvec, out.tvec = cam.K.copy(), cam.dist.copy(), cam.rvec.copy(), cam.tvec.copy()
     return out
+
+
+def _cpu_s() -> float:
+    r = resource.getrusage(resource.RUSAGE_SELF)
+    return r.ru_utime + r.ru_stime
+
+
+def _idle_check() -> None:
+    """The check between calls (pipeline.check_recorded_lines) on a 720p recording at the recorder's
+    defaults: the window's keyframes only, against every frame of it decoded (the baseline: what
+    the check decoded before) and the check on the same frames before encoding."""
+    import tempfile
+
+    from appliance.analysis.line_check import check_line
+    from appliance.config import RecordingConfig
+    from appliance.daemon.pipeline import IDLE_CHECK_WINDOW_S
+    from appliance.recording.reader import iter_extract
+    from appliance.recording.recorder import Recorder
+    from appliance.recording.synthetic import SyntheticFrame, make_config
+    from bench.accuracy import SEEN_S, calibrate_case
+    from hw_mocks.presets import make_world
+    from hw_mocks.render import render_frames
+
+    fps, n = 50.0, 175  # 3.5 s recorded; the check looks at its last IDLE_CHECK_WINDOW_S
+    cost: dict[bool, list[tuple[float, float, int]]] = {False: [], True: []}
+    print(f"the check between calls on a 720p50 recording (recorder's defaults), its last {IDLE_CHECK_WINDOW_S:g} s:")
+    for seed in SEEDS[:3]:
+        world = make_world("begira", seed, players=int(seed % 2), seen_s=SEEN_S)
+        cal = calibrate_case(world, np.random.default_rng(seed))
+        t0 = world.bounces()[0].t_ns - 2_000_000_000
+        ts = [t0 + int(i * 1e9 / fps) for i in range(n)]
+        frames = render_frames(world, ts)[0]
+        w, h = world.config.camera.width, world.config.camera.height
+        with tempfile.TemporaryDirectory() as d:
+            defaults = RecordingConfig()
+            rec = Recorder("a", make_config(d, crf=defaults.crf, preset=defaults.preset, tune=defaults.tune,
+                                            gop_s=defaults.gop_s, segment_s=60.0), w, h, fps)
+            rec.start()
+            for i, (t, f) in enumerate(zip(ts, frames)):
+                while rec.stats().queue_depth >= rec.stats().queue_capacity - 4:
+                    time.sleep(0.002)
+                rec.submit(SyntheticFrame(f, i, t))
+            rec.close()
+            t_to = ts[-1]
+            t_from = t_to - int(IDLE_CHECK_WINDOW_S * 1e9)
+            row = f"  seed {seed}:"
+            for keys in (False, True):
+                c0, w0 = _cpu_s(), time.perf_counter()
+                got = [x.gray for x in iter_extract(d, "a", t_from, t_to, keyframes_only=keys)]
+                lc = check_line(cal, got, world.config.line_width_mm)
+                cost[keys].append(((time.perf_counter() - w0) * 1e3, (_cpu_s() - c0) * 1e3, len(got)))
+                row += f" {'keyframes' if keys else 'all frames'} {lc.offset_mm:+.2f} mm ({len(got)} decoded),"
+            raw = check_line(cal, [f for t, f in zip(ts, frames) if t >= t_from], world.config.line_width_mm)
+            print(row + f" before encoding {raw.offset_mm:+.2f} mm")
+    for keys, name in ((False, "every frame decoded (baseline)"), (True, "keyframes only (the daemon)")):
+        wall, cpu, k = (np.median([c[i] for c in cost[keys]]) for i in range(3))
+        print(f"  {name}: {k:.0f} frames, {wall:.0f} ms wall, {cpu:.0f} ms CPU (median)")
+    ratio = np.median([c[1] for c in cost[False]]) / max(np.median([c[1] for c in cost[True]]), 1e-9)
+    print(f"  ratio of CPU, baseline / keyframes: {ratio:.1f}")
 
 
 def main() -> int:
@@ -71,6 +131,8 @@ def main() -> int:
         print(f"  tilt ±{deg:g}°: moves the line by {d.mean():.1f} mm (min {d.min():.1f}); "
               f"said as moved (beyond {LIMIT_MM:g} mm) in {sum(flagged[deg])}/{len(d)}")
     print(f"  one check (5 frames, 720p): median {np.median(ms):.1f} ms")
+
+    _idle_check()
 
     from appliance.config import parse_config
     from appliance.daemon.sim import sim_world, write_sim_calibration

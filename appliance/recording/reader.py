@@ -220,19 +220,24 @@ def read_span(fd: int, start: int, end: int) -> bytes:
     return data
 
 
-def _chunks(part: WindowPart, n: int = CHUNK_FRAMES) -> Iterator[tuple[int, int]]:
-    """Byte ranges of runs of up to n records from the keyframe: records end where the next begins."""
+def _chunks(part: WindowPart, n: int = CHUNK_FRAMES, keyframes_only: bool = False) -> Iterator[tuple[int, int]]:
+    """Byte ranges of runs of up to n records from the keyframe: records end where the next begins.
+    `keyframes_only`: each keyframe's own record, the bytes between them unread."""
     recs = part.index.records
+    if keyframes_only:
+        for k in part.index.keyframes[(part.index.keyframes >= part.first) & (part.index.keyframes < part.stop)]:
+            yield int(recs["offset"][k]), int(recs["offset"][k]) + int(recs["nbytes"][k])
+        return
     for a in range(part.first, part.stop, n):
         b = min(a + n, part.stop) - 1
         yield int(recs["offset"][a]), int(recs["offset"][b]) + int(recs["nbytes"][b])
 
 
-def _access_units(part: WindowPart, fd: int) -> Iterator[AccessUnit]:
+def _access_units(part: WindowPart, fd: int, keyframes_only: bool = False) -> Iterator[AccessUnit]:
     """The window's frames read and split a few at a time: the first frame is decoded before the
     rest of a long window is even read."""
     video_pid = None
-    for start, end in _chunks(part):
+    for start, end in _chunks(part, keyframes_only=keyframes_only):
         data = read_span(fd, start, end)
         if video_pid is None:  # PAT/PMT lead the keyframe the part starts at
             video_pid = find_pids(packets(data))[1]
@@ -248,14 +253,12 @@ def _decode_part(part: WindowPart, fd: int, keyframes_only: bool = False) -> Ite
     part = clipped
     recs = part.index.records
     by_pts = {int(p): i for i, p in enumerate(recs["pts"][part.first : part.stop], start=part.first)}
-    key_pts = {int(p) for p in recs["pts"][part.index.keyframes]} if keyframes_only else None
     ctx = av.CodecContext.create("h264", "r")
     ctx.thread_type = DECODE_THREADS
-    for unit in itertools.chain(_access_units(part, fd), [None]):  # None flushes what threads hold
+    # keyframes_only: a keyframe (IDR, its headers repeated) decodes without the frames between
+    for unit in itertools.chain(_access_units(part, fd, keyframes_only), [None]):  # None flushes what threads hold
         if unit is None:
             packet = None
-        elif key_pts is not None and unit.pts not in key_pts:
-            continue  # a keyframe (IDR, headers repeated) decodes without the frames between
         else:
             packet = av.Packet(unit.data)
             packet.pts = unit.pts
