@@ -3,7 +3,8 @@
 A real `courtside run` on the demo config (two mock cameras at 640x360 50 fps, the virtual button
 box and the console on ptys). For each of N shots of the rally: press the button 0.3 s after the
 bounce and time press -> the verdict line on the console (what the operator waits for). It
-includes the wait for the after_s part of the window to be recorded, by design.
+includes the wait for the after_s part of the window to be recorded, by design (the daemon decodes
+and detects what is recorded of the window meanwhile).
 
 Baselines measured in the same run, on this machine:
 - analysis alone: the same recorded windows extracted and measured in this process (the reader,
@@ -109,7 +110,8 @@ def main(argv: list[str] | None = None) -> int:
           f"(analysis process: median {statistics.median(worker_ms) / 1000:.2f} s)")
     print(f"  baseline, analysis alone in one process (cameras in turn, fits in-process): median {statistics.median(alone):.2f} s; "
           f"ratio {statistics.median(lat_s) / statistics.median(alone):.2f} "
-          f"(the daemon adds the after_s wait of {cfg.trigger.after_s:g} s, the queue and the console)")
+          f"(the daemon adds what of the after_s wait ({cfg.trigger.after_s:g} s) its decoding does not cover, "
+          "the queue and the console)")
     drops = sum(c["frames_dropped"] for c in st["cameras"])
     print(f"  frames dropped by capture meanwhile: {drops}")
     if replays:

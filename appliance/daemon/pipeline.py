@@ -100,16 +100,16 @@ def warm_up(cfg: Config) -> None:
 def _measure_camera(cfg: Config, cam: CameraConfig, job: AnalysisJob, detector: Callable[[], Any]) -> dict[str, Any]:
     from appliance.analysis.measure import CourtGeometry
     from appliance.analysis.streaming import detect_while_decoding
-    from appliance.recording.reader import iter_extract, wait_until_recorded
+    from appliance.recording.reader import FollowState, follow_extract
 
     timings: dict[str, float] = {}
     t0 = time.perf_counter()
     t_from, t_to = job.window_ns
-    recorded = wait_until_recorded(cfg.recording.dir, cam.name, t_to, job.after_s + RECORD_WAIT_EXTRA_S)
-    timings["wait_recorded"] = (time.perf_counter() - t0) * 1e3
-    # The window's frames are detected while they decode (the detection is the same either way).
+    # The window's frames are detected while they decode (the detection is the same either way),
+    # from the press on: what is recorded of the window decodes while its "after" part records.
     # Without a calibration nothing is measured: the frames are only counted.
-    frames_in = iter_extract(cfg.recording.dir, cam.name, t_from, t_to)
+    follow = FollowState()
+    frames_in = follow_extract(cfg.recording.dir, cam.name, t_from, t_to, job.after_s + RECORD_WAIT_EXTRA_S, follow)
     if cam.calibration:
         cal = _calibration(cam)
         decoded, detections = detect_while_decoding(frames_in, detector(), lambda d: d.gray, timings, "extract",
@@ -118,6 +118,8 @@ def _measure_camera(cfg: Config, cam: CameraConfig, job: AnalysisJob, detector: 
         t1 = time.perf_counter()
         decoded, detections = list(frames_in), []
         timings["extract"] = (time.perf_counter() - t1) * 1e3
+    timings["wait_recorded"] = follow.waited_ms  # overlapped with the decoding of what was there
+    recorded = follow.complete
     frames = [d.gray for d in decoded]
     t_ns = [int(d.record.t_ns) for d in decoded]
     # Each frame's own shutter, as the index recorded it (a console `shutter` applies mid-window):

@@ -297,19 +297,70 @@ def latest_record(
     return None
 
 
+@dataclass
+class FollowState:
+    """What follow_extract found, for the caller once it is done."""
+
+    complete: bool = False  # a frame at or past the window's end was recorded in time
+    waited_ms: float = 0.0  # spent waiting for the recording to reach the window's end
+
+
+def follow_extract(
+    recordings_dir: str | os.PathLike[str], camera_name: str, t_from_ns: int, t_to_ns: int, timeout_s: float,
+    state: FollowState | None = None,
+) -> Iterator[DecodedFrame]:
+    """`iter_extract` of a window whose end may not be recorded yet (a trigger's "after" part): the
+    frames recorded so far come at once, so their decoding (and what consumes them) runs while the
+    rest is recorded; then, once a frame at t_to_ns is indexed (or timeout_s has passed), the rest
+    of the window. The second pass decodes from the keyframe before its first new frame, so up to
+    one GOP is decoded twice and not yielded again: each frame comes once, in order. `state` says
+    whether the window was recorded to its end and how long the wait took."""
+    state = state if state is not None else FollowState()
+    deadline = time.monotonic() + timeout_s
+    cam = camera_dir(recordings_dir, camera_name)
+    last: int | None = None
+    missing: NoRecording | None = None
+    for second in (False, True):
+        if not second:
+            state.complete = _recorded_to(cam, t_to_ns)
+        elif not state.complete:
+            t0 = time.perf_counter()
+            state.complete = wait_until_recorded(recordings_dir, camera_name, t_to_ns, max(0.0, deadline - time.monotonic()))
+            state.waited_ms = (time.perf_counter() - t0) * 1e3
+        start = t_from_ns if last is None else last + 1
+        if start > t_to_ns:
+            break
+        try:
+            for frame in iter_extract(recordings_dir, camera_name, start, t_to_ns):
+                last = int(frame.record.t_ns)
+                yield frame
+        except NoRecording as exc:  # nothing (new) recorded in the window: the camera may be down
+            missing = exc
+        if second or state.complete:
+            break
+    if last is None and missing is not None:
+        raise missing
+
+
+def _recorded_to(cam: Path, t_ns: int) -> bool:
+    """Whether a frame with sensor time ≥ t_ns is indexed now."""
+    segs = list_segments(cam)
+    if not segs:
+        return False
+    try:
+        rec = read_last_record(segs[-1].idx)
+    except OSError:
+        return False
+    return rec is not None and rec.t_ns >= t_ns
+
+
 def wait_until_recorded(recordings_dir: str | os.PathLike[str], camera: str, t_ns: int, timeout_s: float) -> bool:
     """Block until a frame with sensor time ≥ t_ns is indexed (True), or the timeout passes (False)."""
     deadline = time.monotonic() + timeout_s
     cam = camera_dir(recordings_dir, camera)
     while True:
-        segs = list_segments(cam)
-        if segs:
-            try:
-                rec = read_last_record(segs[-1].idx)
-            except OSError:
-                rec = None
-            if rec is not None and rec.t_ns >= t_ns:
-                return True
+        if _recorded_to(cam, t_ns):
+            return True
         if time.monotonic() >= deadline:
             return False
         time.sleep(0.005)

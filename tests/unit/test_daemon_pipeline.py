@@ -46,8 +46,7 @@ def test_each_frame_is_measured_with_its_own_exposure(monkeypatch, tmp_path: Pat
         seen.update(exposure_us=exposure_us, t_ns=list(t_ns), n=len(dets), frames=frames)
         return measure.Measurement(verdict="NO_BOUNCE", bounce=None, reason="no_ball", timings_ms=timings)
 
-    monkeypatch.setattr(reader, "wait_until_recorded", lambda *a, **k: True)
-    monkeypatch.setattr(reader, "iter_extract", lambda *a, **k: iter(_decoded(exposures)))
+    monkeypatch.setattr(reader, "follow_extract", lambda *a, **k: iter(_decoded(exposures)))
     monkeypatch.setattr(measure, "measure_detections", fake_measure_detections)
     monkeypatch.setattr(pipeline, "_calibration", lambda cam: _Cal())
     cam = CameraConfig(name="a", driver="mock", calibration=str(tmp_path / "calib.json"))

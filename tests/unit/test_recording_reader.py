@@ -15,7 +15,7 @@ from appliance.cli import main as cli_main
 from appliance.recording.clip import write_clip
 from appliance.recording.errors import NoRecording
 from appliance.recording.index import read_index
-from appliance.recording.reader import extract, latest_record, wait_until_recorded
+from appliance.recording.reader import FollowState, extract, follow_extract, latest_record, wait_until_recorded
 from appliance.recording.recorder import Recorder
 from appliance.recording.segments import list_segments
 from appliance.recording.synthetic import SyntheticSource, make_config, record_frames, record_synthetic
@@ -143,5 +143,38 @@ def test_wait_until_recorded_sees_the_live_index(tmp_path):
         assert latest_record(tmp_path, "cam1").t_ns >= t(30)
         feeder.join()
         assert not wait_until_recorded(tmp_path, "cam1", t(1000), 0.1)
+    finally:
+        rec.close()
+
+
+def test_follow_extract_gives_what_is_recorded_at_once_and_the_rest_as_it_is_recorded(tmp_path):
+    """A trigger's window whose "after" part is still being recorded: the frames already there
+    come before the end is recorded, then the rest; every frame once, in order."""
+    src = SyntheticSource(320, 180, FPS, seed=5, t0_ns=T0)
+    rec = Recorder("cam1", make_config(tmp_path), 320, 180, FPS)
+    rec.start()
+    try:
+        record_frames(rec, src, range(0, 120))
+        assert wait_until_recorded(tmp_path, "cam1", t(119), 10.0)
+        state = FollowState()
+        gen = follow_extract(tmp_path, "cam1", t(70), t(160), 10.0, state)
+        early = [next(gen).record.seq for _ in range(40)]  # frames 70..109, while 120.. are not recorded yet
+        assert early == list(range(70, 110)) and not state.complete
+        feeder = threading.Thread(target=record_frames, args=(rec, src, range(120, 200)))
+        feeder.start()
+        rest = [f.record.seq for f in gen]
+        feeder.join()
+        assert early + rest == list(range(70, 161))  # across a segment's end (100 frames each), none twice
+        assert state.complete and state.waited_ms > 0
+        # a window already recorded: no wait, one pass
+        again = FollowState()
+        assert [f.record.seq for f in follow_extract(tmp_path, "cam1", t(150), t(180), 10.0, again)] == list(range(150, 181))
+        assert again.complete and again.waited_ms == 0.0
+        # the camera stopped before the window's end: what was recorded, and not complete
+        late = FollowState()
+        assert [f.record.seq for f in follow_extract(tmp_path, "cam1", t(190), t(260), 0.2, late)] == list(range(190, 200))
+        assert not late.complete
+        with pytest.raises(NoRecording):  # nothing of the window at all
+            list(follow_extract(tmp_path, "cam1", t(1000), t(1010), 0.05))
     finally:
         rec.close()
