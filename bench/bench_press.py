@@ -115,12 +115,14 @@ def main() -> int:
     print(f"press -> verdict, one 720p50 camera recording as it is pressed, window {BEFORE_S:g} s + {AFTER_S:g} s, "
           f"{TRIALS} presses each way (begira seed {seed}, truth {truth:+.1f} mm):")
     keys = ("wait_recorded", "extract", "detect", "refine", "fit", "report")
-    for follow, name in ((True, "decoding from the press (the daemon)"), (False, "baseline, the job after the window's end")):
+    ways = ((True, "decoding from the press (the daemon)"), (False, "baseline, the job after the window's end"))
+    for follow, name in ways:
         lat = [x[0] for x in got[follow]]
         stages = ", ".join(f"{k} {statistics.median(t.get(k, 0.0) for t in split[follow]):.0f}" for k in keys)
         print(f"  {name}: median {med[follow]:.2f} s, max {max(lat):.2f} s ({', '.join(f'{v:.2f}' for v in lat)}); "
               f"analysis ms, median: {stages}")
-    # each trial is a fresh recording: the encoder's threads make the bitstream, so the last digits, differ
+    # each trial is a fresh recording, and x264's threads do not make the same bitstream twice: the
+    # calls agree to a few hundredths of a mm, not to the last digit
     same = len(verdicts) == 1 and len(mm) == 2 * TRIALS and max(mm) - min(mm) < 1.0
     print(f"  ratio decoding from the press / baseline (median): {med[True] / med[False]:.2f}; the same call every "
           f"time: {'yes' if same else 'NO'} ({'/'.join(sorted(map(str, verdicts)))} {min(mm, default=float('nan')):+.2f}"

@@ -27,6 +27,7 @@ def measure_command(cfg: Config, clips: Sequence[str], calibrations: Sequence[st
             + (f" --model {shlex.quote(an.model)}" if an.model else "")
             + ("" if an.refine_track else " --no-refine")
             + (" --no-joint-fit" if several and not an.joint_fit else "")
-            + (f" --camera-sync-ms {an.camera_sync_ms:g}" if several and an.joint_fit and an.camera_sync_ms != AnalysisConfig.camera_sync_ms else "")
+            + (f" --camera-sync-ms {an.camera_sync_ms:g}"
+               if several and an.joint_fit and an.camera_sync_ms != AnalysisConfig.camera_sync_ms else "")
             + (f" --report {shlex.quote(str(report))}" if report else "")
             + (f" --replay {shlex.quote(str(replay))}" if replay else ""))

@@ -325,7 +325,8 @@ def follow_extract(
             state.complete = _recorded_to(cam, t_to_ns)
         elif not state.complete:
             t0 = time.perf_counter()
-            state.complete = wait_until_recorded(recordings_dir, camera_name, t_to_ns, max(0.0, deadline - time.monotonic()))
+            left_s = max(0.0, deadline - time.monotonic())
+            state.complete = wait_until_recorded(recordings_dir, camera_name, t_to_ns, left_s)
             state.waited_ms = (time.perf_counter() - t0) * 1e3
         start = t_from_ns if last is None else last + 1
         if start > t_to_ns:
