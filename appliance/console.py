@@ -174,6 +174,8 @@ def format_verdict(v: dict[str, Any]) -> str:
         if v.get(key):
             label = "cameras" if key == "camera" and "+" in str(v[key]) else key  # a call resting on several
             parts.append(f"{label} {v[key]}")
+    if isinstance(v.get("after_press_s"), (int, float)):
+        parts.append(f"({v['after_press_s']:.1f} s after the press)")
     return " ".join(p for p in parts if p)
 
 

@@ -137,4 +137,5 @@ class SupervisorBackend:
         by = v.get("called_by") or []
         return {"n": v["id"], "call": call, "distance_mm": float(v["distance_to_line_mm"]),
                 "interval_mm": list(v.get("ci95_mm") or [0.0, 0.0]),
-                "camera": "+".join(by) if len(by) > 1 else v.get("camera")}  # the cameras the call rests on
+                "camera": "+".join(by) if len(by) > 1 else v.get("camera"),  # the cameras the call rests on
+                "after_press_s": v.get("press_to_verdict_s")}

@@ -581,6 +581,8 @@ class Supervisor:
                 self._write_event(rec, {"kind": "verdict", **result, "cancelled": True})
                 return
             rec.state = "done"
+            if not rec.recovered:  # what the operator waited, from the press (the sensor clock is CLOCK_MONOTONIC)
+                result["press_to_verdict_s"] = round((monotonic_ns() - rec.t_ns) * 1e-9, 2)
             self._write_event(rec, {"kind": "verdict", **result})  # durable before it is announced
             # a call the events log could not take is still called, and the operator is told
             unsaved = "" if rec.event_written else f" (NOT SAVED: {self.events.path} could not be written; see the log)"

@@ -73,8 +73,10 @@ def describe(c: Call) -> list[str]:
     v = c.verdict or {}
     lines = [verdict_line(c.id, v) if v else f"#{c.id} not called yet (the daemon may still be measuring it)"]
     press = f"pressed {_when(c.wall_time)} ({c.source})"
-    if v.get("timings_ms", {}).get("trigger_to_verdict") is not None:
-        press += f", called {v['timings_ms']['trigger_to_verdict'] / 1e3:.1f} s later"
+    if v.get("press_to_verdict_s") is not None:  # the supervisor's clock: queue and process hop included
+        press += f", called {v['press_to_verdict_s']:.1f} s later"
+    elif v.get("timings_ms", {}).get("trigger_to_verdict") is not None:  # calls before 2026-12-18: the analysis alone
+        press += f", measured in {v['timings_ms']['trigger_to_verdict'] / 1e3:.1f} s"
     if v.get("recovered"):
         press += ", by the daemon's next start"
     lines.append("  " + press)

@@ -21,7 +21,7 @@ class FakeConsoleBackend:
         }
         self.verdicts: list[dict[str, Any]] = [
             {"n": 1, "call": "IN", "distance_mm": -31.0, "interval_mm": [-36.0, -26.0], "camera": "left"},
-            {"n": 2, "call": "OUT", "distance_mm": 12.0, "interval_mm": [8.0, 16.0], "camera": "left"},
+            {"n": 2, "call": "OUT", "distance_mm": 12.0, "interval_mm": [8.0, 16.0], "camera": "left", "after_press_s": 2.34},
         ]
         self.log = [f"ts=… level=warning msg=warning_{i}" for i in range(30)]
 

@@ -75,7 +75,7 @@ def test_arm_disarm_trigger_last_replay(session) -> None:
     assert "armed" in run(op, "arm") and backend.armed
     assert "disarmed" in run(op, "disarm") and not backend.armed
     assert "measuring (trigger #1)" in run(op, "trigger") and backend.triggers == 1
-    assert "#2 OUT by 12 mm [interval +8..+16 mm] camera left" in run(op, "last")
+    assert "#2 OUT by 12 mm [interval +8..+16 mm] camera left (2.3 s after the press)" in run(op, "last")
     assert "#1 IN by 31 mm" in run(op, "replay 1")
     assert "#2 OUT" in run(op, "replay")
     assert "no verdict #7" in run(op, "replay 7")

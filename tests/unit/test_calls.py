@@ -37,7 +37,8 @@ def _season(d: Path) -> None:
             Path(path).write_text("x")
         report = d / f"{call:06d}_report.png"
         report.write_text("png")
-        log.append(_verdict(call, verdict, d_mm, report=str(report)))
+        # #1 as the daemon writes it now (press -> verdict by the supervisor's clock), #2 as before
+        log.append(_verdict(call, verdict, d_mm, report=str(report), **({"press_to_verdict_s": 2.31} if call == 1 else {})))
         log.append({"kind": "window", "id": call, "clips": clips, "calibrations": cals,
                     "measure": f"courtside measure {clips['a']} {clips['b']} --calibration {cals['a']} "
                                f"--calibration {cals['b']} --press-ns {10**12 * call}"})
@@ -84,7 +85,7 @@ def test_one_call_shown_whole_with_its_cameras_files_and_the_command_that_makes_
     assert main(["calls", "--dir", str(tmp_path), "1"]) == 0
     out = capsys.readouterr().out.splitlines()
     assert out[0] == "#1 OUT by 12 mm (95% +4..+20 mm, a+b)"
-    assert out[1].startswith("  pressed ") and out[1].endswith("(button), called 1.8 s later")
+    assert out[1].startswith("  pressed ") and out[1].endswith("(button), called 2.3 s later")
     assert "  camera a: 175 frames, OUT +13.4 mm (95% +3.4..+23.4)" in out
     assert "  camera b: 175 frames, NO_BOUNCE: ball out of view" in out
     assert f"  footage: {tmp_path}/000001_a.ts, {tmp_path}/000001_b.ts  (pruned)" in out
@@ -93,6 +94,7 @@ def test_one_call_shown_whole_with_its_cameras_files_and_the_command_that_makes_
     assert main(["calls", "--dir", str(tmp_path), "2"]) == 0
     out = capsys.readouterr().out.splitlines()
     assert "  cancelled from the button" in out
+    assert out[1].endswith("(console), measured in 1.8 s")  # an older line: the analysis's own time
     assert "  replay clip not made: renderer died; make it with: courtside measure … --replay r.mp4" in out
     assert f"  report: {tmp_path}/000002_report.png  (missing)" in out
 
