@@ -46,7 +46,9 @@ def line_check_text(c: dict[str, Any]) -> str:
 def analysis_line(a: dict[str, Any]) -> str:
     return (f"pid {a['pid']} {'alive' if a['alive'] else 'DOWN'}, busy {a['busy'] or '-'}, "
             f"queue {a['queue']}/{a['queue_capacity']}, done {a['done']}, restarts {a['restarts']}"
-            + (f", clips pending {a['clips_pending']}" if a.get("clips_pending") is not None else ""))
+            + (f", clips pending {a['clips_pending']}" if a.get("clips_pending") is not None else "")
+            + (f", press to verdict median {lat['median']:.1f} s, slowest {lat['max']:.1f} s"
+               if (lat := a.get("press_to_verdict_s")) else ""))
 
 
 def outputs_line(o: dict[str, Any]) -> str:

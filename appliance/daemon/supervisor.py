@@ -19,6 +19,7 @@ import logging
 import os
 import shlex
 import signal
+import statistics
 import threading
 import time
 from dataclasses import dataclass, field
@@ -719,6 +720,14 @@ class Supervisor:
                 log.warning("listener_failed", exc_info=True)
 
     # ------------------------------------------------------------------ queries and controls
+    def _latencies(self) -> dict[str, Any] | None:
+        """This run's press -> verdict times: what the box makes its operator wait (None: no call yet)."""
+        got = sorted(float(r.result["press_to_verdict_s"]) for r in self.triggers.values()
+                     if r.result and r.result.get("press_to_verdict_s") is not None)
+        if not got:
+            return None
+        return {"calls": len(got), "median": round(statistics.median(got), 2), "max": got[-1]}
+
     def last_verdict(self) -> dict[str, Any] | None:
         done = [r for r in self.triggers.values() if r.state == "done" and r.result]
         if not done:
@@ -772,7 +781,8 @@ class Supervisor:
                          "queue": len(queue_ids), "queue_ids": queue_ids, "queue_capacity": self.cfg.analysis.max_queue,
                          "done": self.worker.done, "restarts": self.worker.restarts,
                          "clips_pending": len(self._clips_pending),
-                         "rejected": self.rejected_triggers},
+                         "rejected": self.rejected_triggers,
+                         "press_to_verdict_s": self._latencies()},
             "outputs": None if self._outputs is None else {**self._outputs, "calls_pruned_since_start": self._pruned_calls},
             "last_verdict": self.last_verdict(),
             "events": str(self.events.path),

@@ -69,3 +69,10 @@ def test_the_outputs_line_says_the_directory_against_its_limit_and_when_nothing_
     assert over.startswith("3 of 2 MB, 1 call, 5 oldest calls pruned since start OVER LIMIT")
     text = format_status({**_status(0, None), "outputs": {"bytes": 812 * mb, "max_bytes": 51200 * mb, "calls": 17}})
     assert "\n  outputs: 812 of 51200 MB, 17 calls\n" in text
+
+
+def test_the_analysis_line_shows_how_long_this_runs_calls_made_the_operator_wait() -> None:
+    st = _status(0, None)
+    assert "restarts 0, clips pending 0" in format_status(st) and "press to verdict" not in format_status(st)
+    st["analysis"]["press_to_verdict_s"] = {"calls": 3, "median": 2.34, "max": 3.1}
+    assert "clips pending 0, press to verdict median 2.3 s, slowest 3.1 s" in format_status(st)
