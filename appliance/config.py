@@ -328,6 +328,14 @@ def parse_config(data: dict[str, Any], source: str = "<memory>") -> Config:
     return cfg
 
 
+def load_config_if_present(path: str | Path | None) -> Config | None:
+    """The configuration at `path` when a file is there, else None: for commands that work
+    without one (the global --config names /etc/courtside/courtside.toml on any machine)."""
+    if not path or not Path(path).exists():
+        return None
+    return load_config(path)
+
+
 def load_config(path: str | Path = DEFAULT_PATH) -> Config:
     p = Path(path)
     try:

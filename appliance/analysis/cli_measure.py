@@ -79,15 +79,11 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def _config(args: argparse.Namespace):  # -> Config | None
-    from appliance.config import load_config
+    from appliance.config import load_config, load_config_if_present
 
-    path = args.measure_config
-    if path:
-        return load_config(path)
-    root = getattr(args, "config", None)
-    if root and Path(root).exists():
-        return load_config(root)
-    return None
+    if args.measure_config:  # named for this command: it must be there
+        return load_config(args.measure_config)
+    return load_config_if_present(getattr(args, "config", None))
 
 
 def index_exposures(idx_path: Path, t_ns: np.ndarray) -> list[float] | None:

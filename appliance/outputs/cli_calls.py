@@ -26,12 +26,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 def _directory(args: argparse.Namespace) -> Path:
     if args.dir:
         return Path(args.dir)
-    from appliance.config import OutputsConfig, load_config
+    from appliance.config import OutputsConfig, load_config_if_present
 
-    path = getattr(args, "config", None)
-    if path and Path(path).exists():
-        return Path(load_config(path).outputs.dir)
-    return Path(OutputsConfig().dir)
+    cfg = load_config_if_present(getattr(args, "config", None))
+    return Path(cfg.outputs.dir if cfg is not None else OutputsConfig().dir)
 
 
 def _when(wall_time: float | None) -> str:
