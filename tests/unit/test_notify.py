@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import os
+import time
 import socket
 from pathlib import Path
 
@@ -57,3 +58,18 @@ def test_watchdog_for_another_pid_is_ignored() -> None:
 def test_a_vanished_manager_does_not_raise(tmp_path: Path) -> None:
     n = Notifier(address=str(tmp_path / "gone.sock"), watchdog_usec="0", watchdog_pid="")
     assert n.send("STATUS=x") is False
+
+
+def test_the_supervisor_loop_wakes_for_a_due_ping_only_while_healthy() -> None:
+    from types import SimpleNamespace
+
+    from appliance.daemon.supervisor import TICK_S, Supervisor
+
+    n = Notifier(address="", watchdog_usec="1000000", watchdog_pid="")  # a ping every 0.5 s
+    n.watchdog(now=time.monotonic() - 0.4)  # the next one due in ~0.1 s: sooner than a tick
+    assert Supervisor._sleep_s(SimpleNamespace(notifier=n, _healthy=True)) < 0.11
+    assert Supervisor._sleep_s(SimpleNamespace(notifier=n, _healthy=False)) == TICK_S  # no ping to send
+    n.watchdog()
+    assert Supervisor._sleep_s(SimpleNamespace(notifier=n, _healthy=True)) == TICK_S  # due after the next tick
+    quiet = Notifier(address="", watchdog_usec="", watchdog_pid="")
+    assert Supervisor._sleep_s(SimpleNamespace(notifier=quiet, _healthy=True)) == TICK_S
