@@ -1,8 +1,8 @@
 """One trigger's work, run inside the analysis process: extract the window from every camera on the
 line (what is recorded at once, the "after" part as it is recorded), measure each, pick the call,
-write the report, then ask for the replay clip and keep the window's footage. Yields messages for the supervisor (see
-analysis_worker), and a "replay_request" that the analysis process hands to its replay renderer
-(replay_worker)."""
+write the report, then ask for the replay clip and keep the window's footage. Yields messages for
+the supervisor (see analysis_worker), and a "replay_request" that the analysis process hands to its
+replay renderer (replay_worker)."""
 
 from __future__ import annotations
 
