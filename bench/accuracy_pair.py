@@ -49,8 +49,8 @@ class Shot:
     joint_refused: str | None = None
 
 
-def run_shot(job: tuple[int, int, int, int]) -> Shot | None:
-    seed, k, width, height = job
+def run_shot(job: tuple[int, int, int, int, int | None]) -> Shot | None:
+    seed, k, width, height, crf = job
     import bench.accuracy as A
     from appliance.analysis.detector import BallDetector
     from appliance.analysis.joint import SYNC_S
@@ -77,7 +77,7 @@ def run_shot(job: tuple[int, int, int, int]) -> Shot | None:
         t0 = truth.t_ns - int(HALF_WINDOW_S * 1e9) + int(phase.integers(0, period_ns))
         t_ns = [t0 + i * period_ns for i in range(int(2 * HALF_WINDOW_S * cfg.fps))]
         frames, _ = render_frames(world, t_ns)
-        frames, t_ns = A._encode_decode(frames, t_ns, cfg.fps, None)
+        frames, t_ns = A._encode_decode(frames, t_ns, cfg.fps, crf)
         m = measure_frames(frames, t_ns, cal, court, "ballistic", detector=detector, exposure_us=cfg.exposure_us)
         near = [b for b in m.bounces if abs(b.t_ns - truth.t_ns) < 0.06e9]
         if not near or m.observations is None:
@@ -138,19 +138,28 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--size", default="640x360", help="camera size WxH (the e2e rig's is 640x360)")
     ap.add_argument("--workers", type=int, default=2)
     ap.add_argument("--no-doc", action="store_true", help="do not update docs/benchmarks.md")
+    ap.add_argument("--crf", type=int, default=None, help="encode at this x264 CRF instead of the recorder's default")
+    ap.add_argument("--cases", help="write one JSON line per shot (truth, each way's call) here")
     a = ap.parse_args(argv)
     width, height = (int(x) for x in a.size.lower().split("x"))
-    jobs = [(s, k, width, height) for s in range(a.seed, a.seed + a.rallies) for k in range(SHOTS)]
+    jobs = [(s, k, width, height, a.crf) for s in range(a.seed, a.seed + a.rallies) for k in range(SHOTS)]
     import logging
 
     logging.disable(logging.WARNING)
     t0 = time.perf_counter()
     with mp.get_context("fork").Pool(a.workers) as pool:
         shots = [s for s in pool.map(run_shot, jobs, chunksize=1) if s is not None]
-    text = report(shots) + (f"\nrally preset, two cameras {width}x{height} at 50 fps, recorder's H.264; rally seeds "
+    h264 = "recorder's H.264" + ("" if a.crf is None else f" at CRF {a.crf}")
+    text = report(shots) + (f"\nrally preset, two cameras {width}x{height} at 50 fps, {h264}; rally seeds "
                             f"{a.seed}..{a.seed + a.rallies - 1}; {time.perf_counter() - t0:.0f} s wall")
     print(text)
-    if not a.no_doc and a.rallies >= 20:  # only full runs are kept in the docs
+    if a.cases:
+        import json
+
+        with open(a.cases, "w") as f:
+            for sh in shots:
+                f.write(json.dumps({"seed": sh.seed, "shot": sh.shot, "truth_mm": sh.truth_mm, "calls": sh.calls}) + "\n")
+    if not a.no_doc and a.rallies >= 20 and a.crf is None:  # only full runs at the defaults are kept in the docs
         from bench.run_all import update_doc
 
         update_doc(f"accuracy_pair_{width}x{height}", text)
