@@ -99,8 +99,10 @@ class RecordingConfig:
     # (dev seeds 2040-2159: mean 2.81 -> 2.51 mm; held out 1000-1199: 2.40 -> 2.31 mm, median
     # 1.57 -> 1.85); but the centres of balls under 5 px lost 0.05 px RMS (detector +0.046 px,
     # bootstrap 95 % +0.029..+0.062, on 32 dev bounces), and CRF 26 lost accuracy outright
-    # (dev: 3.06 mm). The call comes before the bytes: CRF 23 is for a box that
-    # must keep more hours on its disk (deployment.md).
+    # (dev: 3.06 mm). Again on 2026-12-18: begira dev 2.74 -> 2.47, held out 2.48 -> 2.27 mm (both
+    # within the noise), but the two-camera rally at 640x360 (small balls) 3.64 -> 3.97 mm, and one
+    # wrong call. The call comes before the bytes: CRF 23 is for a box that must keep more hours on
+    # its disk (deployment.md).
     crf: int = _f(20, "x264 constant rate factor (lower = better)", minimum=0, maximum=51)
     # CAVLC: on a noisy picture (the begira world at 1/500 s: ~50 Mbit/s at 720p50, CRF 20) the
     # entropy coder is most of the work, and CABAC takes ~1.8x the encode CPU and ~2.5x the decode
