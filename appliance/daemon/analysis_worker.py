@@ -22,7 +22,9 @@ in the supervisor, where it can be reported and a job cancelled); results come b
     {"id", "stage": "calibrations", "cameras": {name: {...}}}  whether each camera's calibration
                                                     can measure its frames (calibration_state), at
                                                     the same moments: a file replaced by a new
-                                                    calibration, removed or broken is seen
+                                                    calibration, removed or broken is seen; the
+                                                    first comes once the process is warm
+                                                    (AnalysisWorker.ready)
 """
 
 from __future__ import annotations
@@ -165,6 +167,9 @@ class AnalysisWorker:
         self._started_at = 0.0
         self.restarts = 0
         self.done = 0
+        # False from a start until the process has warmed up (model loaded, a practice run) and
+        # sent its first report: a trigger before that waits for the warm-up
+        self.ready = False
         self._lock = threading.Lock()
 
     @property
@@ -180,6 +185,7 @@ class AnalysisWorker:
         return self.current is not None
 
     def start(self) -> None:
+        self.ready = False
         self._jobs = self._ctx.Queue(maxsize=4)
         self._results = self._ctx.Queue()
         env_notify = os.environ.pop("NOTIFY_SOCKET", None)  # the child must never talk to systemd
@@ -240,6 +246,8 @@ class AnalysisWorker:
             self._deliver(msg)
 
     def _deliver(self, msg: dict[str, Any]) -> None:
+        if msg.get("id") == -1 and msg.get("stage") == "calibrations":  # the first report follows warm_up
+            self.ready = True
         if msg.get("stage") == "done":
             with self._lock:
                 if self.current is not None and self.current.id == msg.get("id"):

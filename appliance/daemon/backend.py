@@ -44,7 +44,8 @@ def line_check_text(c: dict[str, Any]) -> str:
 
 
 def analysis_line(a: dict[str, Any]) -> str:
-    return (f"pid {a['pid']} {'alive' if a['alive'] else 'DOWN'}, busy {a['busy'] or '-'}, "
+    state = "DOWN" if not a["alive"] else "alive" if a.get("ready", True) else "warming up (a call now waits for it)"
+    return (f"pid {a['pid']} {state}, busy {a['busy'] or '-'}, "
             f"queue {a['queue']}/{a['queue_capacity']}, done {a['done']}, restarts {a['restarts']}"
             + (f", clips pending {a['clips_pending']}" if a.get("clips_pending") is not None else "")
             + (f", press to verdict median {lat['median']:.1f} s, slowest {lat['max']:.1f} s"

@@ -776,7 +776,7 @@ class Supervisor:
             "button_box": bridge if self.cfg.trigger.port else {"state": "not configured"},
             "console": {"port": self.cfg.console.port or None, "running": self.console is not None,
                         **({"tty": self.console.tty_path} if hasattr(self.console, "tty_path") else {})},
-            "analysis": {"pid": self.worker.pid, "alive": self.worker.alive,
+            "analysis": {"pid": self.worker.pid, "alive": self.worker.alive, "ready": self.worker.ready,
                          "busy": self.worker.current.id if self.worker.current else None,
                          "queue": len(queue_ids), "queue_ids": queue_ids, "queue_capacity": self.cfg.analysis.max_queue,
                          "done": self.worker.done, "restarts": self.worker.restarts,

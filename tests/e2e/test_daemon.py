@@ -159,6 +159,7 @@ def test_triggers_queue_in_order_events_are_durable_and_cancel_is_recorded(tmp_p
             assert e["t_trigger_ns"] <= e["cameras"][0]["t_last_ns"]
             # what the operator waited: at least the window's "after" part, well under the queue's worst
             assert 0.2 <= e["press_to_verdict_s"] < 30.0, e["press_to_verdict_s"]
+        assert request(d.sock, "status")["analysis"]["ready"] is True  # it measured: it has warmed up
         lat = request(d.sock, "status")["analysis"]["press_to_verdict_s"]  # this run's, for the status views
         assert lat["calls"] == 2 and lat["max"] == max(e["press_to_verdict_s"] for e in events)
         # each call's footage is kept; an uncalibrated camera's cannot be measured again, so no command

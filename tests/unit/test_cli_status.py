@@ -76,3 +76,11 @@ def test_the_analysis_line_shows_how_long_this_runs_calls_made_the_operator_wait
     assert "restarts 0, clips pending 0" in format_status(st) and "press to verdict" not in format_status(st)
     st["analysis"]["press_to_verdict_s"] = {"calls": 3, "median": 2.34, "max": 3.1}
     assert "clips pending 0, press to verdict median 2.3 s, slowest 3.1 s" in format_status(st)
+
+
+def test_an_analysis_process_still_warming_up_says_that_a_call_waits_for_it() -> None:
+    st = _status(0, None)
+    st["analysis"]["ready"] = False
+    assert "analysis: pid 43 warming up (a call now waits for it), busy -" in format_status(st)
+    st["analysis"]["ready"] = True
+    assert "analysis: pid 43 alive, busy -" in format_status(st)
