@@ -287,6 +287,12 @@ def _check_range(meta: Any, value: Any) -> str | None:
     return None
 
 
+def field_bounds(section: type, name: str) -> tuple[float | None, float | None]:
+    """(minimum, maximum) of a config key, for a command-line option that stands in for it."""
+    meta = next(f.metadata for f in dataclasses.fields(section) if f.name == name)
+    return meta.get("minimum"), meta.get("maximum")
+
+
 MIN_HEARTBEAT_TIMEOUT_MS = 2000  # Aravis's heartbeat thread reads the camera once a second
 
 

@@ -26,7 +26,7 @@ from typing import Any, Callable, Sequence
 
 import numpy as np
 
-from appliance.config import AnalysisConfig
+from appliance.config import AnalysisConfig, field_bounds
 from appliance.errors import EXIT_OK, UsageError
 from appliance.log import log_event
 
@@ -186,8 +186,9 @@ def run(args: argparse.Namespace) -> int:
                          hint="measure clips cut by courtside clip (their .idx has the exposure), or pass --exposure-us")
     if len(set(args.clip)) != len(args.clip):
         raise UsageError("the same clip is given twice", hint="give each camera's clip once")
-    if args.camera_sync_ms is not None and not 0.01 <= args.camera_sync_ms <= 20.0:
-        raise UsageError(f"--camera-sync-ms {args.camera_sync_ms:g}: allowed 0.01 to 20 ms",
+    sync_lo, sync_hi = field_bounds(AnalysisConfig, "camera_sync_ms")  # as the config allows it
+    if args.camera_sync_ms is not None and not sync_lo <= args.camera_sync_ms <= sync_hi:
+        raise UsageError(f"--camera-sync-ms {args.camera_sync_ms:g}: allowed {sync_lo:g} to {sync_hi:g} ms",
                          hint="give how far apart the cameras' frame clocks may be, as analysis.camera_sync_ms")
     cals = [load_calibration(c) for c in args.calibration]
     if args.camera and cfg is None:

@@ -280,11 +280,11 @@ def check_recorded_lines(cfg: Config, stop: Callable[[], bool] = lambda: False) 
 
     t0 = time.perf_counter()
     cams: dict[str, Any] = {}
+    span_s = max(IDLE_CHECK_WINDOW_S, IDLE_CHECK_KEYFRAMES * cfg.recording.gop_s)
     for cam in cfg.cameras:
         if not cam.calibration or stop():
             continue
         t_to = monotonic_ns() - int(IDLE_CHECK_LAG_S * 1e9)
-        span_s = max(IDLE_CHECK_WINDOW_S, IDLE_CHECK_KEYFRAMES * cfg.recording.gop_s)
         try:
             cal = _calibration(cam)
             # the window's keyframes (one per recording.gop_s) are the frames the check takes the

@@ -225,7 +225,8 @@ def _chunks(part: WindowPart, n: int = CHUNK_FRAMES, keyframes_only: bool = Fals
     `keyframes_only`: each keyframe's own record, the bytes between them unread."""
     recs = part.index.records
     if keyframes_only:
-        for k in part.index.keyframes[(part.index.keyframes >= part.first) & (part.index.keyframes < part.stop)]:
+        keys = part.index.keyframes  # computed from the flags at each access
+        for k in keys[(keys >= part.first) & (keys < part.stop)]:
             yield int(recs["offset"][k]), int(recs["offset"][k]) + int(recs["nbytes"][k])
         return
     for a in range(part.first, part.stop, n):
