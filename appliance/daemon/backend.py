@@ -119,10 +119,9 @@ class SupervisorBackend:
 
     def recent_calls(self, n: int) -> list[str]:
         """The last n calls in events.jsonl (this run's and earlier ones), as `courtside calls` lists them."""
-        from appliance.outputs.calls import call_line, gather_calls
+        from appliance.outputs.calls import call_line, latest_calls
 
-        calls = list(gather_calls(self.sup.events.read()).values())[-int(n):]
-        return [call_line(c) for c in calls]
+        return [call_line(c) for c in latest_calls(self.sup.events.path, int(n))]
 
     def set_control(self, camera: str, name: str, value: float) -> float:
         return float(self.sup.set_control(camera, name, float(value)))

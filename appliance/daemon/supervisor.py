@@ -24,7 +24,7 @@ import threading
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Callable
+from typing import Any, Callable, Iterable
 
 from appliance.config import CameraConfig, Config, load_config
 from appliance.daemon.analysis_worker import AnalysisJob, AnalysisWorker
@@ -35,8 +35,8 @@ from appliance.daemon.status_socket import StatusServer
 from appliance.daemon.watchdog import CaptureService, Opener, default_opener
 from appliance.errors import ConfigError, CourtsideError, UsageError
 from appliance.log import log_event
-from appliance.outputs.calls import verdict_line
-from appliance.outputs.events import EventLog
+from appliance.outputs.calls import find_call, verdict_line
+from appliance.outputs.events import EventLog, read_events
 from appliance.outputs.retention import disks_of
 from appliance.recording.index import current_boot_id
 from drivers.base import monotonic_ns
@@ -78,6 +78,30 @@ class _RecentLog(logging.Handler):
         self.lines.append(f"{ts} {record.levelname.lower()} {record.getMessage()} {fields}".rstrip())
 
 
+def unclosed_triggers(events: Iterable[dict[str, Any]]) -> tuple[int, tuple[dict[int, dict[str, Any]], collections.Counter[int]]]:
+    """From an events.jsonl's lines: the highest call number, and the triggers journalled with no
+    verdict that closes them (a NOT_MEASURED of a stop does not: the next start measures it) with
+    how many starts tried each already ("recovery" lines)."""
+    last_id = 0
+    journal: dict[int, dict[str, Any]] = {}
+    closed: set[int] = set()
+    tries: collections.Counter[int] = collections.Counter()
+    for ev in events:
+        i = ev.get("id")
+        if not isinstance(i, int):
+            continue
+        last_id = max(last_id, i)
+        kind = ev.get("kind")
+        if kind == "trigger" and i not in closed:
+            journal[i] = ev
+        elif kind == "recovery":
+            tries[i] += 1
+        elif kind == "verdict" and not (ev.get("verdict") == "NOT_MEASURED" and ev.get("reason") == "daemon_stopped"):
+            closed.add(i)
+            journal.pop(i, None)
+    return last_id, (journal, collections.Counter({i: n for i, n in tries.items() if i in journal}))
+
+
 class Supervisor:
     def __init__(self, cfg: Config, *, opener: Opener | None = None, notifier: Notifier | None = None,
                  bridge_factory: Callable[..., Any] | None = None,
@@ -98,9 +122,10 @@ class Supervisor:
         self.armed = True
         self._lock = threading.RLock()
         # events.jsonl read once: the ids go on after its last, and start() recovers its unmeasured
-        # triggers from this same reading (a trigger that comes in meanwhile is live, not recovered)
-        self._earlier_events: list[dict[str, Any]] = self.events.read()
-        self._next_id = 1 + max((ev["id"] for ev in self._earlier_events if isinstance(ev.get("id"), int)), default=0)
+        # triggers from this same reading (a trigger that comes in meanwhile is live, not recovered).
+        # Line by line, keeping only what that needs: a season's file is ~25 MB, ~160 MB as a list.
+        last_id, self._unclosed = unclosed_triggers(read_events(self.events.path))
+        self._next_id = last_id + 1
         self.triggers: dict[int, TriggerRecord] = {}
         self.pending: collections.deque[int] = collections.deque()
         self.finished: list[int] = []
@@ -285,20 +310,9 @@ class Supervisor:
         before their turn) are measured now, in order, when their window was recorded on this
         boot's clock; those of an earlier boot get NOT_MEASURED with the commands that measure
         them by wall-clock time."""
-        journal: dict[int, dict[str, Any]] = {}
-        closed: set[int] = set()
-        tries: collections.Counter[int] = collections.Counter()
-        earlier, self._earlier_events = self._earlier_events, []
-        for ev in earlier:
-            if not isinstance(ev.get("id"), int):
-                continue
-            if ev.get("kind") == "trigger":
-                journal[ev["id"]] = ev
-            elif ev.get("kind") == "recovery":
-                tries[ev["id"]] += 1
-            elif ev.get("kind") == "verdict" and not (ev.get("verdict") == "NOT_MEASURED" and ev.get("reason") == "daemon_stopped"):
-                closed.add(ev["id"])
-        for tid in sorted(set(journal) - closed):
+        journal, tries = self._unclosed
+        self._unclosed = ({}, collections.Counter())
+        for tid in sorted(journal):
             ev = journal[tid]
             rec = TriggerRecord(tid, int(ev["t_trigger_ns"]), str(ev.get("source", "?")),
                                 t_received_ns=int(ev.get("t_received_ns", ev["t_trigger_ns"])), recovered=True)
@@ -738,8 +752,8 @@ class Supervisor:
     def verdict(self, n: int) -> dict[str, Any] | None:
         r = self.triggers.get(n)
         if r is None:  # an earlier run's: its last verdict line (a recovered trigger's supersedes its NOT_MEASURED)
-            found = [ev for ev in self.events.read() if ev.get("id") == n and ev.get("kind") == "verdict"]
-            return found[-1] if found else None
+            call = find_call(self.events.path, n)
+            return call.verdict if call is not None else None
         return {"id": r.id, "state": r.state, "error": r.error, **(r.result or {})}
 
     def set_control(self, camera: str, name: str, value: float) -> float:

@@ -8,6 +8,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Iterable
 
+from appliance.outputs.events import read_events, read_events_backwards
 from appliance.outputs.retention import CALL_FILE
 
 
@@ -61,9 +62,8 @@ def gather_calls(events: Iterable[dict[str, Any]]) -> dict[int, Call]:
     calls: dict[int, Call] = {}
 
     def call(i: Any) -> Call | None:
-        if not isinstance(i, int) or isinstance(i, bool):
-            return None
-        return calls.setdefault(i, Call(i))
+        i = _call_id(i)
+        return None if i is None else calls.setdefault(i, Call(i))
 
     for ev in events:
         kind = ev.get("kind")
@@ -93,6 +93,43 @@ def gather_calls(events: Iterable[dict[str, Any]]) -> dict[int, Call]:
         elif kind == "line_check":
             c.line_check = ev
     return calls
+
+
+# Reading from the end rests on one order: a call's lines all come after its press (the trigger
+# line, journalled first), and the presses come in the order of their ids (each start goes on
+# after the file's highest id). The last n presses found from the end therefore bound the lines of
+# the last n calls; where the file has fewer presses, or none for the id asked, it is read whole.
+def latest_calls(path: str | Path, n: int, block_bytes: int = 1 << 18) -> list[Call]:
+    """The n calls of the highest numbers (all where n <= 0), oldest first, reading events.jsonl
+    from its end only as far back as their presses."""
+    if n <= 0:
+        return sorted(gather_calls(read_events(path)).values(), key=lambda c: c.id)
+    tail: list[dict[str, Any]] = []
+    pressed: set[int] = set()
+    for ev in read_events_backwards(path, block_bytes):
+        tail.append(ev)
+        if ev.get("kind") == "trigger" and _call_id(ev.get("id")) is not None:
+            pressed.add(ev["id"])
+            if len(pressed) >= n:
+                break
+    calls = sorted(gather_calls(reversed(tail)).values(), key=lambda c: c.id)
+    if len(pressed) >= n:  # a line of an older call after these presses (a late replay clip) is left out
+        calls = [c for c in calls if c.id >= min(pressed)]
+    return calls[-n:]
+
+
+def find_call(path: str | Path, call_id: int, block_bytes: int = 1 << 18) -> Call | None:
+    """Everything about call `call_id`, reading events.jsonl from its end back to its press."""
+    tail: list[dict[str, Any]] = []
+    for ev in read_events_backwards(path, block_bytes):
+        tail.append(ev)
+        if ev.get("kind") == "trigger" and ev.get("id") == call_id:
+            break
+    return gather_calls(reversed(tail)).get(call_id)
+
+
+def _call_id(i: Any) -> int | None:
+    return i if isinstance(i, int) and not isinstance(i, bool) else None
 
 
 def verdict_text(verdict: str, distance_mm: float) -> str:

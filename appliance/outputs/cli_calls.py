@@ -10,8 +10,8 @@ import json
 from pathlib import Path
 
 from appliance.errors import UsageError
-from appliance.outputs.calls import Call, call_line, file_state, gather_calls, verdict_line
-from appliance.outputs.events import EVENTS_FILE, read_events
+from appliance.outputs.calls import Call, call_line, file_state, find_call, latest_calls, verdict_line
+from appliance.outputs.events import EVENTS_FILE
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -43,9 +43,8 @@ def run(args: argparse.Namespace) -> int:
     if not (d / EVENTS_FILE).is_file():
         raise UsageError(f"no {EVENTS_FILE} in {d}",
                          hint="give the outputs directory with --dir, or the daemon's config with --config")
-    calls = gather_calls(read_events(d / EVENTS_FILE))
     if args.id is not None:
-        c = calls.get(args.id)
+        c = find_call(d / EVENTS_FILE, args.id)
         if c is None:
             raise UsageError(f"no call #{args.id} in {d / EVENTS_FILE}", hint="`courtside calls` lists them")
         if args.export:
@@ -55,7 +54,7 @@ def run(args: argparse.Namespace) -> int:
         return 0
     if args.export:
         raise UsageError("--export needs the number of the call to export", hint="courtside calls N --export DIR")
-    chosen = list(calls.values())[-args.last:] if args.last > 0 else list(calls.values())
+    chosen = latest_calls(d / EVENTS_FILE, args.last)
     if args.json:
         print(json.dumps([line for c in chosen for line in c.lines], indent=2, sort_keys=True))
         return 0

@@ -1,6 +1,8 @@
 """events.jsonl: one JSON line per measurement, durable (fsync) before anyone is told about it.
 
 The file is append-only; a line torn by a power cut is skipped by `read_events`, never fatal.
+After a season it holds tens of thousands of lines (~25 MB: ~1 s to parse on the box), so what
+asks only for the latest calls reads it from its end (`read_events_backwards`).
 """
 
 from __future__ import annotations
@@ -75,9 +77,6 @@ class EventLog:
                 ) from None
         log_event(log, "event_recorded", path=str(self.path), id=event.get("id"))
 
-    def read(self) -> list[dict[str, Any]]:
-        return list(read_events(self.path))
-
 
 def _ends_without_newline(fd: int) -> bool:
     size = os.fstat(fd).st_size
@@ -86,22 +85,60 @@ def _ends_without_newline(fd: int) -> bool:
     return os.pread(fd, 1, size - 1) != b"\n"
 
 
+def _events_path(path: str | Path) -> Path:
+    p = Path(path)
+    return p / EVENTS_FILE if p.is_dir() else p
+
+
+def _parsed(text: str, p: Path, **where: int) -> dict[str, Any] | None:
+    if not text.strip():
+        return None
+    try:
+        obj = json.loads(text)
+    except ValueError:
+        log_event(log, "event_line_skipped", logging.WARNING, path=str(p), **where)
+        return None
+    return obj if isinstance(obj, dict) else None
+
+
 def read_events(path: str | Path) -> Iterator[dict[str, Any]]:
     """Every complete, valid line of an events.jsonl; torn or corrupt lines are skipped."""
-    p = Path(path)
-    if p.is_dir():
-        p = p / EVENTS_FILE
+    p = _events_path(path)
     try:
         text = p.read_text(encoding="utf-8", errors="replace")
     except FileNotFoundError:
         return
     for n, line in enumerate(text.splitlines(), 1):
-        if not line.strip():
-            continue
-        try:
-            obj = json.loads(line)
-        except ValueError:
-            log_event(log, "event_line_skipped", logging.WARNING, path=str(p), line=n)
-            continue
-        if isinstance(obj, dict):
+        obj = _parsed(line, p, line=n)
+        if obj is not None:
+            yield obj
+
+
+def read_events_backwards(path: str | Path, block_bytes: int = 1 << 18) -> Iterator[dict[str, Any]]:
+    """The lines of `read_events`, last first, read from the file's end a block at a time: a
+    caller that stops early (the latest calls) reads only the tail. A line is split off as bytes
+    before it is decoded, so a character cut by a block's edge is whole again."""
+    p = _events_path(path)
+    try:
+        f = p.open("rb")
+    except FileNotFoundError:
+        return
+    with f:
+        pos = f.seek(0, os.SEEK_END)
+        rest = b""  # the start of a line whose beginning lies in a block not read yet
+        while pos > 0:
+            step = min(block_bytes, pos)
+            pos -= step
+            f.seek(pos)
+            data = f.read(step) + rest
+            parts = data.split(b"\n")
+            rest = parts[0]
+            end = pos + len(data)  # of the line below, in the file
+            for raw in reversed(parts[1:]):
+                obj = _parsed(raw.decode("utf-8", errors="replace"), p, byte=end - len(raw))
+                if obj is not None:
+                    yield obj
+                end -= len(raw) + 1
+        obj = _parsed(rest.decode("utf-8", errors="replace"), p, byte=0)
+        if obj is not None:
             yield obj

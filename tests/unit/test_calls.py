@@ -6,10 +6,12 @@ import json
 from pathlib import Path
 
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 from appliance.cli import main
-from appliance.outputs.calls import gather_calls
-from appliance.outputs.events import EventLog, read_events
+from appliance.outputs.calls import find_call, gather_calls, latest_calls
+from appliance.outputs.events import EventLog, read_events, read_events_backwards
 
 WALL = 1_797_000_000.0
 
@@ -160,3 +162,95 @@ def test_a_call_exported_for_an_appeal_takes_its_files_its_lines_and_a_command_o
     assert main(["calls", "--dir", str(out), "2", "--export", str(stick)]) == 2
     assert "is not empty" in capsys.readouterr().err
     assert main(["calls", "--dir", str(out), "--export", str(tmp_path / "x")]) == 2
+
+
+# --------------------------------------------------------------------------- reading from the end
+def _write_lines(path: Path, lines: list[str], end_newline: bool) -> None:
+    path.write_bytes(("\n".join(lines) + ("\n" if end_newline else "")).encode())
+
+
+_LINE = st.one_of(
+    st.dictionaries(st.sampled_from(["kind", "id", "note"]), st.one_of(st.integers(0, 9), st.text(max_size=6)), max_size=3)
+    .map(lambda d: json.dumps(d, ensure_ascii=False)),
+    st.sampled_from(["", "   ", "{torn", "[1, 2]", "\u00e9\u00e9\u00e9 not json", '{"kind": "tr\u00e9", "id": 3}']),
+)
+
+
+@settings(max_examples=150, deadline=None)
+@given(lines=st.lists(_LINE, max_size=30), end_newline=st.booleans(), block=st.integers(1, 64))
+def test_read_backwards_gives_the_lines_of_the_forward_reading_last_first(tmp_path_factory, lines, end_newline, block) -> None:
+    # blocks as short as a byte cut lines and multi-byte characters anywhere
+    path = tmp_path_factory.mktemp("ev") / "events.jsonl"
+    _write_lines(path, lines, end_newline)
+    assert list(read_events_backwards(path, block_bytes=block)) == list(read_events(path))[::-1]
+
+
+def _calls_log(rng, n_calls: int) -> list[dict]:
+    """A season's lines in the daemon's order: each press journalled first, its lines after it, some
+    of an earlier call late (a replay rendered after the next press, a recovered verdict after a
+    restart, its files pruned), lines of no call between (line checks), a verdict whose press could
+    not be journalled."""
+    out: list[dict] = []
+    open_calls: list[int] = []
+    for call in range(1, n_calls + 1):
+        if rng.random() < 0.9:
+            out.append({"kind": "trigger", "id": call, "source": "button", "wall_time": WALL + call})
+        open_calls.append(call)
+        for _ in range(rng.randrange(3)):
+            out.append({"kind": "line_check", "cameras": {}})
+        while open_calls and rng.random() < 0.7:
+            c = open_calls.pop(rng.randrange(len(open_calls)))
+            out.append({"kind": "verdict", "id": c, "verdict": rng.choice(["IN", "OUT", "NOT_MEASURED"]),
+                        "distance_to_line_mm": float(c)})
+            if rng.random() < 0.5:
+                out.append({"kind": "replay", "id": c, "path": f"{c:06d}_replay.mp4"})
+        if rng.random() < 0.2 and call > 2:
+            old = rng.randrange(1, call)
+            out.append({"kind": "pruned", "calls": [old], "files": [f"{old:06d}_replay.mp4"]})
+    return out
+
+
+@settings(max_examples=60, deadline=None)
+@given(seed=st.integers(0, 10**6), n_calls=st.integers(0, 25), last=st.integers(0, 30), block=st.sampled_from([7, 64, 1 << 18]))
+def test_the_latest_calls_and_one_call_read_from_the_end_are_those_of_the_whole_file(tmp_path_factory, seed, n_calls, last,
+                                                                                    block) -> None:
+    import random
+
+    d = tmp_path_factory.mktemp("season")
+    _write_lines(d / "events.jsonl", [json.dumps(ev) for ev in _calls_log(random.Random(seed), n_calls)], True)
+    whole = gather_calls(read_events(d))
+    def same(a, b) -> bool:
+        return a.id == b.id and a.lines == b.lines and a.verdict == b.verdict and a.pruned == b.pruned
+
+    by_id = sorted(whole.values(), key=lambda c: c.id)
+    got, want = latest_calls(d / "events.jsonl", last, block), by_id[-last:] if last else by_id
+    assert [c.id for c in got] == [c.id for c in want]
+    assert all(same(a, b) for a, b in zip(got, want))
+    for call_id in list(whole)[-3:] + [n_calls + 5]:
+        one = find_call(d / "events.jsonl", call_id, block)
+        assert (one is None) == (call_id not in whole)
+        if one is not None:
+            assert same(one, whole[call_id])
+
+
+def test_the_latest_calls_of_a_season_read_only_the_tail(tmp_path: Path, monkeypatch) -> None:
+    log = EventLog(tmp_path)
+    for call in range(1, 301):
+        log.append({"kind": "trigger", "id": call, "wall_time": WALL + call})
+        log.append(_verdict(call, "IN", -20.0))
+    opened: list[int] = []
+    real = Path.read_text
+    monkeypatch.setattr(Path, "read_text", lambda self, *a, **k: opened.append(1) or real(self, *a, **k))
+    parsed = 0
+    real_loads = json.loads
+
+    def counting(s, *a, **k):
+        nonlocal parsed
+        parsed += 1
+        return real_loads(s, *a, **k)
+
+    monkeypatch.setattr("appliance.outputs.events.json.loads", counting)
+    assert [c.id for c in latest_calls(tmp_path / "events.jsonl", 5)] == [296, 297, 298, 299, 300]
+    assert not opened and parsed <= 12  # not the 600 lines of the whole file
+    parsed = 0
+    assert find_call(tmp_path / "events.jsonl", 299).verdict["verdict"] == "IN" and parsed <= 6
