@@ -174,6 +174,7 @@ class CaseJob:
     crf: int | None = None  # the recorder's CRF instead of its default
     exposure_us: float | None = None  # another shutter than the preset's 1/500 s ...
     light: str = "gain"  # ... with the court kept as grey: "gain" raises the gain, "bright" the light
+    fps: float | None = None  # another frame rate than the preset's 50 (the same shots)
 
 
 def shutter_overrides(world: Any, exposure_us: float, light: str) -> dict[str, float]:
@@ -201,7 +202,7 @@ def run_case(job: CaseJob) -> CaseResult:
     t_start = time.perf_counter()
     rng = np.random.default_rng([seed, 0xACC])
     players = int(seed % 2)
-    world = make_world("begira", seed, players=players, seen_s=SEEN_S)
+    world = make_world("begira", seed, players=players, seen_s=SEEN_S, **({} if job.fps is None else {"fps": job.fps}))
     if job.exposure_us is not None:  # the same shot and scene, another shutter
         world = CourtWorld(dataclasses.replace(world.config, **shutter_overrides(world, job.exposure_us, job.light)))
     cfg = world.config
@@ -339,11 +340,12 @@ def main(argv: list[str] | None = None) -> int:
                     help="another shutter than the preset's 2000 us (1/500 s), the court kept as grey (see --light)")
     ap.add_argument("--light", choices=("gain", "bright"), default="gain",
                     help="with --shutter-us: raise the gain (the same floodlights; default) or the light (sunlight)")
+    ap.add_argument("--fps", type=float, default=None, help="another frame rate than the preset's 50 fps (the same shots)")
     a = ap.parse_args(argv)
     n = 20 if a.quick else a.bounces
     seeds = [int(x) for x in a.seeds.split(",")] if a.seeds else [a.seed + i for i in range(n)]
-    jobs = [CaseJob(s, a.centres, not a.no_encode, not a.no_refine_track, a.refine_half_window, a.crf, a.shutter_us, a.light)
-            for s in seeds]
+    jobs = [CaseJob(s, a.centres, not a.no_encode, not a.no_refine_track, a.refine_half_window, a.crf, a.shutter_us, a.light,
+                    a.fps) for s in seeds]
     t0 = time.perf_counter()
     import logging
 

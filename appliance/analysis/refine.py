@@ -409,10 +409,17 @@ class LightJob:
 
 
 def light_costs(job: LightJob) -> np.ndarray:
-    """The cost of each candidate light (m, 3) on one ball at once: the four light-free terms and
-    the clamped cosine of every candidate, solved by batched normal equations, in the ball's own
-    noise units. The ball's samples are computed again for each lattice (coarse, then fine): a
-    job is all a worker process sees, and the samples cost ~4 % of the coarse lattice (~4 ms)."""
+    """The cost of each candidate light (m, 3) on one ball at once: a uniform ambient term and the
+    clamped cosine of every candidate (a Lambertian ball under one distant light and the diffuse
+    rest), solved by batched normal equations, in the ball's own noise units. The ball's samples
+    are computed again for each lattice (coarse, then fine): a job is all a worker process sees,
+    and the samples cost ~4 % of the coarse lattice (~4 ms).
+
+    The light-free part is the ambient term alone, not the fits' first-order terms (1, nx, ny,
+    nz): those are a linear shading of any direction, which absorbs most of what the candidate's
+    cosine explains on a 4-5 px ball, and leaves only its terminator to tell the directions
+    apart. With them the estimate on 40 begira clips lay a median 96° from the true light (no
+    better than none); with the ambient alone, 9°."""
     xs, ys, d, bg = job.data
     f, g, Ls = job.fit, job.geom, job.lights
     cov, nx, ny, nz = _sphere_samples(xs, ys, f.u, f.v, f.radius_px, f.blur_u_px, f.blur_v_px, job.time_step_px, g)
@@ -420,9 +427,9 @@ def light_costs(job: LightJob) -> np.ndarray:
     # computed there, and the residual elsewhere is the target itself.
     on = (cov > 0.0).any(axis=0)
     cov, nx, ny, nz = cov[:, on], nx[:, on], ny[:, on], nz[:, on]
-    base = _shading_terms((cov, nx, ny, nz), 1, g, None)  # (4, P_on): what no light direction changes
+    ambient = cov.mean(axis=0)[None]  # (1, P_on): what no light direction changes
     target = d.copy()
-    target[on] += base[0] * bg[on]
+    target[on] += ambient[0] * bg[on]
     F = Ls @ g.normal_frame().T  # each light in (nx, ny, nz) components, (m, 3)
     cosine = F[:, 0, None, None] * nx
     cosine += F[:, 1, None, None] * ny
@@ -430,8 +437,8 @@ def light_costs(job: LightJob) -> np.ndarray:
     np.maximum(cosine, 0.0, out=cosine)
     cosine *= cov
     lit = cosine.mean(axis=1)  # (m, P_on)
-    A = np.concatenate([np.broadcast_to(base, (len(Ls),) + base.shape), lit[:, None]], axis=1)  # (m, 5, P_on)
-    G = A @ A.transpose(0, 2, 1) + 1e-9 * np.eye(5)
+    A = np.concatenate([np.broadcast_to(ambient, (len(Ls),) + ambient.shape), lit[:, None]], axis=1)  # (m, 2, P_on)
+    G = A @ A.transpose(0, 2, 1) + 1e-9 * np.eye(2)
     t_on = target[on]
     coef = np.linalg.solve(G, (A @ t_on)[..., None])[..., 0]  # (m, 5)
     r = np.broadcast_to(target, (len(Ls), len(target))).copy()
