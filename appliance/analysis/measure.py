@@ -26,11 +26,13 @@ log = logging.getLogger("courtside.analysis.measure")
 
 METHODS = ("ballistic", "begira2d")
 CONFIDENT_SIGMA_MM = 25.0  # a fit this sure of its contact is a bounce, wherever it lies
-# A refined centre is half the detector's and half the sphere fit's: the shipped net (v5) and the
-# fit miss the silhouette centre by 0.66 and 0.71 px RMSE on the 120 dev bounces (seeds 2040-2159),
-# largely independently, and the blend by 0.58 px; the bounces' mean error went 3.31 -> 2.99 mm.
-# Shares 0.35 and 0.65 gave 3.07 and 3.00 mm. A new model needs this checked again.
-DETECTOR_CENTRE_SHARE = 0.5
+# A refined centre is 0.3 of the detector's and 0.7 of the sphere fit's: the two miss the
+# silhouette centre largely independently. Chosen on the 120 dev bounces (seeds 2040-2159): with
+# the clip's light found as refine.light_costs finds it since 2026-12-18, shares 0.5 / 0.3 / 0.15
+# gave a mean error of 2.58 / 2.40 / 2.42 mm (0.5 -> 0.3 paired -0.18 mm, bootstrap -0.34..-0.03).
+# Before that change the fit's centres were worse and 0.5 was best (0.35 and 0.65: 3.07 and 3.00
+# against 2.99 mm). A new model or fit needs this checked again.
+DETECTOR_CENTRE_SHARE = 0.3
 
 
 class ClipError(CourtsideError):
