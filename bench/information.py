@@ -135,7 +135,7 @@ def main(argv: list[str] | None = None) -> int:
     for k in ("ball", "time known", "depth known", "+ radius", "+ priors", "+ shadow, light known",
               "+ shadow, light fitted", "100 fps", "200 fps"):
         note = {"+ radius": f" ({a.radius_px} px)", "+ shadow, light known": f" ({a.shadow_px} px)"}.get(k, "")
-        print(f"    {k + note:<28} {np.mean([r[k] for r in rows]):6.2f}")
+        print(f"    {k + note:<34} {np.mean([r[k] for r in rows]):6.2f}")
     print(f"  {time.perf_counter() - t0:.0f} s")
     return 0
 
