@@ -166,7 +166,7 @@ class CentreErrors:
 class RefineReport:
     before: dict[str, CentreErrors]  # "all", "blur …", "dist …"
     after: dict[str, CentreErrors]
-    blended: dict[str, CentreErrors]  # the measurement's centre: measure.DETECTOR_CENTRE_SHARE of before, the rest after
+    blended: dict[str, CentreErrors]  # the measurement's centre: a share of before (measure.DETECTOR_CENTRE_SHARE*), the rest after
     seconds_per_point: float
 
 
@@ -183,7 +183,7 @@ def evaluate_refinement(detector: BallDetector, seeds: Iterable[int], n_frames: 
     from appliance.analysis.tracker import track_ball
     from training.dataset import recorder_x264_options
 
-    from appliance.analysis.measure import DETECTOR_CENTRE_SHARE as share
+    from appliance.analysis.measure import DETECTOR_CENTRE_SHARE, DETECTOR_CENTRE_SHARE_NO_LIGHT
 
     keys = ["all"] + [f"blur {b[2]}" for b in BLUR_BINS] + [f"dist {b[2]}" for b in DIST_BINS]
     before = {k: CentreErrors() for k in keys}
@@ -203,6 +203,10 @@ def evaluate_refinement(detector: BallDetector, seeds: Iterable[int], n_frames: 
         spent += time.perf_counter() - t0
         n_pts += len(track.points)
         refined = {q.frame: q for q in ref.points}
+        # as measure calls it: the share depends on whether the clip's light was judged
+        mix = refine_track(clip.frames, track, clip.exposure_us, float(K[0, 0]), (float(K[0, 2]), float(K[1, 2])),
+                           detector_share=DETECTOR_CENTRE_SHARE, detector_share_no_light=DETECTOR_CENTRE_SHARE_NO_LIGHT)
+        mixed = {q.frame: q for q in mix.points}
         for q in track.points:
             truth = clip.centers[q.frame]
             if truth is None:
@@ -212,9 +216,8 @@ def evaluate_refinement(detector: BallDetector, seeds: Iterable[int], n_frames: 
                 continue
             r = refined[q.frame]
             e1 = float(np.hypot(r.u - truth[0], r.v - truth[1]))
-            # refine_track(detector_share=share) as measure calls it, from the same two centres
-            bu, bv = (share * q.u + (1 - share) * r.u, share * q.v + (1 - share) * r.v) if (r.u, r.v) != (q.u, q.v) else (q.u, q.v)
-            e2 = float(np.hypot(bu - truth[0], bv - truth[1]))
+            m = mixed[q.frame]
+            e2 = float(np.hypot(m.u - truth[0], m.v - truth[1]))
             rt = float(clip.radii[q.frame] or 0.0)
             for k in ("all", f"blur {_bin(clip.blur_px[q.frame], BLUR_BINS)}", f"dist {_bin(clip.distance_mm[q.frame], DIST_BINS)}"):
                 before[k].add(e0, q.radius_px - rt)

@@ -30,9 +30,12 @@ CONFIDENT_SIGMA_MM = 25.0  # a fit this sure of its contact is a bounce, whereve
 # silhouette centre largely independently. Chosen on the 120 dev bounces (seeds 2040-2159): with
 # the clip's light found as refine.light_costs finds it since 2026-12-18, shares 0.5 / 0.3 / 0.15
 # gave a mean error of 2.58 / 2.40 / 2.42 mm (0.5 -> 0.3 paired -0.18 mm, bootstrap -0.34..-0.03).
-# Before that change the fit's centres were worse and 0.5 was best (0.35 and 0.65: 3.07 and 3.00
-# against 2.99 mm). A new model or fit needs this checked again.
+# Where the clip's light cannot be judged (balls under refine's light_min_radius_px, as on the
+# 640x360 rally cameras) the fit shades without it and its centres are as before, when half was
+# best (0.35 and 0.65: 3.07 and 3.00 against 2.99 mm); 0.3 there cost a camera alone 0.7 mm on the
+# two-camera rally bench (bench.accuracy_pair). A new model or fit needs both checked again.
 DETECTOR_CENTRE_SHARE = 0.3
+DETECTOR_CENTRE_SHARE_NO_LIGHT = 0.5
 
 
 class ClipError(CourtsideError):
@@ -325,7 +328,8 @@ def measure_detections(
         t1 = time.perf_counter()
         K = np.asarray(calibration.K, float)
         ball = refine_track(frames, ball, exposure_us, float(K[0, 0]), (float(K[0, 2]), float(K[1, 2])),
-                            half_window=refine_half_window, pool=pool, detector_share=DETECTOR_CENTRE_SHARE)
+                            half_window=refine_half_window, pool=pool, detector_share=DETECTOR_CENTRE_SHARE,
+                            detector_share_no_light=DETECTOR_CENTRE_SHARE_NO_LIGHT)
         timings["refine"] = (time.perf_counter() - t1) * 1e3
     return measure_track(ball.points, calibration, court, method, params, timings)
 

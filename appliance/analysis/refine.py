@@ -724,6 +724,7 @@ def refine_track(
     around_frame: int | None = None,
     pool: "FitPool | None" = None,
     detector_share: float = 0.0,
+    detector_share_no_light: float | None = None,
 ) -> "Track":
     """The track with each point's centre and radius from a moving-sphere fit (fit_sphere).
 
@@ -747,9 +748,12 @@ def refine_track(
     `detector_share` (0..1): a refined point's centre is this share of the detector's centre plus
     the rest of the fit's. Where the two err independently the blend beats both (measure.py says
     by how much for the shipped detector); 0 keeps the fit's centre alone.
+    `detector_share_no_light` is the share instead where the clip's light could not be judged (too
+    few balls large enough to show their shading): the fit's centres are worse there (None: the same).
     """
-    if not 0.0 <= detector_share <= 1.0:
-        raise UsageError(f"detector_share={detector_share} is outside 0..1", hint="give the detector's share of the centre")
+    for name, share in (("detector_share", detector_share), ("detector_share_no_light", detector_share_no_light)):
+        if share is not None and not 0.0 <= share <= 1.0:
+            raise UsageError(f"{name}={share} is outside 0..1", hint="give the detector's share of the centre")
     p = params or SphereFitParams()
     pts = sorted(track.points, key=lambda q: q.t_ns)
     centre = (bounce_frame(track) if around_frame is None else int(around_frame)) if pts else 0
@@ -823,11 +827,11 @@ def refine_track(
     for k in sel:  # tried; those the fits below move become True
         out[k] = dataclasses.replace(pts[k], refined=False)
     refined = 0
+    a = detector_share if light is not None or detector_share_no_light is None else detector_share_no_light
     for (k, r), s in zip(todo2, run(fit_patch, jobs)):
         q = pts[k]
         if s.ok and math.hypot(s.u - q.u, s.v - q.v) <= p.max_shift_px:
             refined += 1
-            a = detector_share
             out[k] = dataclasses.replace(q, u=(1.0 - a) * s.u + a * q.u, v=(1.0 - a) * s.v + a * q.v, radius_px=r,
                                          refined=True)
     log_event(log, "refine_track", level=logging.DEBUG, points=len(pts), fitted=len(sel), refined=refined)

@@ -139,8 +139,26 @@ def test_detector_share_blends_the_detectors_centre_into_each_refined_point() ->
             assert b.u == pytest.approx(0.75 * f.u + 0.25 * d.u) and b.v == pytest.approx(0.75 * f.v + 0.25 * d.v)
             assert b.radius_px == f.radius_px
     assert refine_track(frames, before, exposure_us, detector_share=1.0).points[3].u == before.points[3].u
+    # the clip's light is judged on these 4 px balls: the share without a light does not apply
+    assert refine_track(frames, before, exposure_us, detector_share=0.25, detector_share_no_light=0.9).points == blend.points
     with pytest.raises(UsageError):
         refine_track(frames, before, exposure_us, detector_share=1.5)
+    with pytest.raises(UsageError):
+        refine_track(frames, before, exposure_us, detector_share_no_light=-0.1)
+
+
+def test_where_the_balls_are_too_small_to_judge_the_light_the_other_share_blends() -> None:
+    frames, truth = shaded_clip(r=2.5, seed=3)
+    exposure_us = 0.2 * FRAME_DT_NS / 1000.0
+    before = _track(truth, 2.5, seed=4)
+    fit = refine_track(frames, before, exposure_us)
+    blend = refine_track(frames, before, exposure_us, detector_share=0.1, detector_share_no_light=0.6)
+    moved = 0
+    for b, f, d in zip(blend.points, fit.points, before.points):
+        if (f.u, f.v) != (d.u, d.v):
+            moved += 1
+            assert b.u == pytest.approx(0.4 * f.u + 0.6 * d.u) and b.v == pytest.approx(0.4 * f.v + 0.6 * d.v)
+    assert moved >= 5
 
 
 def test_per_frame_exposures_must_match_the_frames() -> None:
