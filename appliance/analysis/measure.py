@@ -329,7 +329,7 @@ def measure_detections(
         K = np.asarray(calibration.K, float)
         ball = refine_track(frames, ball, exposure_us, float(K[0, 0]), (float(K[0, 2]), float(K[1, 2])),
                             half_window=refine_half_window, pool=pool, detector_share=DETECTOR_CENTRE_SHARE,
-                            detector_share_no_light=DETECTOR_CENTRE_SHARE_NO_LIGHT)
+                            detector_share_no_light=DETECTOR_CENTRE_SHARE_NO_LIGHT, up_camera=calibration.R[:, 2])
         timings["refine"] = (time.perf_counter() - t1) * 1e3
     return measure_track(ball.points, calibration, court, method, params, timings)
 

@@ -448,12 +448,14 @@ def light_costs(job: LightJob) -> np.ndarray:
 
 def estimate_light(frames: Sequence[np.ndarray], fits: Sequence[tuple[int, "SphereFit", OutlineGeometry]],
                    params: "SphereFitParams", n_points: int = 6, run: Callable[..., Iterable[np.ndarray]] = map,
-                   ) -> np.ndarray | None:
+                   up: np.ndarray | None = None) -> np.ndarray | None:
     """The light's direction (camera axes, towards the light) that best explains the shading of
     the largest well-fitted balls of a track (one light for the whole clip: the camera and the
     floodlights do not move). A coarse lattice, then a finer one around its best; None when too few
     balls are large enough to show their shading. `run` maps light_costs over the balls (a
-    FitPool's map puts them on several cores)."""
+    FitPool's map puts them on several cores). `up` (camera axes: the court's vertical, from the
+    calibration) keeps the candidates above the court's plane: a light from below was the
+    estimate's gross failure (2 of 20 begira clips, ~110° off)."""
     def whole(index: int, f: "SphereFit", g: OutlineGeometry) -> bool:  # a ball cut by the border shows too little shading
         return _patch_inside(frames[index].shape, f.u, f.v, _patch_half(f.radius_px, (f.blur_u_px, f.blur_v_px),
                                                                          params.margin_px, g))
@@ -477,10 +479,15 @@ def estimate_light(frames: Sequence[np.ndarray], fits: Sequence[tuple[int, "Sphe
         return total
 
     coarse = _sphere_directions(96)
+    if up is not None:  # sun and floodlights shine from above the court (sin 3°)
+        u_hat = np.asarray(up, float) / np.linalg.norm(up)
+        coarse = coarse[coarse @ u_hat > 0.05]
     best = coarse[int(np.argmin(costs(coarse)))]
     # a finer lattice within ~15° of the coarse best
     fine = _sphere_directions(600)
     fine = fine[fine @ best > math.cos(math.radians(15.0))]
+    if up is not None:
+        fine = fine[fine @ u_hat > 0.05]
     cands = np.vstack([best[None], fine])
     return cands[int(np.argmin(costs(cands)))]
 
@@ -725,6 +732,7 @@ def refine_track(
     pool: "FitPool | None" = None,
     detector_share: float = 0.0,
     detector_share_no_light: float | None = None,
+    up_camera: np.ndarray | None = None,
 ) -> "Track":
     """The track with each point's centre and radius from a moving-sphere fit (fit_sphere).
 
@@ -750,6 +758,9 @@ def refine_track(
     by how much for the shipped detector); 0 keeps the fit's centre alone.
     `detector_share_no_light` is the share instead where the clip's light could not be judged (too
     few balls large enough to show their shading): the fit's centres are worse there (None: the same).
+
+    `up_camera`: the court's vertical in camera axes (the calibration's R[:, 2]); the clip's light
+    is then looked for above the court only (estimate_light's `up`).
     """
     for name, share in (("detector_share", detector_share), ("detector_share_no_light", detector_share_no_light)):
         if share is not None and not 0.0 <= share <= 1.0:
@@ -801,7 +812,7 @@ def refine_track(
     light = None
     if p.light:
         light = estimate_light(frames, [(pts[k].frame, f, g) for k, f, g in zip(sel, first, geoms) if f is not None], p,
-                               run=run)
+                               run=run, up=up_camera)
     ok = np.array([f is not None and f.ok for f in first], bool)
     t_s = np.array([pts[k].t_ns for k in sel], float) * 1e-9
     r_first = np.array([f.radius_px if f is not None else np.nan for f in first], float)

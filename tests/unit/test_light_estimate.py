@@ -1,0 +1,66 @@
+"""The clip's light, judged on the small balls of paper 001's set-up (begira: 4-6 px radius)."""
+
+from __future__ import annotations
+
+import math
+
+import cv2
+import numpy as np
+import pytest
+
+from appliance.analysis import refine
+from appliance.analysis.tracker import Track, TrackPoint
+from hw_mocks.presets import make_world
+from hw_mocks.render import render_frames
+
+
+def _light_of_clip(seed: int, up: bool = True) -> tuple[np.ndarray | None, np.ndarray]:
+    """What refine_track estimates on 24 frames around a begira bounce (true centres as the
+    track, 0.5 px off; the court's vertical given, as measure gives it), and the true light in
+    camera axes."""
+    world = make_world("begira", seed, seen_s=0.08)
+    cfg, cam = world.config, world.camera
+    t_b = world.bounces()[0].t_ns
+    t_ns = [t_b + int((k - 12) * 1e9 / cfg.fps) + 7_000_000 for k in range(24)]
+    frames, _ = render_frames(world, t_ns)
+    rng = np.random.default_rng(seed)
+    pts = []
+    for i, t in enumerate(t_ns):
+        ft = world.frame_truth(t)
+        if ft.center_mm is None or not ft.visible or ft.occluded:
+            continue
+        u, v = cam.silhouette_center_px(np.array([ft.center_mm]), cfg.ball.radius_mm)[0] + rng.normal(0, 0.5, 2)
+        pts.append(TrackPoint(i, t, float(u), float(v), float(ft.radius_px) * 0.9, 0.9))
+    seen: list[np.ndarray | None] = []
+    real = refine.estimate_light
+
+    def spy(*a, **k):
+        seen.append(real(*a, **k))
+        return seen[-1]
+
+    R = cv2.Rodrigues(np.asarray(cam.rvec, float))[0]
+    refine.estimate_light = spy
+    try:
+        refine.refine_track(frames, Track(points=pts, score=0.9), cfg.exposure_us, float(cam.K[0, 0]),
+                            (float(cam.K[0, 2]), float(cam.K[1, 2])), up_camera=R[:, 2] if up else None)
+    finally:
+        refine.estimate_light = real
+    L = np.asarray(cfg.light_dir, float)
+    return seen[0], R @ (L / np.linalg.norm(L))
+
+
+def test_the_light_of_begira_clips_is_found() -> None:
+    # Judged beside the fits' first-order shading terms the estimate lay a median 96-117° off on
+    # such clips, no better than a guess; beside an ambient term alone, ~10° (refine.light_costs),
+    # and with the court's vertical none of its rare gross failures (a light from below) is left.
+    angles = []
+    for seed in range(3001, 3007):
+        got, true = _light_of_clip(seed)
+        assert got is not None
+        angles.append(math.degrees(math.acos(min(1.0, float(got @ true)))))
+    assert float(np.median(angles)) < 20.0 and sum(a < 30.0 for a in angles) >= 5, [round(a) for a in angles]
+
+
+def test_without_the_courts_vertical_a_light_from_below_may_be_taken() -> None:
+    got, true = _light_of_clip(3002, up=False)  # one of the gross failures of the search on its own
+    assert got is not None and math.degrees(math.acos(min(1.0, float(got @ true)))) > 60.0
