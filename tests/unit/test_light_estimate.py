@@ -51,8 +51,9 @@ def _light_of_clip(seed: int, up: bool = True) -> tuple[np.ndarray | None, np.nd
 
 def test_the_light_of_begira_clips_is_found() -> None:
     # Judged beside the fits' first-order shading terms the estimate lay a median 96-117° off on
-    # such clips, no better than a guess; beside an ambient term alone, ~10° (refine.light_costs),
-    # and with the court's vertical none of its rare gross failures (a light from below) is left.
+    # such clips, no better than a guess (21° with the court's vertical, 4 of these 6 within 30°);
+    # beside an ambient term alone (refine.light_costs) and with the vertical, ~10°, none of its
+    # rare gross failures (a light from below) left.
     angles = []
     for seed in range(3001, 3007):
         got, true = _light_of_clip(seed)
