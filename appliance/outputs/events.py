@@ -102,16 +102,19 @@ def _parsed(text: str, p: Path, **where: int) -> dict[str, Any] | None:
 
 
 def read_events(path: str | Path) -> Iterator[dict[str, Any]]:
-    """Every complete, valid line of an events.jsonl; torn or corrupt lines are skipped."""
+    """Every complete, valid line of an events.jsonl; torn or corrupt lines are skipped. Read a
+    line at a time (a season's file is never all in memory), split at b"\n" as
+    `read_events_backwards` splits it, so that the two readings give the same lines."""
     p = _events_path(path)
     try:
-        text = p.read_text(encoding="utf-8", errors="replace")
+        f = p.open("rb")
     except FileNotFoundError:
         return
-    for n, line in enumerate(text.splitlines(), 1):
-        obj = _parsed(line, p, line=n)
-        if obj is not None:
-            yield obj
+    with f:
+        for n, raw in enumerate(f, 1):
+            obj = _parsed(raw.decode("utf-8", errors="replace"), p, line=n)
+            if obj is not None:
+                yield obj
 
 
 def read_events_backwards(path: str | Path, block_bytes: int = 1 << 18) -> Iterator[dict[str, Any]]:

@@ -239,8 +239,10 @@ def test_the_latest_calls_of_a_season_read_only_the_tail(tmp_path: Path, monkeyp
         log.append({"kind": "trigger", "id": call, "wall_time": WALL + call})
         log.append(_verdict(call, "IN", -20.0))
     opened: list[int] = []
-    real = Path.read_text
-    monkeypatch.setattr(Path, "read_text", lambda self, *a, **k: opened.append(1) or real(self, *a, **k))
+    from appliance.outputs import calls as calls_mod
+
+    real = calls_mod.read_events  # the whole file, from its start
+    monkeypatch.setattr(calls_mod, "read_events", lambda *a, **k: opened.append(1) or real(*a, **k))
     parsed = 0
     real_loads = json.loads
 

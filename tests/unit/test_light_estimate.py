@@ -39,12 +39,10 @@ def _light_of_clip(seed: int, up: bool = True) -> tuple[np.ndarray | None, np.nd
         return seen[-1]
 
     R = cv2.Rodrigues(np.asarray(cam.rvec, float))[0]
-    refine.estimate_light = spy
-    try:
+    with pytest.MonkeyPatch.context() as mp:
+        mp.setattr(refine, "estimate_light", spy)
         refine.refine_track(frames, Track(points=pts, score=0.9), cfg.exposure_us, float(cam.K[0, 0]),
                             (float(cam.K[0, 2]), float(cam.K[1, 2])), up_camera=R[:, 2] if up else None)
-    finally:
-        refine.estimate_light = real
     L = np.asarray(cfg.light_dir, float)
     return seen[0], R @ (L / np.linalg.norm(L))
 
