@@ -192,9 +192,24 @@ def shutter_overrides(world: Any, exposure_us: float, light: str) -> dict[str, f
     raise ValueError(f"light={light!r}: use gain or bright")
 
 
+def frame_times(t_contact_ns: int, fps: float, rng: np.random.Generator) -> list[int]:
+    """The frames measured around a bounce (HALF_WINDOW_S each side), at a random phase of the frame clock."""
+    period_ns = int(round(1e9 / fps))
+    t0 = t_contact_ns - int(HALF_WINDOW_S * 1e9) + int(rng.integers(0, period_ns))
+    return [t0 + i * period_ns for i in range(int(2 * HALF_WINDOW_S * fps))]
+
+
+def bench_court(cfg: Any) -> Any:
+    """The CourtGeometry the bench calls a world's bounces with."""
+    from appliance.analysis.measure import CourtGeometry
+
+    return CourtGeometry(line_width_mm=cfg.line_width_mm, ball_diameter_mm=cfg.ball.diameter_mm,
+                         contact_radius_mm=CONTACT_RADIUS_MM, line_touch=LINE_TOUCH)
+
+
 def run_case(job: CaseJob) -> CaseResult:
     seed, centres, encode, refine, half_window = job.seed, job.centres, job.encode, job.refine, job.half_window
-    from appliance.analysis.measure import CourtGeometry, measure_frames, measure_track
+    from appliance.analysis.measure import measure_frames, measure_track
     from appliance.analysis.verdict import decide
     from hw_mocks.presets import make_world
     from hw_mocks.scene import CourtWorld
@@ -209,12 +224,8 @@ def run_case(job: CaseJob) -> CaseResult:
     truth = world.bounces()[0]
     cam = world.camera
     cal = calibrate_case(world, rng)
-    # frames around the bounce, at a random phase of the frame clock
-    period_ns = int(round(1e9 / cfg.fps))
-    t0 = truth.t_ns - int(HALF_WINDOW_S * 1e9) + int(rng.integers(0, period_ns))
-    t_ns = [t0 + i * period_ns for i in range(int(2 * HALF_WINDOW_S * cfg.fps))]
-    court = CourtGeometry(line_width_mm=cfg.line_width_mm, ball_diameter_mm=cfg.ball.diameter_mm,
-                          contact_radius_mm=CONTACT_RADIUS_MM, line_touch=LINE_TOUCH)
+    t_ns = frame_times(truth.t_ns, cfg.fps, rng)
+    court = bench_court(cfg)
     detections = points = None
     if centres == "detector":
         from appliance.analysis.detector import BallDetector

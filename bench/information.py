@@ -24,7 +24,7 @@ from typing import Any, Callable
 import numpy as np
 
 from appliance.analysis import bounce as B
-from appliance.analysis.measure import CourtGeometry, _observations, measure_track
+from appliance.analysis.measure import _observations, measure_track
 from bench import accuracy as A
 
 
@@ -46,13 +46,9 @@ def one_case(seed: int, noise_px: float, shadow_px: float, radius_px: float) -> 
     world = make_world("begira", seed, players=int(seed % 2), seen_s=A.SEEN_S)
     cfg, truth = world.config, world.bounces()[0]
     cal = A.calibrate_case(world, rng)
-    period_ns = int(round(1e9 / cfg.fps))
-    t0 = truth.t_ns - int(A.HALF_WINDOW_S * 1e9) + int(rng.integers(0, period_ns))
-    t_ns = [t0 + i * period_ns for i in range(int(2 * A.HALF_WINDOW_S * cfg.fps))]
-    court = CourtGeometry(line_width_mm=cfg.line_width_mm, ball_diameter_mm=cfg.ball.diameter_mm,
-                          contact_radius_mm=A.CONTACT_RADIUS_MM, line_touch=A.LINE_TOUCH)
+    t_ns = A.frame_times(truth.t_ns, cfg.fps, rng)
     points = A.oracle_points(world, t_ns, noise_px, rng)
-    m = measure_track(points, cal, court, "ballistic")
+    m = measure_track(points, cal, A.bench_court(cfg), "ballistic")
     near = [q for q in m.bounces if abs(q.t_ns - truth.t_ns) < 0.1e9]
     if m.bounce is None or not near:
         return None
