@@ -273,20 +273,23 @@ _RAY_GRID_PX = 8
 
 
 def _frame_rays(cam: PinholeCamera) -> np.ndarray:
-    """World ray directions (h, w, 3) of every pixel. Undistorting a million points is slow, so the
-    normalized coordinates are undistorted exactly on an 8 px grid and interpolated (bicubic): they
-    are smooth in the pixel coordinates, the error is far below 0.001 px."""
+    """World ray directions (h, w, 3) of every pixel. Undistorting a million points is slow (~0.6 s),
+    so the normalized coordinates are undistorted exactly on an 8 px grid and interpolated by a
+    bicubic spline in float64: they are smooth in the pixel coordinates, the error is ~1e-7 px.
+    (cv2.remap did this before: its interpolation weights are fixed point, and the rays it gave
+    were off by up to 0.39 px, periodic with the grid; the court, its lines and the ball's shadow
+    were drawn that far from where the camera model puts them.)"""
+    from scipy.interpolate import RectBivariateSpline
+
     h, w = cam.height, cam.width
     g = _RAY_GRID_PX
     gu = np.arange(-g, w + 2 * g, g, dtype=np.float64)
     gv = np.arange(-g, h + 2 * g, g, dtype=np.float64)
     mu, mv = np.meshgrid(gu, gv)
     n = cam.undistort_px(np.stack([mu.ravel(), mv.ravel()], axis=1)).reshape(len(gv), len(gu), 2)
-    # map pixel (u, v) to grid coordinates (u + g) / g; remap samples the coarse grid bicubically
-    ru = ((np.arange(w, dtype=np.float32) + g) / g)[None, :].repeat(h, 0)
-    rv = ((np.arange(h, dtype=np.float32) + g) / g)[:, None].repeat(w, 1)
-    xn = cv2.remap(n[..., 0].astype(np.float32), ru, rv, cv2.INTER_CUBIC).astype(np.float64)
-    yn = cv2.remap(n[..., 1].astype(np.float32), ru, rv, cv2.INTER_CUBIC).astype(np.float64)
+    pu, pv = np.arange(w, dtype=np.float64), np.arange(h, dtype=np.float64)
+    xn = RectBivariateSpline(gv, gu, n[..., 0])(pv, pu)
+    yn = RectBivariateSpline(gv, gu, n[..., 1])(pv, pu)
     R = cam.R  # world→camera; a camera ray (xn, yn, 1) in world coordinates is Rᵀ·(xn, yn, 1)
     out = np.empty((h, w, 3))
     for k in range(3):
@@ -646,8 +649,10 @@ class CourtWorld:
     # ---------------------------------------------------------------------- shadow
     def _draw_shadow(self, flight: Flight, t_s: float, exposure_us: float) -> Rect | None:
         offs = self._substep_offsets_s(flight, t_s, exposure_us)
-        if offs.size > 8:
-            offs = offs[:: int(np.ceil(offs.size / 8))]
+        if offs.size > 8:  # a soft shadow needs fewer samples than the ball: 8 spread as evenly
+            # (every k-th of the ball's samples was not centred on mid-exposure: the shadow lagged
+            # the ball by up to half a sample step, ~0.45 px on a fast ball)
+            offs = ((np.arange(8) + 0.5) / 8 - 0.5) * (offs[-1] - offs[0]) * offs.size / (offs.size - 1)
         pts = flight.position(t_s + offs)
         pts = pts[np.all(np.isfinite(pts), axis=1)]
         if len(pts) == 0:

@@ -306,3 +306,22 @@ def test_sim_render_cli(tmp_path, capsys):
     assert (tmp_path / "clip.ts").stat().st_size > 0 and (tmp_path / "truth.json").exists()
     assert "distance to line" in out and "bounce 1: t=0.100000 s" in out
     assert main(["sim", "render", "--preset", "nope", "--out", str(tmp_path)]) == 2
+
+
+def test_every_pixel_sees_the_court_where_the_camera_model_says() -> None:
+    # The court, its lines and the ball's shadow are drawn from the per-pixel rays: cv2.remap's
+    # fixed-point weights put them up to 0.39 px off, periodic with the 8 px grid they are
+    # interpolated from.
+    from hw_mocks.scene import _frame_rays
+
+    cam = make_world("begira", 3001).camera
+    rays = _frame_rays(cam)
+    rng = np.random.default_rng(0)
+    px = np.column_stack([rng.integers(0, cam.width, 400), rng.integers(0, cam.height, 400)])
+    exact = cam.rays_world(px.astype(float))
+    got = rays[px[:, 1], px[:, 0]]
+    # as pixels: the camera-axes rays' normalised coordinates times the focal length
+    to_cam = lambda d: d @ cam.R.T  # noqa: E731
+    e, g = to_cam(exact), to_cam(got)
+    err_px = np.hypot(*(e[:, :2] / e[:, 2:] - g[:, :2] / g[:, 2:]).T) * cam.focal_px
+    assert err_px.max() < 1e-3
