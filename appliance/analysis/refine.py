@@ -455,7 +455,9 @@ def estimate_light(frames: Sequence[np.ndarray], fits: Sequence[tuple[int, "Sphe
     balls are large enough to show their shading. `run` maps light_costs over the balls (a
     FitPool's map puts them on several cores). `up` (camera axes: the court's vertical, from the
     calibration) keeps the candidates above the court's plane: a light from below was the
-    estimate's gross failure (2 of 20 begira clips, ~110° off)."""
+    estimate's gross failure on the renders before e0462ea (2 of 20 begira clips, ~110° off; on
+    the corrected renders none of the 20, with or without `up`), and a real court may mislead the
+    search as those renders did."""
     def whole(index: int, f: "SphereFit", g: OutlineGeometry) -> bool:  # a ball cut by the border shows too little shading
         return _patch_inside(frames[index].shape, f.u, f.v, _patch_half(f.radius_px, (f.blur_u_px, f.blur_v_px),
                                                                          params.margin_px, g))

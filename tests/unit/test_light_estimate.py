@@ -14,7 +14,7 @@ from hw_mocks.presets import make_world
 from hw_mocks.render import render_frames
 
 
-def _light_of_clip(seed: int, up: bool = True) -> tuple[np.ndarray | None, np.ndarray]:
+def _light_of_clip(seed: int, up: bool = True, flip_up: bool = False) -> tuple[np.ndarray | None, np.ndarray]:
     """What refine_track estimates on 24 frames around a begira bounce (true centres as the
     track, 0.5 px off; the court's vertical given, as measure gives it), and the true light in
     camera axes."""
@@ -42,7 +42,8 @@ def _light_of_clip(seed: int, up: bool = True) -> tuple[np.ndarray | None, np.nd
     with pytest.MonkeyPatch.context() as mp:
         mp.setattr(refine, "estimate_light", spy)
         refine.refine_track(frames, Track(points=pts, score=0.9), cfg.exposure_us, float(cam.K[0, 0]),
-                            (float(cam.K[0, 2]), float(cam.K[1, 2])), up_camera=R[:, 2] if up else None)
+                            (float(cam.K[0, 2]), float(cam.K[1, 2])),
+                            up_camera=(-R[:, 2] if flip_up else R[:, 2]) if up else None)
     L = np.asarray(cfg.light_dir, float)
     return seen[0], R @ (L / np.linalg.norm(L))
 
@@ -50,16 +51,20 @@ def _light_of_clip(seed: int, up: bool = True) -> tuple[np.ndarray | None, np.nd
 def test_the_light_of_begira_clips_is_found() -> None:
     # Judged beside the fits' first-order shading terms the estimate lay a median 96-117° off on
     # such clips, no better than a guess (21° with the court's vertical, 4 of these 6 within 30°);
-    # beside an ambient term alone (refine.light_costs) and with the vertical, ~10°, none of its
-    # rare gross failures (a light from below) left.
+    # beside an ambient term alone (refine.light_costs), ~10°. On the renders before e0462ea (the
+    # court and the shadows drawn up to 0.4 px off) the search took a light from below the court
+    # on 2 of 20 clips, which the court's vertical (estimate_light's `up`) ruled out; on the
+    # corrected renders all 20 (3001-3020) lie within 16° with or without it.
     angles = []
     for seed in range(3001, 3007):
         got, true = _light_of_clip(seed)
         assert got is not None
         angles.append(math.degrees(math.acos(min(1.0, float(got @ true)))))
-    assert float(np.median(angles)) < 20.0 and sum(a < 30.0 for a in angles) >= 5, [round(a) for a in angles]
+    assert float(np.median(angles)) < 15.0 and max(angles) < 25.0, [round(a) for a in angles]
 
 
-def test_without_the_courts_vertical_a_light_from_below_may_be_taken() -> None:
-    got, true = _light_of_clip(3002, up=False)  # one of the gross failures of the search on its own
-    assert got is not None and math.degrees(math.acos(min(1.0, float(got @ true)))) > 60.0
+def test_the_courts_vertical_keeps_the_light_above_the_court() -> None:
+    # A vertical pointing the other way (a court seen upside down) leaves only lights from below:
+    # the estimate must then lie below the given court, whatever the clip shows.
+    got, true = _light_of_clip(3002, up=True, flip_up=True)
+    assert got is not None and math.degrees(math.acos(min(1.0, float(got @ true)))) > 90.0
