@@ -64,7 +64,8 @@ def test_the_light_of_begira_clips_is_found() -> None:
 
 
 def test_the_courts_vertical_keeps_the_light_above_the_court() -> None:
-    # A vertical pointing the other way (a court seen upside down) leaves only lights from below:
-    # the estimate must then lie below the given court, whatever the clip shows.
+    # A vertical pointing the other way (a court seen upside down) leaves only lights from below
+    # the real court to choose from, whatever the clip shows: the estimate then lies more than
+    # 90° from the true light, which shines from above.
     got, true = _light_of_clip(3002, up=True, flip_up=True)
     assert got is not None and math.degrees(math.acos(min(1.0, float(got @ true)))) > 90.0
