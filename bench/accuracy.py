@@ -207,6 +207,15 @@ def bench_court(cfg: Any) -> Any:
                          contact_radius_mm=CONTACT_RADIUS_MM, line_touch=LINE_TOUCH)
 
 
+def triggered_bounce(m: Any, t_contact_ns: int) -> Any:
+    """The bounce the operator triggered on: of a Measurement's bounces, the one nearest the true
+    contact time (within 0.1 s); None when it has none there."""
+    near = [q for q in m.bounces if abs(q.t_ns - t_contact_ns) < 0.1e9]
+    if m.bounce is None or not near:
+        return None
+    return min(near, key=lambda q: abs(q.t_ns - t_contact_ns))
+
+
 def run_case(job: CaseJob) -> CaseResult:
     seed, centres, encode, refine, half_window = job.seed, job.centres, job.encode, job.refine, job.half_window
     from appliance.analysis.measure import measure_frames, measure_track
@@ -246,12 +255,10 @@ def run_case(job: CaseJob) -> CaseResult:
                                exposure_us=exp, refine_half_window=half_window)
         else:
             m = measure_track(points, cal, court, method)
-        # the bounce the operator triggered on: the one nearest the true contact time
-        near = [q for q in m.bounces if abs(q.t_ns - truth.t_ns) < 0.1e9]
-        if m.bounce is None or not near:
+        b = triggered_bounce(m, truth.t_ns)
+        if b is None:
             results[method] = {"estimate": None, "verdict": m.verdict, "reason": m.reason or "wrong_bounce"}
             continue
-        b = min(near, key=lambda q: abs(q.t_ns - truth.t_ns))
         v = decide(b.distance_to_line_mm, b.ci95_mm, court.line_width_mm, court.contact_radius_mm, court.line_touch)
         results[method] = {"estimate": b.distance_to_line_mm, "lo": b.ci95_mm[0], "hi": b.ci95_mm[1], "verdict": v.call, "reason": None,
                            "analysis_ms": sum(m.timings_ms.get(k, 0.0) for k in ("track", "refine", "fit", "verdict"))}

@@ -49,10 +49,9 @@ def one_case(seed: int, noise_px: float, shadow_px: float, radius_px: float) -> 
     t_ns = A.frame_times(truth.t_ns, cfg.fps, rng)
     points = A.oracle_points(world, t_ns, noise_px, rng)
     m = measure_track(points, cal, A.bench_court(cfg), "ballistic")
-    near = [q for q in m.bounces if abs(q.t_ns - truth.t_ns) < 0.1e9]
-    if m.bounce is None or not near:
+    b = A.triggered_bounce(m, truth.t_ns)
+    if b is None:
         return None
-    b = min(near, key=lambda q: abs(q.t_ns - truth.t_ns))
     obs = _observations(sorted(points, key=lambda q: q.t_ns))
     r_mm = cfg.ball.radius_mm
     first = int(obs.t_ns[0])

@@ -652,7 +652,7 @@ class CourtWorld:
         if offs.size > 8:  # a soft shadow needs fewer samples than the ball: 8 spread as evenly
             # (every k-th of the ball's samples was not centred on mid-exposure: the shadow lagged
             # the ball by up to half a sample step, ~0.45 px on a fast ball)
-            offs = ((np.arange(8) + 0.5) / 8 - 0.5) * (offs[-1] - offs[0]) * offs.size / (offs.size - 1)
+            offs = ((np.arange(8) + 0.5) / 8 - 0.5) * exposure_us * 1e-6
         pts = flight.position(t_s + offs)
         pts = pts[np.all(np.isfinite(pts), axis=1)]
         if len(pts) == 0:
