@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import math
 
-import cv2
 import numpy as np
 import pytest
 
@@ -14,10 +13,10 @@ from hw_mocks.presets import make_world
 from hw_mocks.render import render_frames
 
 
-def _light_of_clip(seed: int, up: bool = True, flip_up: bool = False) -> tuple[np.ndarray | None, np.ndarray]:
+def _light_of_clip(seed: int, flip_up: bool = False) -> tuple[np.ndarray | None, np.ndarray]:
     """What refine_track estimates on 24 frames around a begira bounce (true centres as the
-    track, 0.5 px off; the court's vertical given, as measure gives it), and the true light in
-    camera axes."""
+    track, 0.5 px off; the court's vertical given, as measure gives it, or `flip_up` pointing
+    down), and the true light in camera axes."""
     world = make_world("begira", seed, seen_s=0.08)
     cfg, cam = world.config, world.camera
     t_b = world.bounces()[0].t_ns
@@ -38,12 +37,12 @@ def _light_of_clip(seed: int, up: bool = True, flip_up: bool = False) -> tuple[n
         seen.append(real(*a, **k))
         return seen[-1]
 
-    R = cv2.Rodrigues(np.asarray(cam.rvec, float))[0]
+    R = cam.R
     with pytest.MonkeyPatch.context() as mp:
         mp.setattr(refine, "estimate_light", spy)
         refine.refine_track(frames, Track(points=pts, score=0.9), cfg.exposure_us, float(cam.K[0, 0]),
                             (float(cam.K[0, 2]), float(cam.K[1, 2])),
-                            up_camera=(-R[:, 2] if flip_up else R[:, 2]) if up else None)
+                            up_camera=-R[:, 2] if flip_up else R[:, 2])
     L = np.asarray(cfg.light_dir, float)
     return seen[0], R @ (L / np.linalg.norm(L))
 
@@ -67,5 +66,5 @@ def test_the_courts_vertical_keeps_the_light_above_the_court() -> None:
     # A vertical pointing the other way (a court seen upside down) leaves only lights from below
     # the real court to choose from, whatever the clip shows: the estimate then lies more than
     # 90° from the true light, which shines from above.
-    got, true = _light_of_clip(3002, up=True, flip_up=True)
+    got, true = _light_of_clip(3002, flip_up=True)
     assert got is not None and math.degrees(math.acos(min(1.0, float(got @ true)))) > 90.0
