@@ -15,7 +15,8 @@ from typing import Any, Callable, Iterator, Sequence
 
 import numpy as np
 
-from appliance.analysis.bounce import BallisticParams, BounceError, BounceFit, Observations, find_bounce_candidates, fit_bounce
+from appliance.analysis.bounce import (BallisticParams, BounceError, BounceFit, Observations, find_bounce_candidates, fit_bounce,
+                                      flight_radii_px)
 from appliance.analysis.calibration import Calibration
 from appliance.analysis.streaming import detect_while_decoding
 from appliance.analysis.verdict import NO_BOUNCE, decide
@@ -325,13 +326,45 @@ def measure_detections(
     if frames is not None and exposure_us is not None:
         from appliance.analysis.refine import refine_track
 
-        t1 = time.perf_counter()
         K = np.asarray(calibration.K, float)
-        ball = refine_track(frames, ball, exposure_us, float(K[0, 0]), (float(K[0, 2]), float(K[1, 2])),
-                            half_window=refine_half_window, pool=pool, detector_share=DETECTOR_CENTRE_SHARE,
-                            detector_share_no_light=DETECTOR_CENTRE_SHARE_NO_LIGHT, up_camera=calibration.R[:, 2])
-        timings["refine"] = (time.perf_counter() - t1) * 1e3
+
+        def refined(radius_px: dict[int, float] | None = None) -> Any:
+            t1 = time.perf_counter()
+            out = refine_track(frames, detected, exposure_us, float(K[0, 0]), (float(K[0, 2]), float(K[1, 2])),
+                               half_window=refine_half_window, pool=pool, detector_share=DETECTOR_CENTRE_SHARE,
+                               detector_share_no_light=DETECTOR_CENTRE_SHARE_NO_LIGHT, up_camera=calibration.R[:, 2],
+                               radius_px=radius_px)
+            timings["refine"] = timings.get("refine", 0.0) + (time.perf_counter() - t1) * 1e3
+            return out
+
+        detected = ball
+        m = measure_track(refined().points, calibration, court, method, params, timings)
+        radii = _flight_radii(m, detected, calibration, prm) if method == "ballistic" else {}
+        if radii:
+            # Once more with the radius the fitted flight puts the ball at in each frame: each
+            # frame's own outline gives it to a few %, and a fixed radius a few % off pulls a
+            # blurred, shaded ball's centre across its motion (the largest single error of the
+            # centres on the renders; docs/benchmarks.md).
+            first_fit_ms = timings.get("fit", 0.0)
+            m2 = measure_track(refined(radii).points, calibration, court, method, params, timings)
+            timings["fit"] = timings.get("fit", 0.0) + first_fit_ms
+            if m2.bounce is not None:
+                return m2
+        return m
     return measure_track(ball.points, calibration, court, method, params, timings)
+
+
+def _flight_radii(m: Measurement, track: Any, calibration: Calibration, prm: BallisticParams) -> dict[int, float]:
+    """Frame → the ball's image radius on the called bounce's fitted flight, for the track's points
+    within the fit's window of the contact; {} without a called bounce."""
+    if m.bounce is None or m.observations is None or len(m.observations) < 2:
+        return {}
+    half_ns = prm.window_frames * float(np.median(np.diff(m.observations.t_ns)))
+    pts = [q for q in track.points if abs(q.t_ns - m.bounce.t_ns) <= half_ns]
+    if not pts:
+        return {}
+    r = flight_radii_px(m.bounce, calibration, [q.t_ns for q in pts], prm.ball_radius_mm)
+    return {int(q.frame): float(x) for q, x in zip(pts, r) if np.isfinite(x)}
 
 
 def measure_before_press(

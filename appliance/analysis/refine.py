@@ -14,7 +14,7 @@ import dataclasses
 import logging
 import math
 from dataclasses import dataclass
-from typing import TYPE_CHECKING, Callable, Iterable, Sequence
+from typing import TYPE_CHECKING, Callable, Iterable, Mapping, Sequence
 
 import cv2
 import numpy as np
@@ -680,6 +680,30 @@ def fit_patch(job: FitJob) -> SphereFit:
     return SphereFit(float(u), float(v), float(r), float(b0), float(b1), rms, explained, ok)
 
 
+def _end_velocity(points: Sequence["TrackPoint"], k: int, chord: np.ndarray) -> tuple[np.ndarray, bool]:
+    """The image velocity at a track's first or last point k, and whether the motion changes there.
+    The chord to the next point is the velocity half a step inwards: on a curved path (gravity,
+    perspective) its direction is off by the turn over that half step, and a blur of 10-20 px
+    drawn in that direction pulls the fitted centre across the motion. A parabola through the
+    three end points has the right tangent (on noise-free begira renders, true tracks: the end
+    points' error across the motion 0.58 -> 0.46 px RMS; most of the rest was their radius)."""
+    side = [k, k + 1, k + 2] if k == 0 else [k, k - 1, k - 2]
+    if min(side) < 0 or max(side) >= len(points):
+        return chord, False
+    t = np.array([points[j].t_ns for j in side], float) * 1e-9
+    if not (np.all(np.diff(t) > 0) or np.all(np.diff(t) < 0)):
+        return chord, False
+    uv = np.array([[points[j].u, points[j].v] for j in side], float)
+    steps = np.diff(uv, axis=0) / np.diff(t)[:, None]  # the two chords' velocities, outwards in
+    if float(np.linalg.norm(steps[1] - steps[0])) > SphereFitParams.free_blur_ratio * max(float(np.linalg.norm(steps[0])), 1e-9):
+        return chord, True  # a bounce or a deflection next to the end: the fit takes the blur
+    # derivative at t[0] of the quadratic through the three points (Lagrange form)
+    t0, t1, t2 = t
+    w = np.array([(2 * t0 - t1 - t2) / ((t0 - t1) * (t0 - t2)), (t0 - t2) / ((t1 - t0) * (t1 - t2)),
+                  (t0 - t1) / ((t2 - t0) * (t2 - t1))])
+    return w @ uv, False
+
+
 def _blur_vectors(points: Sequence["TrackPoint"], exposure_s: Sequence[float]) -> list[tuple[float, float, bool]]:
     """Image travel during each point's exposure from its track neighbours, and whether the motion
     changes there (a bounce, a deflection: then the fit takes the blur as free parameters)."""
@@ -697,6 +721,8 @@ def _blur_vectors(points: Sequence["TrackPoint"], exposure_s: Sequence[float]) -
         v = np.mean(vel, axis=0)
         turn = len(vel) == 2 and float(np.linalg.norm(vel[1] - vel[0])) > SphereFitParams.free_blur_ratio * max(
             float(np.linalg.norm(v)), 1e-9)
+        if len(vel) == 1:
+            v, turn = _end_velocity(points, k, v)
         e = exposure_s[k]
         out.append((float(v[0] * e), float(v[1] * e), turn))
     return out
@@ -735,6 +761,7 @@ def refine_track(
     detector_share: float = 0.0,
     detector_share_no_light: float | None = None,
     up_camera: np.ndarray | None = None,
+    radius_px: Mapping[int, float] | None = None,
 ) -> "Track":
     """The track with each point's centre and radius from a moving-sphere fit (fit_sphere).
 
@@ -763,6 +790,10 @@ def refine_track(
 
     `up_camera`: the court's vertical in camera axes (the calibration's R[:, 2]); the clip's light
     is then looked for above the court only (estimate_light's `up`).
+
+    `radius_px` (frame → image radius, px): radii known from elsewhere (the flight a first bounce
+    fit found, bounce.flight_radii_px) replace the radius smoothed along the track in the second
+    pass for those frames.
     """
     for name, share in (("detector_share", detector_share), ("detector_share_no_light", detector_share_no_light)):
         if share is not None and not 0.0 <= share <= 1.0:
@@ -819,6 +850,11 @@ def refine_track(
     t_s = np.array([pts[k].t_ns for k in sel], float) * 1e-9
     r_first = np.array([f.radius_px if f is not None else np.nan for f in first], float)
     radius = _smooth_radius(t_s, r_first, ok)  # NaN for a point without its own fit when too few fits to smooth
+    if radius_px:
+        for j, k in enumerate(sel):
+            known = radius_px.get(int(pts[k].frame))
+            if known is not None and math.isfinite(known) and known >= p.min_radius_px:
+                radius[j] = float(known)
     # Second pass: the centre again with the smoothed radius (and the clip's light).
     todo2: list[tuple[int, float]] = []  # (k, smoothed radius)
     jobs = []
