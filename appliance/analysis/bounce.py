@@ -145,10 +145,11 @@ def flight_radii_px(fit: "BounceFit", cal: Calibration, t_ns: Sequence[int], bal
     """The ball's on-axis image radius (f·tan of its angular radius, as refine's sphere model
     takes it) at each time on the fit's two arcs: the distance the flight puts the ball at, which
     the fit knows far better than any one frame's outline does. NaN where the flight would put the
-    ball at or behind the camera."""
+    ball behind the camera or against its lens."""
     X = flight_positions(fit, (np.asarray(t_ns, float) - fit.t_ns) * 1e-9, ball_radius_mm)
-    D = np.linalg.norm(X @ cal.R.T + np.asarray(cal.tvec, float).reshape(3), axis=1)
-    ok = D > 1.5 * ball_radius_mm
+    pc = X @ cal.R.T + np.asarray(cal.tvec, float).reshape(3)
+    D = np.linalg.norm(pc, axis=1)
+    ok = pc[:, 2] > 1.5 * ball_radius_mm
     out = np.full(len(D), np.nan)
     out[ok] = float(np.asarray(cal.K, float)[0, 0]) * ball_radius_mm / np.sqrt(D[ok] ** 2 - ball_radius_mm**2)
     return out

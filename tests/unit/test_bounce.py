@@ -1,9 +1,12 @@
+import dataclasses
+
 import numpy as np
 import pytest
 
 from appliance.analysis.begira2d import begira_fit, split_by_velocity_angle
-from appliance.analysis.bounce import BallisticParams, BounceError, Observations, find_bounce_candidates, fit_bounce
-from synth_bounce import BALL_R, Shot, calibrated, observe, random_shot, true_camera
+from appliance.analysis.bounce import (BallisticParams, BounceError, Observations, find_bounce_candidates, fit_bounce,
+                                      flight_radii_px)
+from synth_bounce import BALL_R, Shot, calibrated, centres, observe, random_shot, true_camera
 
 # ci_inflation 1: with white centre noise the linearised interval itself must be honest (the
 # product's inflation covers the correlated errors of real detections)
@@ -167,3 +170,26 @@ def test_a_false_first_point_where_the_ball_enters_the_view_does_not_hide_the_bo
         assert int(obs.frame[0]) in fit.outliers
         assert abs(fit.distance_to_line_mm - clean.distance_to_line_mm) < 1.0
         assert abs(fit.distance_to_line_mm - 130.0) < 6.0
+
+
+def test_the_fitted_flight_gives_the_balls_image_radius_in_every_frame(cal):
+    # what measure's second refinement fixes each frame's radius to: the on-axis image radius
+    # f·tan(asin(R/D)) of the ball where the flight puts it, at that frame's own time
+    rng = np.random.default_rng(21)
+    cam = true_camera()
+    for _ in range(6):
+        shot = random_shot(rng)
+        obs = observe(shot, rng, noise_px=0.3)
+        fit = fit_bounce(obs, cal, PARAMS)
+        t_s = (obs.t_ns - fit.t_ns) * 1e-9  # the shot's own clock starts at its contact
+        D = np.linalg.norm(centres(shot, t_s) @ cam.R.T + cam.tvec, axis=1)
+        want = cam.K[0, 0] * np.tan(np.arcsin(BALL_R / D))
+        got = flight_radii_px(fit, cal, obs.t_ns, BALL_R)
+        # the fitted contact is a few ms and mm off the true one, the calibration 0.5 px clicks
+        assert np.all(np.abs(got / want - 1.0) < 0.01), np.max(np.abs(got / want - 1.0))
+    # a flight whose contact lies behind the camera has no radius there
+    ahead = cam.R[2]  # the camera's optical axis in court axes
+    behind = cam.camera_center_mm - 4000.0 * ahead / np.linalg.norm(ahead[:2])
+    back = dataclasses.replace(fit, x_mm=float(behind[0]), y_mm=float(behind[1]))
+    assert ((np.array([behind[0], behind[1], BALL_R]) - cam.camera_center_mm) @ ahead) < 0
+    assert np.isnan(flight_radii_px(back, cal, [fit.t_ns], BALL_R)).all()

@@ -5,7 +5,8 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from appliance.analysis.refine import OutlineGeometry, SphereFitParams, bounce_frame, estimate_light, fit_sphere, refine_track
+from appliance.analysis.refine import (OutlineGeometry, SphereFitParams, _blur_vectors, bounce_frame, estimate_light, fit_sphere,
+                                      refine_track)
 from appliance.analysis.tracker import Track, TrackPoint
 from appliance.errors import UsageError
 
@@ -196,3 +197,31 @@ def test_bounce_frame_is_where_the_motion_breaks() -> None:
     frames, truth = shaded_clip(seed=1, n=5)
     short = Track(points=_track(truth, 4.0, seed=2).points[:2], score=0.9)
     assert bounce_frame(short) in (0, 1)
+
+
+def test_radii_known_from_the_flight_replace_the_smoothed_ones() -> None:
+    frames, truth = shaded_clip(seed=1)
+    exposure_us = 0.2 * FRAME_DT_NS / 1000.0
+    before = _track(truth, 4.0, seed=2)
+    known = {k: 4.0 for k in range(2, 9)}
+    after = refine_track(frames, before, exposure_us, radius_px=known)
+    fixed = [p for p in after.points if p.frame in known and p.refined]
+    assert len(fixed) >= 6 and all(p.radius_px == 4.0 for p in fixed)
+    assert _rmse(after, truth, range(2, 9)) < 0.25
+    # the points without a known radius keep the one smoothed along the track
+    assert any(p.radius_px != 4.0 for p in after.points if p.frame not in known and p.refined)
+
+
+def test_the_blur_at_a_tracks_ends_follows_its_curve() -> None:
+    # u = 100 + 10 k + 2 k², v = 50 + 5 k: the chord to the next point is the velocity half a step
+    # inwards (1.2 px of blur instead of 1.0 at the start); the tangent of the parabola is exact
+    dt_s, exp_s = 0.02, 0.002
+    pts = [TrackPoint(k, int(k * dt_s * 1e9), 100.0 + 10 * k + 2 * k * k, 50.0 + 5 * k, 3.0, 0.9) for k in range(5)]
+    blurs = _blur_vectors(pts, [exp_s] * 5)
+    for k in range(5):
+        du = (10 + 4 * k) / dt_s * exp_s
+        assert blurs[k][0] == pytest.approx(du, abs=1e-9) and blurs[k][1] == pytest.approx(0.5, abs=1e-9)
+        assert blurs[k][2] is False
+    # a bounce next to the end: its blur is left to the fit
+    bent = pts[:2] + [TrackPoint(k, int(k * dt_s * 1e9), 100.0 + 10 * k, 50.0 - 5 * k, 3.0, 0.9) for k in range(2, 5)]
+    assert _blur_vectors(bent, [exp_s] * 5)[0][2] is True
