@@ -155,6 +155,22 @@ def flight_radii_px(fit: "BounceFit", cal: Calibration, t_ns: Sequence[int], bal
     return out
 
 
+def flight_blur_px(fit: "BounceFit", cal: Calibration, t_ns: Sequence[int], exposure_s: Sequence[float],
+                   ball_radius_mm: float) -> np.ndarray:
+    """(n, 2) the ball's image travel during each frame's exposure on the fit's flight; NaN where
+    the exposure spans the contact (the streak bends there) or the ball is behind the camera."""
+    t = (np.asarray(t_ns, float) - fit.t_ns) * 1e-9
+    half = 0.5 * np.asarray(exposure_s, float)
+    ends = flight_positions(fit, np.concatenate([t - half, t + half]), ball_radius_mm)
+    pc = ends @ cal.R.T + np.asarray(cal.tvec, float).reshape(3)
+    uv = cal.project(ends)
+    n = len(t)
+    out = uv[n:] - uv[:n]
+    bad = (np.abs(t) <= half) | (pc[:n, 2] <= 1.5 * ball_radius_mm) | (pc[n:, 2] <= 1.5 * ball_radius_mm)
+    out[bad] = np.nan
+    return out
+
+
 class _Camera:
     """Pinhole projection in ideal (undistorted) pixels of one calibration."""
 

@@ -16,7 +16,7 @@ from typing import Any, Callable, Iterator, Sequence
 import numpy as np
 
 from appliance.analysis.bounce import (BallisticParams, BounceError, BounceFit, Observations, find_bounce_candidates, fit_bounce,
-                                      flight_radii_px)
+                                      flight_blur_px, flight_radii_px)
 from appliance.analysis.calibration import Calibration
 from appliance.analysis.streaming import detect_while_decoding
 from appliance.analysis.verdict import NO_BOUNCE, decide
@@ -328,25 +328,26 @@ def measure_detections(
 
         K = np.asarray(calibration.K, float)
 
-        def refined(radius_px: dict[int, float] | None = None) -> Any:
+        def refined(radius_px: dict[int, float] | None = None, blur_px: dict[int, tuple[float, float]] | None = None) -> Any:
             t1 = time.perf_counter()
             out = refine_track(frames, detected, exposure_us, float(K[0, 0]), (float(K[0, 2]), float(K[1, 2])),
                                half_window=refine_half_window, pool=pool, detector_share=DETECTOR_CENTRE_SHARE,
                                detector_share_no_light=DETECTOR_CENTRE_SHARE_NO_LIGHT, up_camera=calibration.R[:, 2],
-                               radius_px=radius_px)
+                               radius_px=radius_px, blur_px=blur_px)
             timings["refine"] = timings.get("refine", 0.0) + (time.perf_counter() - t1) * 1e3
             return out
 
         detected = ball
         m = measure_track(refined().points, calibration, court, method, params, timings)
-        radii = _flight_radii(m, detected, calibration, prm) if method == "ballistic" else {}
+        radii, blurs = _flight_geometry(m, detected, calibration, prm, exposure_us, len(frames)) if method == "ballistic" else ({}, {})
         if radii:
-            # Once more with the radius the fitted flight puts the ball at in each frame: each
-            # frame's own outline gives it to a few %, and a fixed radius a few % off pulls a
-            # blurred, shaded ball's centre across its motion (the largest single error of the
-            # centres on the renders; docs/benchmarks.md).
+            # Once more with the radius and the blur the fitted flight gives each frame: its own
+            # outline gives the radius to a few %, and a fixed radius a few % off pulls a blurred,
+            # shaded ball's centre across its motion (the largest single error of the centres on
+            # the renders); the blur from the track's neighbours is the chord's, not the tangent's
+            # (docs/benchmarks.md).
             first_fit_ms = timings.get("fit", 0.0)
-            m2 = measure_track(refined(radii).points, calibration, court, method, params, timings)
+            m2 = measure_track(refined(radii, blurs).points, calibration, court, method, params, timings)
             timings["fit"] = timings.get("fit", 0.0) + first_fit_ms
             if m2.bounce is not None:
                 return m2
@@ -354,17 +355,24 @@ def measure_detections(
     return measure_track(ball.points, calibration, court, method, params, timings)
 
 
-def _flight_radii(m: Measurement, track: Any, calibration: Calibration, prm: BallisticParams) -> dict[int, float]:
-    """Frame → the ball's image radius on the called bounce's fitted flight, for the track's points
-    within the fit's window of the contact; {} without a called bounce."""
+def _flight_geometry(m: Measurement, track: Any, calibration: Calibration, prm: BallisticParams,
+                     exposure_us: float | Sequence[float], n_frames: int) -> tuple[dict[int, float], dict[int, tuple[float, float]]]:
+    """Frame → the ball's image radius, and its image travel over the exposure, on the called
+    bounce's fitted flight, for the track's points within the fit's window of the contact; ({}, {})
+    without a called bounce."""
     if m.bounce is None or m.observations is None or len(m.observations) < 2:
-        return {}
+        return {}, {}
     half_ns = prm.window_frames * float(np.median(np.diff(m.observations.t_ns)))
     pts = [q for q in track.points if abs(q.t_ns - m.bounce.t_ns) <= half_ns]
     if not pts:
-        return {}
-    r = flight_radii_px(m.bounce, calibration, [q.t_ns for q in pts], prm.ball_radius_mm)
-    return {int(q.frame): float(x) for q, x in zip(pts, r) if np.isfinite(x)}
+        return {}, {}
+    t = [q.t_ns for q in pts]
+    r = flight_radii_px(m.bounce, calibration, t, prm.ball_radius_mm)
+    per_frame = list(exposure_us) if np.ndim(exposure_us) > 0 else [float(exposure_us)] * n_frames  # type: ignore[arg-type]
+    b = flight_blur_px(m.bounce, calibration, t, [per_frame[q.frame] * 1e-6 for q in pts], prm.ball_radius_mm)
+    radii = {int(q.frame): float(x) for q, x in zip(pts, r) if np.isfinite(x)}
+    blurs = {int(q.frame): (float(x[0]), float(x[1])) for q, x in zip(pts, b) if np.all(np.isfinite(x))}
+    return radii, blurs
 
 
 def measure_before_press(

@@ -762,6 +762,7 @@ def refine_track(
     detector_share_no_light: float | None = None,
     up_camera: np.ndarray | None = None,
     radius_px: Mapping[int, float] | None = None,
+    blur_px: Mapping[int, tuple[float, float]] | None = None,
 ) -> "Track":
     """The track with each point's centre and radius from a moving-sphere fit (fit_sphere).
 
@@ -793,7 +794,8 @@ def refine_track(
 
     `radius_px` (frame → image radius, px): radii known from elsewhere (the flight a first bounce
     fit found, bounce.flight_radii_px) replace the radius smoothed along the track in the second
-    pass for those frames.
+    pass for those frames; `blur_px` (frame → image travel over the exposure) likewise replaces the
+    blur from the track's neighbours, where it is near that (else the flight misses the frame).
     """
     for name, share in (("detector_share", detector_share), ("detector_share_no_light", detector_share_no_light)):
         if share is not None and not 0.0 <= share <= 1.0:
@@ -814,6 +816,14 @@ def refine_track(
                              hint="pass one exposure_us per frame, or one for all")
         exp_s = [float(per_frame[q.frame]) * 1e-6 for q in pts]
     blurs = _blur_vectors(pts, exp_s)  # from all points: a window's end still has both neighbours
+    if blur_px:
+        for k, q in enumerate(pts):
+            known = blur_px.get(int(q.frame))
+            if known is None or not all(math.isfinite(x) for x in known):
+                continue
+            bu, bv, free = blurs[k]
+            if math.hypot(known[0] - bu, known[1] - bv) <= 0.5 * math.hypot(bu, bv) + 2.0:
+                blurs[k] = (float(known[0]), float(known[1]), False)
     sel = [k for k, keep in enumerate(inside) if keep]
     geoms = [OutlineGeometry.at(pts[k].u, pts[k].v, focal_px, principal_px) for k in sel]
     run = map if pool is None else pool.map
