@@ -5,7 +5,7 @@ import pytest
 
 from appliance.analysis.begira2d import begira_fit, split_by_velocity_angle
 from appliance.analysis.bounce import (BallisticParams, BounceError, Observations, find_bounce_candidates, fit_bounce,
-                                      flight_radii_px)
+                                      flight_blur_px, flight_radii_px)
 from synth_bounce import BALL_R, Shot, calibrated, centres, observe, random_shot, true_camera
 
 # ci_inflation 1: with white centre noise the linearised interval itself must be honest (the
@@ -193,3 +193,23 @@ def test_the_fitted_flight_gives_the_balls_image_radius_in_every_frame(cal):
     back = dataclasses.replace(fit, x_mm=float(behind[0]), y_mm=float(behind[1]))
     assert ((np.array([behind[0], behind[1], BALL_R]) - cam.camera_center_mm) @ ahead) < 0
     assert np.isnan(flight_radii_px(back, cal, [fit.t_ns], BALL_R)).all()
+
+
+def test_the_fitted_flight_gives_the_balls_travel_over_each_exposure(cal):
+    rng = np.random.default_rng(21)  # six shots the fit finds (not every random shot bounces in view)
+    cam = true_camera()
+    exp_s = 0.002
+    for _ in range(6):
+        shot = random_shot(rng)
+        obs = observe(shot, rng, noise_px=0.3)
+        fit = fit_bounce(obs, cal, PARAMS)
+        t_s = (obs.t_ns - fit.t_ns) * 1e-9
+        got = flight_blur_px(fit, cal, obs.t_ns, [exp_s] * len(obs), BALL_R)
+        ends = [cam.project(centres(shot, t_s + d)) for d in (-exp_s / 2, exp_s / 2)]
+        want = ends[1] - ends[0]
+        far = np.abs(t_s) > exp_s  # the exposures that do not span the contact
+        assert np.all(np.isfinite(got[far]))
+        err = np.linalg.norm(got[far] - want[far], axis=1)
+        assert np.all(err < 0.02 * np.linalg.norm(want[far], axis=1) + 0.05), err.max()
+    # an exposure spanning the contact has a bent streak: no straight travel for it
+    assert np.isnan(flight_blur_px(fit, cal, [fit.t_ns + 200_000], [exp_s], BALL_R)).all()

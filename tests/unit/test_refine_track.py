@@ -225,3 +225,28 @@ def test_the_blur_at_a_tracks_ends_follows_its_curve() -> None:
     # a bounce next to the end: its blur is left to the fit
     bent = pts[:2] + [TrackPoint(k, int(k * dt_s * 1e9), 100.0 + 10 * k, 50.0 - 5 * k, 3.0, 0.9) for k in range(2, 5)]
     assert _blur_vectors(bent, [exp_s] * 5)[0][2] is True
+
+
+def test_blurs_known_from_the_flight_replace_the_neighbours_where_they_agree(monkeypatch) -> None:
+    from appliance.analysis import refine
+
+    frames, truth = shaded_clip(seed=1)
+    exposure_us = 0.2 * FRAME_DT_NS / 1000.0  # 6 px of travel along u, 0.6 along v
+    before = _track(truth, 4.0, seed=2)
+    seen: dict[tuple[float, float], tuple[float, float]] = {}
+    real = refine.fit_patch
+
+    def spy(job):
+        seen[(round(job.u0), round(job.v0))] = job.blur_uv
+        return real(job)
+
+    monkeypatch.setattr(refine, "fit_patch", spy)
+    near = {4: (6.3, 0.4)}  # close to the neighbours' (~6, 0.6): taken
+    far = {6: (25.0, 0.0)}  # a flight that misses this frame: the neighbours' blur stays
+    after = refine_track(frames, before, exposure_us, blur_px={**near, **far})
+    blur_of = {}
+    for p in before.points:
+        blur_of[p.frame] = [b for (u, v), b in seen.items() if abs(u - p.u) <= 3 and abs(v - p.v) <= 3]
+    assert blur_of[4] and all(b == (6.3, 0.4) for b in blur_of[4])
+    assert blur_of[6] and all(abs(b[0] - 6.0) < 1.5 for b in blur_of[6])
+    assert _rmse(after, truth, range(1, len(frames) - 1)) < 0.25
