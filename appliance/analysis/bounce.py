@@ -158,7 +158,9 @@ def flight_radii_px(fit: "BounceFit", cal: Calibration, t_ns: Sequence[int], bal
 def flight_blur_px(fit: "BounceFit", cal: Calibration, t_ns: Sequence[int], exposure_s: Sequence[float],
                    ball_radius_mm: float) -> np.ndarray:
     """(n, 2) the ball's image travel during each frame's exposure on the fit's flight; NaN where
-    the exposure spans the contact (the streak bends there) or the ball is behind the camera."""
+    the exposure may span the contact (the streak bends there; within a whole exposure of the
+    fitted contact, whose time is itself a millisecond or two off: held-out seed 1193 went 1.7 ->
+    38 mm with half an exposure) or the ball is behind the camera."""
     t = (np.asarray(t_ns, float) - fit.t_ns) * 1e-9
     half = 0.5 * np.asarray(exposure_s, float)
     ends = flight_positions(fit, np.concatenate([t - half, t + half]), ball_radius_mm)
@@ -166,7 +168,7 @@ def flight_blur_px(fit: "BounceFit", cal: Calibration, t_ns: Sequence[int], expo
     uv = cal.project(ends)
     n = len(t)
     out = uv[n:] - uv[:n]
-    bad = (np.abs(t) <= half) | (pc[:n, 2] <= 1.5 * ball_radius_mm) | (pc[n:, 2] <= 1.5 * ball_radius_mm)
+    bad = (np.abs(t) <= 2 * half) | (pc[:n, 2] <= 1.5 * ball_radius_mm) | (pc[n:, 2] <= 1.5 * ball_radius_mm)
     out[bad] = np.nan
     return out
 
