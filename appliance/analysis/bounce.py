@@ -159,8 +159,8 @@ def flight_blur_px(fit: "BounceFit", cal: Calibration, t_ns: Sequence[int], expo
                    ball_radius_mm: float) -> np.ndarray:
     """(n, 2) the ball's image travel during each frame's exposure on the fit's flight; NaN where
     the exposure may span the contact (the streak bends there; within a whole exposure of the
-    fitted contact, whose time is itself a millisecond or two off: held-out seed 1193 went 1.7 ->
-    38 mm with half an exposure) or the ball is behind the camera."""
+    fitted contact, whose time is itself a millisecond or two off) or the ball is behind the
+    camera."""
     t = (np.asarray(t_ns, float) - fit.t_ns) * 1e-9
     half = 0.5 * np.asarray(exposure_s, float)
     ends = flight_positions(fit, np.concatenate([t - half, t + half]), ball_radius_mm)
