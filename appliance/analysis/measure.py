@@ -339,7 +339,7 @@ def measure_detections(
 
         detected = ball
         m = measure_track(refined().points, calibration, court, method, params, timings)
-        radii, blurs = _flight_geometry(m, detected, calibration, prm, exposure_us, len(frames)) if method == "ballistic" else ({}, {})
+        radii, blurs = _flight_geometry(m, detected, calibration, prm, exposure_us) if method == "ballistic" else ({}, {})
         if radii:
             # Once more with the radius and the blur the fitted flight gives each frame: its own
             # outline gives the radius to a few %, and a fixed radius a few % off pulls a blurred,
@@ -356,7 +356,7 @@ def measure_detections(
 
 
 def _flight_geometry(m: Measurement, track: Any, calibration: Calibration, prm: BallisticParams,
-                     exposure_us: float | Sequence[float], n_frames: int) -> tuple[dict[int, float], dict[int, tuple[float, float]]]:
+                     exposure_us: float | Sequence[float]) -> tuple[dict[int, float], dict[int, tuple[float, float]]]:
     """Frame → the ball's image radius, and its image travel over the exposure, on the called
     bounce's fitted flight, for the track's points within the fit's window of the contact; ({}, {})
     without a called bounce."""
@@ -368,8 +368,9 @@ def _flight_geometry(m: Measurement, track: Any, calibration: Calibration, prm: 
         return {}, {}
     t = [q.t_ns for q in pts]
     r = flight_radii_px(m.bounce, calibration, t, prm.ball_radius_mm)
-    per_frame = list(exposure_us) if np.ndim(exposure_us) > 0 else [float(exposure_us)] * n_frames  # type: ignore[arg-type]
-    b = flight_blur_px(m.bounce, calibration, t, [per_frame[q.frame] * 1e-6 for q in pts], prm.ball_radius_mm)
+    exposure_s = [float(exposure_us if np.ndim(exposure_us) == 0 else exposure_us[q.frame]) * 1e-6  # type: ignore[index, arg-type]
+                  for q in pts]
+    b = flight_blur_px(m.bounce, calibration, t, exposure_s, prm.ball_radius_mm)
     radii = {int(q.frame): float(x) for q, x in zip(pts, r) if np.isfinite(x)}
     blurs = {int(q.frame): (float(x[0]), float(x[1])) for q, x in zip(pts, b) if np.all(np.isfinite(x))}
     return radii, blurs

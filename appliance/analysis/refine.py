@@ -821,7 +821,7 @@ def refine_track(
             known = blur_px.get(int(q.frame))
             if known is None or not all(math.isfinite(x) for x in known):
                 continue
-            bu, bv, free = blurs[k]
+            bu, bv, _ = blurs[k]
             if math.hypot(known[0] - bu, known[1] - bv) <= 0.5 * math.hypot(bu, bv) + 2.0:
                 blurs[k] = (float(known[0]), float(known[1]), False)
     sel = [k for k, keep in enumerate(inside) if keep]
