@@ -324,30 +324,28 @@ def measure_detections(
     if two:
         return _no_bounce("two_balls", timings)
     if frames is not None and exposure_us is not None:
-        from appliance.analysis.refine import refine_track
+        from appliance.analysis.refine import refinement
 
         K = np.asarray(calibration.K, float)
-
-        def refined(radius_px: dict[int, float] | None = None, blur_px: dict[int, tuple[float, float]] | None = None) -> Any:
-            t1 = time.perf_counter()
-            out = refine_track(frames, detected, exposure_us, float(K[0, 0]), (float(K[0, 2]), float(K[1, 2])),
-                               half_window=refine_half_window, pool=pool, detector_share=DETECTOR_CENTRE_SHARE,
-                               detector_share_no_light=DETECTOR_CENTRE_SHARE_NO_LIGHT, up_camera=calibration.R[:, 2],
-                               radius_px=radius_px, blur_px=blur_px)
-            timings["refine"] = timings.get("refine", 0.0) + (time.perf_counter() - t1) * 1e3
-            return out
-
-        detected = ball
-        m = measure_track(refined().points, calibration, court, method, params, timings)
-        radii, blurs = _flight_geometry(m, detected, calibration, prm, exposure_us) if method == "ballistic" else ({}, {})
+        t1 = time.perf_counter()
+        work = refinement(frames, ball, exposure_us, float(K[0, 0]), (float(K[0, 2]), float(K[1, 2])),
+                          half_window=refine_half_window, pool=pool, detector_share=DETECTOR_CENTRE_SHARE,
+                          detector_share_no_light=DETECTOR_CENTRE_SHARE_NO_LIGHT, up_camera=calibration.R[:, 2])
+        timings["refine"] = (time.perf_counter() - t1) * 1e3
+        m = measure_track(work.track.points, calibration, court, method, params, timings)
+        radii, blurs = _flight_geometry(m, ball, calibration, prm, exposure_us) if method == "ballistic" else ({}, {})
         if radii:
-            # Once more with the radius and the blur the fitted flight gives each frame: its own
-            # outline gives the radius to a few %, and a fixed radius a few % off pulls a blurred,
-            # shaded ball's centre across its motion (the largest single error of the centres on
-            # the renders); the blur from the track's neighbours is the chord's, not the tangent's
-            # (docs/benchmarks.md).
+            # The points near the bounce once more with the radius and the blur the fitted flight
+            # gives each frame: its own outline gives the radius to a few %, and a fixed radius a
+            # few % off pulls a blurred, shaded ball's centre across its motion (the largest single
+            # error of the centres on the renders); the blur from the track's neighbours is the
+            # chord's, not the tangent's (docs/benchmarks.md). The first pass's fits, shadow
+            # choices and light stand.
+            t1 = time.perf_counter()
+            again = work.again(radii, blurs, pool=pool)
+            timings["refine"] += (time.perf_counter() - t1) * 1e3
             first_fit_ms = timings.get("fit", 0.0)
-            m2 = measure_track(refined(radii, blurs).points, calibration, court, method, params, timings)
+            m2 = measure_track(again.points, calibration, court, method, params, timings)
             timings["fit"] = timings.get("fit", 0.0) + first_fit_ms
             if m2.bounce is not None:
                 return m2

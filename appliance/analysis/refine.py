@@ -14,7 +14,7 @@ import dataclasses
 import logging
 import math
 from dataclasses import dataclass
-from typing import TYPE_CHECKING, Callable, Iterable, Mapping, Sequence
+from typing import TYPE_CHECKING, Any, Callable, Iterable, Mapping, Sequence
 
 import cv2
 import numpy as np
@@ -748,7 +748,14 @@ def _smooth_radius(t_s: np.ndarray, r_px: np.ndarray, ok: np.ndarray, half_windo
     return out
 
 
-def refine_track(
+def refine_track(frames: Sequence[np.ndarray], track: "Track", exposure_us: float | Sequence[float], *args: Any,
+                 **kwargs: Any) -> "Track":
+    """The track with each point's centre and radius from a moving-sphere fit: refinement()'s
+    track (the same arguments)."""
+    return refinement(frames, track, exposure_us, *args, **kwargs).track
+
+
+def refinement(
     frames: Sequence[np.ndarray],
     track: "Track",
     exposure_us: float | Sequence[float],
@@ -763,8 +770,9 @@ def refine_track(
     up_camera: np.ndarray | None = None,
     radius_px: Mapping[int, float] | None = None,
     blur_px: Mapping[int, tuple[float, float]] | None = None,
-) -> "Track":
-    """The track with each point's centre and radius from a moving-sphere fit (fit_sphere).
+) -> "Refinement":
+    """The track with each point's centre and radius from a moving-sphere fit (fit_sphere), and
+    the work that found them (Refinement: again() refines the track once more with known radii).
 
     `frames` are the grey frames the track's `frame` indices refer to; `exposure_us` is one value
     or one per frame (the recording index has it per frame). The blur vector of a point is its
@@ -818,12 +826,9 @@ def refine_track(
     blurs = _blur_vectors(pts, exp_s)  # from all points: a window's end still has both neighbours
     if blur_px:
         for k, q in enumerate(pts):
-            known = blur_px.get(int(q.frame))
-            if known is None or not all(math.isfinite(x) for x in known):
-                continue
-            bu, bv, _ = blurs[k]
-            if math.hypot(known[0] - bu, known[1] - bv) <= 0.5 * math.hypot(bu, bv) + 2.0:
-                blurs[k] = (float(known[0]), float(known[1]), False)
+            known = _agreeing_blur(blur_px, q.frame, blurs[k][:2])
+            if known is not None:
+                blurs[k] = (known[0], known[1], False)
     sel = [k for k, keep in enumerate(inside) if keep]
     geoms = [OutlineGeometry.at(pts[k].u, pts[k].v, focal_px, principal_px) for k in sel]
     run = map if pool is None else pool.map
@@ -866,35 +871,99 @@ def refine_track(
             if known is not None and math.isfinite(known) and known >= p.min_radius_px:
                 radius[j] = float(known)
     # Second pass: the centre again with the smoothed radius (and the clip's light).
-    todo2: list[tuple[int, float]] = []  # (k, smoothed radius)
-    jobs = []
-    for k, f, r, g in zip(sel, first, radius, geoms):
-        q = pts[k]
-        if f is None:  # no free-radius fit: start from the detection with the track's radius
-            if not np.isfinite(r):
-                continue
-            bu, bv, free = blurs[k]
-            jobs.append(FitJob.cut(frames, q.frame, q.u, q.v, float(r), (bu, bv), p, g, fit_blur=free, fix_radius=True,
-                                   light=light))
-        elif not f.ok:
-            continue
-        else:
-            jobs.append(FitJob.cut(frames, q.frame, f.u, f.v, float(r), (f.blur_u_px, f.blur_v_px), p, g, fix_radius=True,
-                                   shadow=low[k], light=light))
-        todo2.append((k, float(r)))
+    state = Refinement(track=track, frames=frames, pts=pts, sel=sel, geoms=geoms, blurs=blurs, first=first, low=low,
+                       light=light, params=p,
+                       share=detector_share if light is not None or detector_share_no_light is None else detector_share_no_light)
     out = list(pts)
     for k in sel:  # tried; those the fits below move become True
         out[k] = dataclasses.replace(pts[k], refined=False)
-    refined = 0
-    a = detector_share if light is not None or detector_share_no_light is None else detector_share_no_light
-    for (k, r), s in zip(todo2, run(fit_patch, jobs)):
-        q = pts[k]
-        if s.ok and math.hypot(s.u - q.u, s.v - q.v) <= p.max_shift_px:
-            refined += 1
-            out[k] = dataclasses.replace(q, u=(1.0 - a) * s.u + a * q.u, v=(1.0 - a) * s.v + a * q.v, radius_px=r,
-                                         refined=True)
+    todo2 = [(j, k, float(r)) for j, (k, r) in enumerate(zip(sel, radius))]
+    refined = state._final_fits(todo2, out, run)
     log_event(log, "refine_track", level=logging.DEBUG, points=len(pts), fitted=len(sel), refined=refined)
-    return dataclasses.replace(track, points=out)
+    state.track = dataclasses.replace(track, points=out)
+    return state
+
+
+@dataclass
+class Refinement:
+    """refine_track's work on one track: the refined track, and what its first pass found (the
+    free-radius fits, the shadow choices, the clip's light) to refine the track again with radii
+    known from elsewhere (again()) without doing that work twice."""
+
+    track: "Track"  # the refined track
+    frames: Sequence[np.ndarray]
+    pts: list["TrackPoint"]  # the input points in time order
+    sel: list[int]  # indices into pts of the points fitted (within half_window)
+    geoms: list[OutlineGeometry]  # per sel
+    blurs: list[tuple[float, float, bool]]  # per pts: blur vector, and whether the fit frees it
+    first: list[SphereFit | None]  # per sel: the free-radius fit (None: not every point has one)
+    low: dict[int, bool]  # per pts index in sel: the final fit models the shadow
+    light: np.ndarray | None
+    params: SphereFitParams
+    share: float  # the detector's share of a refined centre
+
+    def _final_fits(self, todo: Sequence[tuple[int, int, float]], out: list["TrackPoint"], run: Callable,
+                    blur_px: Mapping[int, tuple[float, float]] | None = None) -> int:
+        """The fixed-radius fits of (j into sel, k into pts, radius): a fit that takes replaces
+        out[k] (the detector's share blended in); returns how many took. `blur_px` replaces a
+        point's blur where it agrees with the track's (_agreeing_blur)."""
+        p, frames, light = self.params, self.frames, self.light
+        jobs: list[FitJob] = []
+        took: list[tuple[int, float]] = []
+        for j, k, r in todo:
+            q, f, g = self.pts[k], self.first[j], self.geoms[j]
+            bu, bv, free = self.blurs[k]
+            known = _agreeing_blur(blur_px, q.frame, (bu, bv))
+            if f is None:  # no free-radius fit: start from the detection with the track's radius
+                if not np.isfinite(r):
+                    continue
+                if known is not None:
+                    (bu, bv), free = known, False
+                jobs.append(FitJob.cut(frames, q.frame, q.u, q.v, float(r), (bu, bv), p, g, fit_blur=free, fix_radius=True,
+                                       light=light))
+            elif not f.ok:
+                continue
+            else:
+                blur = known if known is not None else (f.blur_u_px, f.blur_v_px)
+                jobs.append(FitJob.cut(frames, q.frame, f.u, f.v, float(r), blur, p, g, fix_radius=True, shadow=self.low[k],
+                                       light=light))
+            took.append((k, float(r)))
+        a, n = self.share, 0
+        for (k, r), s in zip(took, run(fit_patch, jobs)):
+            q = self.pts[k]
+            if s.ok and math.hypot(s.u - q.u, s.v - q.v) <= p.max_shift_px:
+                n += 1
+                out[k] = dataclasses.replace(q, u=(1.0 - a) * s.u + a * q.u, v=(1.0 - a) * s.v + a * q.v, radius_px=r,
+                                             refined=True)
+        return n
+
+    def again(self, radius_px: Mapping[int, float], blur_px: Mapping[int, tuple[float, float]] | None = None,
+              pool: "FitPool | None" = None) -> "Track":
+        """The track refined again where a frame's image radius is known (frame → px; the flight a
+        first bounce fit found, bounce.flight_radii_px), and its blur (frame → travel over the
+        exposure, taken where it agrees with the track's): the final fit of those points with that
+        radius, from the first pass's fits, shadow choices and light. Every other point, and one
+        whose fit does not take, keeps what refine_track gave it."""
+        min_r = self.params.min_radius_px
+        todo = [(j, k, float(r)) for j, k in enumerate(self.sel)
+                if (r := radius_px.get(int(self.pts[k].frame))) is not None and math.isfinite(r) and r >= min_r]
+        out = list(self.track.points)
+        n = self._final_fits(todo, out, map if pool is None else pool.map, blur_px)
+        log_event(log, "refine_again", level=logging.DEBUG, points=len(todo), refined=n)
+        return dataclasses.replace(self.track, points=out)
+
+
+def _agreeing_blur(blur_px: Mapping[int, tuple[float, float]] | None, frame: int,
+                   track_blur: tuple[float, float]) -> tuple[float, float] | None:
+    """The known blur of `frame` where it lies near the track's own (within half its length + 2 px:
+    else the flight misses that frame), else None."""
+    known = None if not blur_px else blur_px.get(int(frame))
+    if known is None or not all(math.isfinite(x) for x in known):
+        return None
+    bu, bv = track_blur
+    if math.hypot(known[0] - bu, known[1] - bv) > 0.5 * math.hypot(bu, bv) + 2.0:
+        return None
+    return float(known[0]), float(known[1])
 
 
 def bounce_frame(track: "Track") -> int:

@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from appliance.analysis.refine import (OutlineGeometry, SphereFitParams, _blur_vectors, bounce_frame, estimate_light, fit_sphere,
-                                      refine_track)
+                                      refine_track, refinement)
 from appliance.analysis.tracker import Track, TrackPoint
 from appliance.errors import UsageError
 
@@ -250,3 +250,31 @@ def test_blurs_known_from_the_flight_replace_the_neighbours_where_they_agree(mon
     assert blur_of[4] and all(b == (6.3, 0.4) for b in blur_of[4])
     assert blur_of[6] and all(abs(b[0] - 6.0) < 1.5 for b in blur_of[6])
     assert _rmse(after, truth, range(1, len(frames) - 1)) < 0.25
+
+
+def test_refining_again_fits_only_the_points_of_known_radius_with_the_first_passs_work(monkeypatch) -> None:
+    from appliance.analysis import refine
+
+    frames, truth = shaded_clip(seed=1)
+    exposure_us = 0.2 * FRAME_DT_NS / 1000.0
+    before = _track(truth, 4.0, seed=2)
+    work = refinement(frames, before, exposure_us)
+    assert work.track == refine_track(frames, before, exposure_us)
+    jobs = []
+    real = refine.fit_patch
+
+    def spy(job):
+        jobs.append(job)
+        return real(job)
+
+    monkeypatch.setattr(refine, "fit_patch", spy)
+    monkeypatch.setattr(refine, "estimate_light", lambda *a, **k: pytest.fail("the light is searched again"))
+    known = {k: 4.0 for k in range(2, 9)}
+    again = work.again(known, {4: (6.3, 0.4)})
+    # one fixed-radius fit per known point, no free-radius fit, the known blur where it agrees
+    assert len(jobs) == len(known) and all(j.fix_radius and j.r0 == 4.0 for j in jobs)
+    assert [j.blur_uv for j in jobs if abs(j.u0 - truth[4][0]) < 3] == [(6.3, 0.4)]
+    assert all(p.radius_px == 4.0 and p.refined for p in again.points if p.frame in known)
+    assert _rmse(again, truth, range(2, 9)) < 0.25
+    # every other point is what the first refinement gave it
+    assert [p for p in again.points if p.frame not in known] == [p for p in work.track.points if p.frame not in known]
