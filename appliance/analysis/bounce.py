@@ -75,6 +75,15 @@ class BallisticParams:
     max_rms_px: float = 3.0  # a fit worse than this is not a bounce
     max_restitution: float = 1.2  # vertical speed out / in: a court returns less than it gets (margin for fit noise)
     max_speedup: float = 1.3  # horizontal speed out / in: friction slows the ball, it never speeds it up
+    # A centre near the contact pulls the contact point hardest and is the likeliest to be wrong
+    # (ball and shadow merge, the ball sits on a painted line's edge). After the robust fit, the
+    # worst of those whose studentized residual (leverage-corrected) exceeds this is dropped; 0: off.
+    contact_outlier_t: float = 4.0
+    contact_outlier_frames: float = 1.5  # "near the contact": within this many frame periods
+    # the scale of those residuals never below the centres' error on the product's path (0.25-0.3
+    # px RMS, 0.4-0.6 px near the contact): the fit's own robust scale is often half of that, and
+    # with it ordinary near-contact errors (0.4-1 px) passed for outliers (dev seeds 2040-2159)
+    contact_outlier_floor_px: float = 0.3
 
 
 @dataclass
@@ -446,6 +455,12 @@ def fit_bounce(
         keep = new_keep
         best = _refine(best.x, cam, uv, t_s, keep, params, wts)
     assert best is not None
+    drop = _contact_outlier(best.x, cam, uv, t_s, keep, params, wts, frame_dt)
+    if drop is not None:
+        keep = keep.copy()
+        keep[drop] = False
+        best = _refine(best.x, cam, uv, t_s, keep, params, wts)
+        log_event(log, "bounce_contact_outlier", frame=int(win.frame[drop]))
     p = best.x
     dt = t_s - p[0]
     n_in, n_out = int(np.sum(keep & (dt < 0))), int(np.sum(keep & (dt >= 0)))
@@ -475,6 +490,47 @@ def fit_bounce(
     )
     log_event(log, "bounce_fit", x_mm=round(fit.x_mm, 1), y_mm=round(y, 2), sigma_mm=round(sigma, 2), rms_px=round(rms, 3), n_in=n_in, n_out=n_out)
     return fit
+
+
+def _contact_outlier(
+    p: np.ndarray, cam: _Camera, uv: np.ndarray, t_s: np.ndarray, keep: np.ndarray, params: BallisticParams,
+    wts: np.ndarray, frame_dt: float,
+) -> int | None:
+    """The index of the centre near the contact that the fit explains worst, if it is an outlier.
+
+    Near the contact one point has high leverage: the fit bends towards it and its raw residual
+    looks small. Its studentized residual e'(I - H_ii)^-1 e / s^2 (H the hat matrix of the
+    linearised fit, s a robust residual scale) measures how far it lies from what the others
+    predict without refitting once per point.
+    """
+    if params.contact_outlier_t <= 0:
+        return None
+    idx = np.flatnonzero(keep)
+    r_mm, kd = params.ball_radius_mm, params.drag_per_mm
+
+    def res(q: np.ndarray) -> np.ndarray:
+        return _residuals(q, cam, uv[idx], t_s[idx], r_mm, kd, wts[idx])
+
+    J = central_jacobian(res, p, FLIGHT_STEPS)
+    H = J @ inverse(J.T @ J) @ J.T
+    e = res(p).reshape(-1, 2)
+    scale = max(float(np.median(np.hypot(e[:, 0], e[:, 1]))) / 1.1774, params.contact_outlier_floor_px)  # 1.1774: a 2D normal's median radius
+    dt = t_s - p[0]
+    worst, worst_t2 = None, params.contact_outlier_t ** 2
+    for j, i in enumerate(idx):
+        if abs(dt[i]) >= params.contact_outlier_frames * frame_dt:
+            continue
+        left = keep.copy()
+        left[i] = False
+        if min(np.sum(left & (dt < 0)), np.sum(left & (dt >= 0))) < params.min_side_frames - 1:
+            continue
+        try:
+            t2 = float(e[j] @ np.linalg.solve(np.eye(2) - H[2 * j:2 * j + 2, 2 * j:2 * j + 2], e[j])) / scale ** 2
+        except np.linalg.LinAlgError:  # a point the fit passes through exactly: nothing to judge
+            continue
+        if t2 > worst_t2:
+            worst, worst_t2 = int(i), t2
+    return worst
 
 
 def _unphysical(p: np.ndarray, params: BallisticParams) -> str | None:

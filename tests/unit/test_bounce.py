@@ -6,7 +6,7 @@ import pytest
 from appliance.analysis.begira2d import begira_fit, split_by_velocity_angle
 from appliance.analysis.bounce import (BallisticParams, BounceError, Observations, find_bounce_candidates, fit_bounce,
                                       flight_blur_px, flight_radii_px)
-from synth_bounce import BALL_R, Shot, calibrated, centres, observe, random_shot, true_camera
+from synth_bounce import BALL_R, Shot, calibrated, centres, observe, random_shot, silhouette_px, true_camera
 
 # ci_inflation 1: with white centre noise the linearised interval itself must be honest (the
 # product's inflation covers the correlated errors of real detections)
@@ -170,6 +170,35 @@ def test_a_false_first_point_where_the_ball_enters_the_view_does_not_hide_the_bo
         assert int(obs.frame[0]) in fit.outliers
         assert abs(fit.distance_to_line_mm - clean.distance_to_line_mm) < 1.0
         assert abs(fit.distance_to_line_mm - 130.0) < 6.0
+
+
+def test_a_wrong_centre_at_the_contact_is_dropped_and_a_true_one_is_kept(cal):
+    """A centre next to the contact pulls the contact point hardest, and the fit bends to it so
+    far that its own residual looks ordinary (the plain rejection keeps it). Where ball and
+    shadow merge, or the ball sits on a painted line's edge, such a centre is 1-2 px off: the
+    studentized residual finds it. True centres near the contact must stay in."""
+    rng = np.random.default_rng(23)
+    shot = Shot(4000.0, 10.0, np.array([8000.0, 2000.0, -5000.0]), np.array([6400.0, 1600.0, 3000.0]))
+    obs = observe(shot, rng, noise_px=0.2)
+    clean = fit_bounce(obs, cal, PARAMS)
+    assert clean.outliers == []
+    j = int(np.argmin(np.abs(obs.t_ns - 5_000_000_000)))  # the frame nearest the contact
+    at = np.array([[shot.x_mm, shot.y_mm, BALL_R], [shot.x_mm, shot.y_mm + 10.0, BALL_R]])
+    across = np.diff(silhouette_px(true_camera(), at), axis=0)[0]  # the image's way across the line
+    obs.uv[j] += 1.6 * across / np.linalg.norm(across)
+    blind = fit_bounce(obs, cal, dataclasses.replace(PARAMS, contact_outlier_t=0.0))
+    fit = fit_bounce(obs, cal, PARAMS)
+    assert blind.outliers == []  # what the plain rejection does with it
+    assert fit.outliers == [int(obs.frame[j])]
+    assert abs(blind.distance_to_line_mm - clean.distance_to_line_mm) > 0.8  # 1.6 px moves the call ~1 mm
+    assert abs(fit.distance_to_line_mm - clean.distance_to_line_mm) < 0.2
+
+    extra, rng = 0, np.random.default_rng(12)
+    for _ in range(16):  # the shots of the first test, white noise only: a drop here is a false one
+        obs = observe(random_shot(rng), rng, noise_px=0.3)
+        blind = fit_bounce(obs, cal, dataclasses.replace(PARAMS, contact_outlier_t=0.0))
+        extra += len(fit_bounce(obs, cal, PARAMS).outliers) - len(blind.outliers)
+    assert extra <= 1  # a threshold of 2 drops 5 true centres here
 
 
 def test_the_fitted_flight_gives_the_balls_image_radius_in_every_frame(cal):

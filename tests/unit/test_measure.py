@@ -3,6 +3,7 @@ import dataclasses
 import numpy as np
 import pytest
 
+from appliance.analysis.bounce import BallisticParams
 from appliance.analysis.calibration import CalibrationError
 from appliance.analysis.detector import Detection
 from appliance.analysis.measure import ClipError, CourtGeometry, decode_clip, measure_detections, measure_frames, measure_track
@@ -153,8 +154,11 @@ def test_a_centre_the_sphere_fit_could_not_refine_counts_less(cal):
     assert centre_weights(plain) is None  # never refined: all alike, as before
     w = centre_weights(marked)
     assert w[n_in] < 0.5 * np.median(w)
-    pulled = abs(measure_track(plain, cal, COURT).bounce.distance_to_line_mm - truth)
-    weighted = abs(measure_track(marked, cal, COURT).bounce.distance_to_line_mm - truth)
+    # the weights alone: the check for a stray centre at the contact (BallisticParams.contact_outlier_t,
+    # test_bounce.py) would drop this one whatever its weight
+    prm = BallisticParams(ball_radius_mm=BALL_R, contact_outlier_t=0.0)
+    pulled = abs(measure_track(plain, cal, COURT, params=prm).bounce.distance_to_line_mm - truth)
+    weighted = abs(measure_track(marked, cal, COURT, params=prm).bounce.distance_to_line_mm - truth)
     assert pulled > 1.0  # the stray centre moves the plain call ...
     assert weighted < 0.5 * pulled  # ... and much less once it counts less
 
