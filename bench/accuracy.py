@@ -216,6 +216,51 @@ def triggered_bounce(m: Any, t_contact_ns: int) -> Any:
     return min(near, key=lambda q: abs(q.t_ns - t_contact_ns))
 
 
+CENTRE_WINDOW_FRAMES = 18  # the bounce fit's window each side of the contact (BallisticParams.window_frames)
+OTHER_OBJECT_PX = 4.0  # a tracked point this far from the ball is something else, not a centre error
+
+
+def centre_errors(world: Any, t_ns: list[int], obs: Any, t_contact_ns: int, fps: float) -> list[list[float]]:
+    """[error px, blur px, frames from the contact] of each centre the ballistic fit saw within its
+    window, against the true silhouette centre at mid-exposure; blur: the true centre's travel
+    over the exposure."""
+    period_ns = 1e9 / fps
+    out = []
+    for f, uv in zip(obs.frame, obs.uv):
+        t = int(t_ns[int(f)])
+        dt_frames = (t - t_contact_ns) / period_ns
+        if abs(dt_frames) > CENTRE_WINDOW_FRAMES:
+            continue
+        ft = world.frame_truth(t)
+        if ft.center_px is None:
+            continue
+        half_ns = int(0.5e3 * ft.exposure_us)
+        ends = [world.frame_truth(t + d).center_px for d in (-half_ns, half_ns)]
+        blur = float(np.hypot(*np.subtract(ends[1], ends[0]))) if all(e is not None for e in ends) else float("nan")
+        err = float(np.hypot(uv[0] - ft.center_px[0], uv[1] - ft.center_px[1]))
+        out.append([round(err, 4), round(blur, 3), round(dt_frames, 3)])
+    return out
+
+
+def centre_summary(cases: list[CaseResult]) -> str | None:
+    """One line: how far the centres the ballistic fit used lie from the truth."""
+    rows = [r for c in cases for r in c.results["ballistic"].get("centres", [])]
+    if not rows:
+        return None
+    a = np.array(rows, float)
+    far = a[:, 0] > OTHER_OBJECT_PX
+    a = a[~far]
+
+    def rmse(sel: np.ndarray) -> str:
+        return f"{np.sqrt(np.mean(a[sel, 0] ** 2)):.3f} px ({int(sel.sum())})" if sel.any() else "- (0)"
+
+    sharp = a[:, 1] < 1.0
+    near = np.abs(a[:, 2]) < 1.5
+    return (f"centres the ballistic fit used (within {CENTRE_WINDOW_FRAMES} frames of the contact) against the true ones: "
+            f"RMSE {rmse(np.ones(len(a), bool))}, blur under 1 px {rmse(sharp)}, within 1.5 frames of the contact "
+            f"{rmse(near)}; {int(far.sum())} more than {OTHER_OBJECT_PX:g} px off (another object) left out")
+
+
 def run_case(job: CaseJob) -> CaseResult:
     seed, centres, encode, refine, half_window = job.seed, job.centres, job.encode, job.refine, job.half_window
     from appliance.analysis.measure import measure_frames, measure_track
@@ -241,6 +286,7 @@ def run_case(job: CaseJob) -> CaseResult:
         from hw_mocks.render import render_frames
 
         frames, _ = render_frames(world, t_ns)
+        t_render = list(t_ns)  # the truth's times (the decoded PTS are rounded to 1/90000 s)
         if encode:
             frames, t_ns = _encode_decode(frames, t_ns, cfg.fps, job.crf)
         detections = BallDetector().detect(frames)  # once: both methods measure the same detections
@@ -262,6 +308,8 @@ def run_case(job: CaseJob) -> CaseResult:
         v = decide(b.distance_to_line_mm, b.ci95_mm, court.line_width_mm, court.contact_radius_mm, court.line_touch)
         results[method] = {"estimate": b.distance_to_line_mm, "lo": b.ci95_mm[0], "hi": b.ci95_mm[1], "verdict": v.call, "reason": None,
                            "analysis_ms": sum(m.timings_ms.get(k, 0.0) for k in ("track", "refine", "fit", "verdict"))}
+        if method == "ballistic" and detections is not None and m.observations is not None:
+            results[method]["centres"] = centre_errors(world, t_render, m.observations, b.t_ns, cfg.fps)
     d = float(np.hypot(truth.x_mm - cam.center_mm[0], truth.y_mm - cam.center_mm[1]))
     return CaseResult(seed, d, truth.distance_to_line_mm, players, results, time.perf_counter() - t_start)
 
@@ -334,6 +382,9 @@ def report(cases: list[CaseResult], shutter: str = "1/500 s") -> str:
     ms = [x for x in ms if x is not None]
     if ms:
         p(f"ballistic after the detector (track + refine + fit + verdict): median {np.median(ms):.0f} ms, max {np.max(ms):.0f} ms")
+    line = centre_summary(cases)
+    if line:
+        p(line)
     p("goals: mean <= 2 mm, >= 95 % under 5 mm, 100 % under 10 mm, CI95 coverage 90-98 %, "
       "WRONG (a wrong call not flagged TOO_CLOSE_TO_CALL) = 0")
     return "\n".join(lines)

@@ -1,0 +1,31 @@
+"""The accuracy bench's figure for the centres the fit used: errors against the world's truth."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from appliance.analysis.bounce import Observations
+
+
+def test_centre_errors_measure_each_point_against_the_true_centre_within_the_fits_window():
+    from bench.accuracy import CENTRE_WINDOW_FRAMES, SEEN_S, frame_times
+    from bench.accuracy import centre_errors
+    from hw_mocks.presets import make_world
+
+    world = make_world("begira", 1000, players=0, seen_s=SEEN_S)
+    truth = world.bounces()[0]
+    t_ns = frame_times(truth.t_ns, world.config.fps, np.random.default_rng(1))
+    seen = [i for i, t in enumerate(t_ns) if world.frame_truth(t).center_px is not None]
+    uv = np.array([world.frame_truth(t_ns[i]).center_px for i in seen], float)
+    k = seen[len(seen) // 2]
+    uv[len(seen) // 2] += [0.3, -0.4]  # one centre 0.5 px off
+    obs = Observations(np.array(seen), np.array([t_ns[i] for i in seen], np.int64), uv, np.full(len(seen), 5.0))
+    rows = np.array(centre_errors(world, t_ns, obs, truth.t_ns, world.config.fps))
+    period_ns = 1e9 / world.config.fps
+    inside = [i for i in seen if abs(t_ns[i] - truth.t_ns) <= CENTRE_WINDOW_FRAMES * period_ns]
+    assert len(rows) == len(inside)  # the points outside the fit's window are not counted
+    err = dict(zip(inside, rows[:, 0]))
+    assert abs(err.pop(k) - 0.5) < 1e-3
+    assert max(err.values()) < 1e-3
+    assert np.all(rows[:, 1] > 1.0)  # a 1/500 s shutter blurs a 20-30 m/s ball over several px
+    assert np.all(np.diff(rows[:, 2]) > 0)  # frames from the contact, in order
