@@ -903,10 +903,12 @@ class Refinement:
     share: float  # the detector's share of a refined centre
 
     def _final_fits(self, todo: Sequence[tuple[int, int, float]], out: list["TrackPoint"], run: Callable,
-                    blur_px: Mapping[int, tuple[float, float]] | None = None) -> int:
+                    blur_px: Mapping[int, tuple[float, float]] | None = None, retry_failed: bool = False) -> int:
         """The fixed-radius fits of (j into sel, k into pts, radius): a fit that takes replaces
         out[k] (the detector's share blended in); returns how many took. `blur_px` replaces a
-        point's blur where it agrees with the track's (_agreeing_blur)."""
+        point's blur where it agrees with the track's (_agreeing_blur). `retry_failed`: a point
+        whose free-radius fit failed is fitted too, from the detection, as one without a
+        free-radius fit (the radius given is known, not smoothed from fits)."""
         p, frames, light = self.params, self.frames, self.light
         jobs: list[FitJob] = []
         took: list[tuple[int, float]] = []
@@ -914,13 +916,13 @@ class Refinement:
             q, f, g = self.pts[k], self.first[j], self.geoms[j]
             bu, bv, free = self.blurs[k]
             known = _agreeing_blur(blur_px, q.frame, (bu, bv))
-            if f is None:  # no free-radius fit: start from the detection with the track's radius
+            if f is None or (retry_failed and not f.ok):  # start from the detection with the radius given
                 if not np.isfinite(r):
                     continue
                 if known is not None:
                     (bu, bv), free = known, False
                 jobs.append(FitJob.cut(frames, q.frame, q.u, q.v, float(r), (bu, bv), p, g, fit_blur=free, fix_radius=True,
-                                       light=light))
+                                       shadow=f is not None and self.low[k], light=light))
             elif not f.ok:
                 continue
             else:
@@ -948,7 +950,7 @@ class Refinement:
         todo = [(j, k, float(r)) for j, k in enumerate(self.sel)
                 if (r := radius_px.get(int(self.pts[k].frame))) is not None and math.isfinite(r) and r >= min_r]
         out = list(self.track.points)
-        n = self._final_fits(todo, out, map if pool is None else pool.map, blur_px)
+        n = self._final_fits(todo, out, map if pool is None else pool.map, blur_px, retry_failed=True)
         log_event(log, "refine_again", level=logging.DEBUG, points=len(todo), refined=n)
         return dataclasses.replace(self.track, points=out)
 

@@ -278,3 +278,26 @@ def test_refining_again_fits_only_the_points_of_known_radius_with_the_first_pass
     assert _rmse(again, truth, range(2, 9)) < 0.25
     # every other point is what the first refinement gave it
     assert [p for p in again.points if p.frame not in known] == [p for p in work.track.points if p.frame not in known]
+
+
+def test_refining_again_retries_a_point_whose_free_radius_fit_failed_from_its_detection() -> None:
+    """A free-radius fit fails where a wrong start radius lets the outline catch a painted line or
+    the shadow (accuracy bench seed 1013: four points after the contact stayed the detector's,
+    1.3-1.9 px off). With the flight's radius the second pass fits them from the detection."""
+    import dataclasses
+
+    frames, truth = shaded_clip(seed=1)
+    exposure_us = 0.2 * FRAME_DT_NS / 1000.0
+    before = _track(truth, 4.0, seed=2)
+    work = refinement(frames, before, exposure_us)
+    j = next(j for j, f in enumerate(work.first) if f is not None and 2 <= work.pts[work.sel[j]].frame <= 8)
+    work.first[j] = dataclasses.replace(work.first[j], ok=False)  # as if its free-radius fit had failed
+    k = work.sel[j]
+    frame = work.pts[k].frame
+    stayed = dataclasses.replace(work.pts[k], refined=False)
+    work.track.points[k] = stayed  # what the first pass then leaves there
+    p = next(p for p in work.again({frame: 4.0}).points if p.frame == frame)
+    assert p.refined and p.radius_px == 4.0
+    assert np.hypot(p.u - truth[frame][0], p.v - truth[frame][1]) < 0.3 < np.hypot(stayed.u - truth[frame][0], stayed.v - truth[frame][1])
+    # without a known radius it stays as the first pass left it
+    assert next(p for p in work.again({frame + 1: 4.0}).points if p.frame == frame) == stayed
