@@ -342,7 +342,7 @@ def measure_detections(
             # chord's, not the tangent's (docs/benchmarks.md). The first pass's fits, shadow
             # choices and light stand.
             t1 = time.perf_counter()
-            again = work.again(radii, blurs, pool=pool)
+            again = work.again(radii, blurs, pool=pool, contact_frame=m.bounce.frame if m.bounce is not None else None)
             timings["refine"] += (time.perf_counter() - t1) * 1e3
             first_fit_ms = timings.get("fit", 0.0)
             m2 = measure_track(again.points, calibration, court, method, params, timings)

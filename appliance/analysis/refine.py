@@ -903,35 +903,50 @@ class Refinement:
     share: float  # the detector's share of a refined centre
 
     def _final_fits(self, todo: Sequence[tuple[int, int, float]], out: list["TrackPoint"], run: Callable,
-                    blur_px: Mapping[int, tuple[float, float]] | None = None, retry_failed: bool = False) -> int:
+                    blur_px: Mapping[int, tuple[float, float]] | None = None, retry_failed: bool = False,
+                    contact_frame: int | None = None) -> int:
         """The fixed-radius fits of (j into sel, k into pts, radius): a fit that takes replaces
         out[k] (the detector's share blended in); returns how many took. `blur_px` replaces a
         point's blur where it agrees with the track's (_agreeing_blur). `retry_failed`: a point
         whose free-radius fit failed is fitted too, from the detection, as one without a
-        free-radius fit (the radius given is known, not smoothed from fits)."""
+        free-radius fit (the radius given is known, not smoothed from fits). `contact_frame`: the
+        shadow is chosen again around it (within shadow_frames) and where the first pass chose it:
+        each such point is fitted with and without it, and keeps it where it earns its place."""
         p, frames, light = self.params, self.frames, self.light
         jobs: list[FitJob] = []
-        took: list[tuple[int, float]] = []
+        took: list[tuple[int, float, int]] = []  # (k, radius, how many jobs: 2 = without and with the shadow)
         for j, k, r in todo:
             q, f, g = self.pts[k], self.first[j], self.geoms[j]
             bu, bv, free = self.blurs[k]
             known = _agreeing_blur(blur_px, q.frame, (bu, bv))
+            if contact_frame is None:
+                shadows: tuple[bool, ...] = (f is not None and self.low[k],)
+            elif abs(q.frame - contact_frame) <= p.shadow_frames or self.low[k]:
+                shadows = (False, True)
+            else:
+                shadows = (False,)
             if f is None or (retry_failed and not f.ok):  # start from the detection with the radius given
                 if not np.isfinite(r):
                     continue
                 if known is not None:
                     (bu, bv), free = known, False
-                jobs.append(FitJob.cut(frames, q.frame, q.u, q.v, float(r), (bu, bv), p, g, fit_blur=free, fix_radius=True,
-                                       shadow=f is not None and self.low[k], light=light))
+                jobs += [FitJob.cut(frames, q.frame, q.u, q.v, float(r), (bu, bv), p, g, fit_blur=free, fix_radius=True,
+                                    shadow=sh, light=light) for sh in shadows]
             elif not f.ok:
                 continue
             else:
                 blur = known if known is not None else (f.blur_u_px, f.blur_v_px)
-                jobs.append(FitJob.cut(frames, q.frame, f.u, f.v, float(r), blur, p, g, fix_radius=True, shadow=self.low[k],
-                                       light=light))
-            took.append((k, float(r)))
+                jobs += [FitJob.cut(frames, q.frame, f.u, f.v, float(r), blur, p, g, fix_radius=True, shadow=sh, light=light)
+                         for sh in shadows]
+            took.append((k, float(r), len(shadows)))
+        results = iter(run(fit_patch, jobs))
         a, n = self.share, 0
-        for (k, r), s in zip(took, run(fit_patch, jobs)):
+        for k, r, m in took:
+            s = next(results)
+            if m == 2:  # the same rule as the first pass's: the shadow's parameters must earn their place
+                fs = next(results)
+                if fs.ok and (not s.ok or fs.rms ** 2 < (1.0 - p.shadow_gain) * s.rms ** 2):
+                    s = fs
             q = self.pts[k]
             if s.ok and math.hypot(s.u - q.u, s.v - q.v) <= p.max_shift_px:
                 n += 1
@@ -940,17 +955,20 @@ class Refinement:
         return n
 
     def again(self, radius_px: Mapping[int, float], blur_px: Mapping[int, tuple[float, float]] | None = None,
-              pool: "FitPool | None" = None) -> "Track":
+              pool: "FitPool | None" = None, contact_frame: int | None = None) -> "Track":
         """The track refined again where a frame's image radius is known (frame → px; the flight a
         first bounce fit found, bounce.flight_radii_px), and its blur (frame → travel over the
         exposure, taken where it agrees with the track's): the final fit of those points with that
-        radius, from the first pass's fits, shadow choices and light. Every other point, and one
-        whose fit does not take, keeps what refine_track gave it."""
+        radius, from the first pass's fits and light. The shadow is chosen again around
+        `contact_frame` (the fitted flight's, where known; the first pass only had the track's
+        sharpest turn). Every other point, and one whose fit does not take, keeps what
+        refine_track gave it."""
         min_r = self.params.min_radius_px
         todo = [(j, k, float(r)) for j, k in enumerate(self.sel)
                 if (r := radius_px.get(int(self.pts[k].frame))) is not None and math.isfinite(r) and r >= min_r]
         out = list(self.track.points)
-        n = self._final_fits(todo, out, map if pool is None else pool.map, blur_px, retry_failed=True)
+        n = self._final_fits(todo, out, map if pool is None else pool.map, blur_px, retry_failed=True,
+                             contact_frame=contact_frame)
         log_event(log, "refine_again", level=logging.DEBUG, points=len(todo), refined=n)
         return dataclasses.replace(self.track, points=out)
 

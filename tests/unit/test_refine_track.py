@@ -301,3 +301,25 @@ def test_refining_again_retries_a_point_whose_free_radius_fit_failed_from_its_de
     assert np.hypot(p.u - truth[frame][0], p.v - truth[frame][1]) < 0.3 < np.hypot(stayed.u - truth[frame][0], stayed.v - truth[frame][1])
     # without a known radius it stays as the first pass left it
     assert next(p for p in work.again({frame + 1: 4.0}).points if p.frame == frame) == stayed
+
+
+def test_refining_again_chooses_the_shadow_around_the_fitted_contact() -> None:
+    """The first pass tries the shadow only around the track's sharpest turn, which can miss the
+    contact by a frame or two; the flight's contact frame says where the shadow meets the ball
+    (accuracy bench seed 1193: the point after the contact, fitted without its shadow, 2.6 px off;
+    0.24 px with it)."""
+    frames, truth = shaded_clip(seed=6, shadow_at=7)
+    exposure_us = 0.2 * FRAME_DT_NS / 1000.0
+    work = refinement(frames, _track(truth, 4.0, seed=3), exposure_us)
+    for k in work.low:  # as if the first pass had put the contact elsewhere
+        work.low[k] = False
+    known = {k: 4.0 for k in range(2, 10)}
+    blind = work.again(known)
+    seen = work.again(known, contact_frame=7)
+
+    def err(track: Track, frame: int) -> float:
+        p = next(p for p in track.points if p.frame == frame)
+        return float(np.hypot(p.u - truth[frame][0], p.v - truth[frame][1]))
+
+    assert err(seen, 7) < 0.25 < err(blind, 7)
+    assert _rmse(seen, truth, range(2, 10)) < _rmse(blind, truth, range(2, 10))
