@@ -339,8 +339,9 @@ def measure_detections(
             # gives each frame: its own outline gives the radius to a few %, and a fixed radius a
             # few % off pulls a blurred, shaded ball's centre across its motion (the largest single
             # error of the centres on the renders); the blur from the track's neighbours is the
-            # chord's, not the tangent's (docs/benchmarks.md). The first pass's fits, shadow
-            # choices and light stand.
+            # chord's, not the tangent's (docs/benchmarks.md). The first pass's fits and light
+            # stand; the shadow is chosen again around the fitted contact, which the first pass
+            # could only guess from the track's sharpest turn.
             t1 = time.perf_counter()
             again = work.again(radii, blurs, pool=pool, contact_frame=m.bounce.frame if m.bounce is not None else None)
             timings["refine"] += (time.perf_counter() - t1) * 1e3
