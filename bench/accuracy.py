@@ -33,6 +33,8 @@ from typing import Any
 
 import numpy as np
 
+from appliance.analysis.bounce import BallisticParams
+
 # Paper 001, Table 2 (Ogueta): absolute errors in mm per distance band (tests 1 and 2).
 PAPER_BANDS = [
     ("d<1.5m", 0.0, 1500.0, [2.5, 0.1, 3.7, 1.4, 5.0, 2.3]),
@@ -216,7 +218,7 @@ def triggered_bounce(m: Any, t_contact_ns: int) -> Any:
     return min(near, key=lambda q: abs(q.t_ns - t_contact_ns))
 
 
-CENTRE_WINDOW_FRAMES = 18  # the bounce fit's window each side of the contact (BallisticParams.window_frames)
+CENTRE_WINDOW_FRAMES = BallisticParams().window_frames  # the bounce fit's window each side of the contact
 OTHER_OBJECT_PX = 4.0  # a tracked point this far from the ball is something else, not a centre error
 
 

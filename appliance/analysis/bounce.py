@@ -516,13 +516,13 @@ def _contact_outlier(
     e = res(p).reshape(-1, 2)
     scale = max(float(np.median(np.hypot(e[:, 0], e[:, 1]))) / 1.1774, params.contact_outlier_floor_px)  # 1.1774: a 2D normal's median radius
     dt = t_s - p[0]
+    n_in, n_out = int(np.sum(keep & (dt < 0))), int(np.sum(keep & (dt >= 0)))
     worst, worst_t2 = None, params.contact_outlier_t ** 2
     for j, i in enumerate(idx):
         if abs(dt[i]) >= params.contact_outlier_frames * frame_dt:
             continue
-        left = keep.copy()
-        left[i] = False
-        if min(np.sum(left & (dt < 0)), np.sum(left & (dt >= 0))) < params.min_side_frames - 1:
+        # each side keeps enough points without it
+        if min(n_in - (dt[i] < 0), n_out - (dt[i] >= 0)) < params.min_side_frames - 1:
             continue
         try:
             t2 = float(e[j] @ np.linalg.solve(np.eye(2) - H[2 * j:2 * j + 2, 2 * j:2 * j + 2], e[j])) / scale ** 2

@@ -343,7 +343,8 @@ def measure_detections(
             # stand; the shadow is chosen again around the fitted contact, which the first pass
             # could only guess from the track's sharpest turn.
             t1 = time.perf_counter()
-            again = work.again(radii, blurs, pool=pool, contact_frame=m.bounce.frame if m.bounce is not None else None)
+            assert m.bounce is not None  # _flight_geometry gives radii only for a called bounce
+            again = work.again(radii, blurs, pool=pool, contact_frame=m.bounce.frame)
             timings["refine"] += (time.perf_counter() - t1) * 1e3
             first_fit_ms = timings.get("fit", 0.0)
             m2 = measure_track(again.points, calibration, court, method, params, timings)

@@ -852,9 +852,7 @@ def refinement(
         f = done.get((j, False))
         if f is not None and low[k]:
             fs = done[(j, True)]
-            # the shadow's 3 parameters must earn their place (or a shaded underside, a textured
-            # court pass for one): a clear share of the residual, not a sliver of a large sum
-            low[k] = f.ok and fs.ok and fs.rms**2 < (1.0 - p.shadow_gain) * f.rms**2
+            low[k] = f.ok and _shadow_earns_its_place(f, fs, p)
             f = fs if low[k] else f
         first.append(f)
     light = None
@@ -943,9 +941,9 @@ class Refinement:
         a, n = self.share, 0
         for k, r, m in took:
             s = next(results)
-            if m == 2:  # the same rule as the first pass's: the shadow's parameters must earn their place
+            if m == 2:  # without and with the shadow: the first pass's rule
                 fs = next(results)
-                if fs.ok and (not s.ok or fs.rms ** 2 < (1.0 - p.shadow_gain) * s.rms ** 2):
+                if fs.ok and not s.ok or _shadow_earns_its_place(s, fs, p):
                     s = fs
             q = self.pts[k]
             if s.ok and math.hypot(s.u - q.u, s.v - q.v) <= p.max_shift_px:
@@ -971,6 +969,13 @@ class Refinement:
                              contact_frame=contact_frame)
         log_event(log, "refine_again", level=logging.DEBUG, points=len(todo), refined=n)
         return dataclasses.replace(self.track, points=out)
+
+
+def _shadow_earns_its_place(plain: SphereFit, shadowed: SphereFit, p: SphereFitParams) -> bool:
+    """Whether the fit with the shadow is kept over the one without: its 3 parameters must earn
+    their place (or a shaded underside, a textured court pass for one), a clear share of the
+    residual (p.shadow_gain), not a sliver of a large sum."""
+    return shadowed.ok and shadowed.rms ** 2 < (1.0 - p.shadow_gain) * plain.rms ** 2
 
 
 def _agreeing_blur(blur_px: Mapping[int, tuple[float, float]] | None, frame: int,

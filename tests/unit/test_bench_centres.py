@@ -8,8 +8,7 @@ from appliance.analysis.bounce import Observations
 
 
 def test_centre_errors_measure_each_point_against_the_true_centre_within_the_fits_window():
-    from bench.accuracy import CENTRE_WINDOW_FRAMES, SEEN_S, frame_times
-    from bench.accuracy import centre_errors
+    from bench.accuracy import CENTRE_WINDOW_FRAMES, SEEN_S, centre_errors, frame_times
     from hw_mocks.presets import make_world
 
     world = make_world("begira", 1000, players=0, seen_s=SEEN_S)
