@@ -304,15 +304,24 @@ class MockCamera(Camera):
             t_ns = self._frame_t_ns(k)
             self._next_k = k + 1
             t0 = self.world_t0_ns or 0
-        seed = [self._seed, k & 0xFFFFFFFF, 0xCA]
+            if self._sensor is not None:  # the frame after this one, as it will be exposed
+                nxt = dict(self._applied)
+                nxt.update({n: v for i, n, v in self._pending if i <= k + 1})
+                ahead = (self._frame_t_ns(k + 1) - t0, nxt["exposure_us"], nxt["gain_db"], self._frame_seed(k + 1))
+        seed = self._frame_seed(k)
         if self._sensor is not None:
             img = self._sensor.render(t_ns - t0, exposure_us, gain_db, seed)
+            self._sensor.prefetch(*ahead)
         else:
             img = self.world.render(t_ns - t0, exposure_us, gain_db, np.random.default_rng(seed))
         frame = Frame(data=img, seq=k, t_ns=t_ns, exposure_us=exposure_us, gain_db=gain_db, pixel_format="GREY",
                       meta={"world_t_ns": t_ns - t0})
         self._account(k, t_ns)
         return frame
+
+    def _frame_seed(self, k: int) -> list[int]:
+        """Frame k's noise stream (the same whichever process renders it)."""
+        return [self._seed, k & 0xFFFFFFFF, 0xCA]
 
     def world_time_ns(self, t_ns: int) -> int:
         """World time of a sensor timestamp (for mapping truth onto frames)."""

@@ -14,6 +14,12 @@ rendering in-process: the same world, times, controls and random streams. The pr
 a multiprocessing fork server that has the renderer imported (a spawned interpreter needed ~1-2 s
 to import it and build its world; a fork from the server ~0.3 s); the server starts as a fresh
 interpreter, so no process full of capture threads is forked.
+
+A sensor exposes its next frame while the host handles the last one: after each frame the camera
+asks for the next one it expects (`prefetch`), and the process renders it while the capture thread
+pushes the last frame on. Rendering on demand only, a capture thread that had fallen behind caught
+up at 1/(render + its own work) frames a second instead of 1/max(render, its own work), and on a
+slow CI machine (2026-12-22) a camera fell its 32 buffers behind with no read waiting over 50 ms.
 """
 
 from __future__ import annotations
@@ -108,6 +114,7 @@ class RenderProcess:
         self._make_world = make_world
         self._warm = (float(warm[0]), float(warm[1]))
         self._lock = threading.Lock()  # one frame in flight
+        self._ahead: tuple[Any, ...] | None = None  # the request the process is rendering ahead, unanswered
         self._shm: shared_memory.SharedMemory | None = None
         self._proc: Any = None
         self._conn: Any = None
@@ -150,19 +157,39 @@ class RenderProcess:
             self._ready = True
 
     def render(self, t_ns: int, exposure_us: float, gain_db: float, seed: Any) -> np.ndarray:
-        """The frame at world time t_ns, owned by the caller."""
+        """The frame at world time t_ns, owned by the caller (the one rendered ahead, if it is that)."""
         if not self._ready:
             self.wait_ready()
+        request = (int(t_ns), float(exposure_us), float(gain_db), list(seed))
         with self._lock:
             if self._conn is None:  # closed meanwhile
                 raise self._stopped()
-            try:
-                self._conn.send((int(t_ns), float(exposure_us), float(gain_db), seed))
-            except (BrokenPipeError, OSError):
-                raise self._lost() from None
-            self._expect("ok")
+            ahead, self._ahead = self._ahead, None
+            if ahead is not None:
+                self._expect("ok")  # the process is free again, and the shared frame is the one ahead
+            if ahead != request:  # the camera skipped a frame or changed a control: render this one
+                try:
+                    self._conn.send(request)
+                except (BrokenPipeError, OSError):
+                    raise self._lost() from None
+                self._expect("ok")
             assert self._shm is not None
             return np.ndarray(self.shape, dtype=np.uint8, buffer=self._shm.buf).copy()
+
+    def prefetch(self, t_ns: int, exposure_us: float, gain_db: float, seed: Any) -> None:
+        """Start rendering the frame the camera will most likely ask for next; returns at once. The
+        next `render` takes it if it asks for that frame, else waits for it and renders its own."""
+        if not self._ready:
+            return
+        request = (int(t_ns), float(exposure_us), float(gain_db), list(seed))
+        with self._lock:
+            if self._conn is None or self._ahead is not None:
+                return
+            try:
+                self._conn.send(request)
+            except (BrokenPipeError, OSError):
+                return  # the next render finds the process gone and says so
+            self._ahead = request
 
     def _expect(self, what: str) -> None:
         try:
@@ -181,6 +208,7 @@ class RenderProcess:
         self._release(self._conn, self._shm)
         self._proc = self._conn = self._shm = None
         self._ready = False
+        self._ahead = None
         log_event(log, "mock_sensor_process_lost", logging.ERROR, camera=self.name, exitcode=code)
         return CameraLost(f"mock camera {self.name}: its sensor process ended (exit code {code})",
                           hint="close and open the camera again (that starts a new one); see the log for why it ended")
@@ -219,6 +247,7 @@ class RenderProcess:
             self._proc = self._conn = self._shm = None
             self._ready = False
             self._closed = True
+            self._ahead = None
         if conn is not None:
             try:
                 conn.send(None)

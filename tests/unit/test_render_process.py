@@ -41,6 +41,26 @@ def test_frames_from_the_sensor_process_are_the_frames_rendered_in_process(pair)
         assert b.data.flags.owndata  # the frame is the reader's own, not a view of the shared segment
 
 
+def test_the_sensor_renders_the_next_frame_while_the_reader_is_away_and_a_skip_still_gets_its_own(pair):
+    plain, sensed = pair
+    for cam in pair:
+        cam.open()
+        cam.start()
+    sensed.read(), plain.read()
+    sensor = sensed._sensor
+    # no read pending, yet the process is at work on (or done with) the next frame
+    assert sensor._ahead is not None and sensor._ahead[3] == [plain._seed, 1, 0xCA]
+    assert sensor._conn.poll(10.0)
+    a, b = plain.read(), sensed.read()  # ... which is the frame the next read returns
+    assert a.seq == b.seq == 1 and np.array_equal(a.data, b.data)
+    for cam in pair:
+        cam.inject_drop(3)  # the frame rendered ahead is not the one asked for: the sensor renders that
+    a, b = plain.read(), sensed.read()
+    assert a.seq == b.seq == 5 and np.array_equal(a.data, b.data)
+    sensed.shutdown()  # with a frame ahead in flight
+    assert sensed.sensor_pid is None
+
+
 def test_a_dead_sensor_process_is_a_lost_camera_and_a_reopen_starts_a_new_one(pair):
     _, cam = pair
     cam.open()
