@@ -133,6 +133,10 @@ class BounceFit:
 def _positions(p: np.ndarray, dt: np.ndarray, r_mm: float, k: float) -> np.ndarray:
     """Ball centres (n, 3) at dt = t − t_c for parameters p = (t_c, x_c, y_c, v_in(3), v_out(3))."""
     c = np.array([p[1], p[2], r_mm])
+    if k <= 0:  # no drag (the fits' usual case, and their hot path): both arcs at once
+        d = dt[:, None]
+        v = np.where(d < 0, p[3:6], p[6:9])
+        return c + v * d + 0.5 * GRAVITY * d * d
     out = np.empty((len(dt), 3))
     for sel, v in ((dt < 0, p[3:6]), (dt >= 0, p[6:9])):
         d = dt[sel][:, None]
@@ -190,6 +194,7 @@ class _Camera:
 
     def __init__(self, cal: Calibration) -> None:
         self.K = np.asarray(cal.K, float)
+        self.Kinv = np.linalg.inv(self.K)
         self.R = cal.R
         self.t = np.asarray(cal.tvec, float).reshape(3)
 
@@ -202,42 +207,79 @@ class _Camera:
         return np.column_stack([K[0, 0] * xn + K[0, 1] * yn + K[0, 2], K[1, 1] * yn + K[1, 2]])
 
 
-def _linear_solve(cam: _Camera, uv_ideal: np.ndarray, dt: np.ndarray, r_mm: float, w: np.ndarray) -> np.ndarray | None:
+@dataclass(frozen=True)
+class _Rays:
+    """What the linear solve needs of a set of observed centres that no contact time changes: for
+    u and v, the rows L = x_k·R₃ − R_k and the constant part x_k·t₃ of (a·R₃ − R_k)·X = t_k − a·t₃.
+    A scan solves hundreds of contact times on the same centres; these are made once."""
+
+    L: tuple[np.ndarray, np.ndarray]  # (n, 3) each
+    c: tuple[np.ndarray, np.ndarray]  # (n,) each: x_k·t₃ (t_k is subtracted where it is used)
+
+    @staticmethod
+    def of(cam: _Camera, uv_ideal: np.ndarray) -> "_Rays":
+        n = len(uv_ideal)
+        xn = (np.column_stack([uv_ideal, np.ones(n)]) @ cam.Kinv.T)[:, :2]
+        R, t = cam.R, cam.t
+        L = tuple(xn[:, k : k + 1] * R[2][None, :] - R[k][None, :] for k in (0, 1))
+        c = tuple(xn[:, k] * t[2] for k in (0, 1))
+        return _Rays(L, c)  # type: ignore[arg-type]
+
+    def subset(self, lo: int, hi: int) -> "_Rays":
+        return _Rays((self.L[0][lo:hi], self.L[1][lo:hi]), (self.c[0][lo:hi], self.c[1][lo:hi]))
+
+
+@dataclass(frozen=True)
+class _Design:
+    """The linear system of one contact time before its rows are weighted: (M, rhs) for u and v."""
+
+    dt: np.ndarray
+    r_mm: float
+    rows: tuple[tuple[np.ndarray, np.ndarray], tuple[np.ndarray, np.ndarray]]
+
+    @staticmethod
+    def of(cam: _Camera, rays: _Rays, dt: np.ndarray, r_mm: float) -> "_Design":
+        before = (dt < 0)[:, None]
+        b = np.zeros((len(dt), 3))
+        b[:, 2] = r_mm
+        b += 0.5 * GRAVITY[None, :] * (dt**2)[:, None]
+        rows = []
+        for k in (0, 1):
+            L = rays.L[k]
+            Ld = L * dt[:, None]
+            rows.append((np.column_stack([L[:, 0], L[:, 1], np.where(before, Ld, 0.0), np.where(before, 0.0, Ld)]),
+                         np.sum(L * b, axis=1) + rays.c[k] - cam.t[k]))
+        return _Design(dt, r_mm, tuple(rows))  # type: ignore[arg-type]
+
+    def solve(self, cam: _Camera, w: np.ndarray) -> np.ndarray | None:
+        """(x_c, y_c, v_in, v_out), the observations weighted by w; the second pass divides each
+        row by the depth the first gives, so that the rows measure pixels."""
+        depth = np.ones(len(self.dt))
+        theta = None
+        for _ in range(2):
+            scale = w * cam.K[0, 0] / depth
+            try:
+                theta = np.linalg.lstsq(np.vstack([scale[:, None] * M for M, _ in self.rows]),
+                                        np.concatenate([-scale * c for _, c in self.rows]), rcond=None)[0]
+            except np.linalg.LinAlgError:
+                return None
+            X = _positions(np.concatenate([[0.0], theta]), self.dt, self.r_mm, 0.0)
+            depth = np.maximum((X @ cam.R.T + cam.t)[:, 2], 1.0)
+        return theta
+
+
+def _linear_solve(cam: _Camera, uv_ideal: np.ndarray, dt: np.ndarray, r_mm: float, w: np.ndarray,
+                  rays: _Rays | None = None) -> np.ndarray | None:
     """(x_c, y_c, v_in, v_out) for a fixed t_c, no drag: DLT rows reweighted to ≈ pixel units.
 
-    Each observation gives two rows (a·R₃ − R_k)·X = t_k − a·t₃ with X linear in the unknowns;
-    the second pass divides by the depth of the first so that the rows measure pixels."""
-    Kinv = np.linalg.inv(cam.K)
-    n = len(dt)
-    xn = (np.column_stack([uv_ideal, np.ones(n)]) @ Kinv.T)[:, :2]
-    R, t = cam.R, cam.t
-    before = (dt < 0)[:, None]
-    b = np.zeros((n, 3))
-    b[:, 2] = r_mm
-    b += 0.5 * GRAVITY[None, :] * (dt**2)[:, None]
-    depth = np.ones(n)
-    theta = None
-    for _ in range(2):
-        scale = w * cam.K[0, 0] / depth
-        rows, rhs = [], []
-        for k in (0, 1):
-            L = xn[:, k : k + 1] * R[2][None, :] - R[k][None, :]  # (n, 3)
-            Ld = L * dt[:, None]
-            M = np.column_stack([L[:, 0], L[:, 1], np.where(before, Ld, 0.0), np.where(before, 0.0, Ld)])
-            rows.append(scale[:, None] * M)
-            rhs.append(-scale * (np.sum(L * b, axis=1) + xn[:, k] * t[2] - t[k]))
-        try:
-            theta = np.linalg.lstsq(np.vstack(rows), np.concatenate(rhs), rcond=None)[0]
-        except np.linalg.LinAlgError:
-            return None
-        X = _positions(np.concatenate([[0.0], theta]), dt, r_mm, 0.0)
-        depth = np.maximum((X @ R.T + t)[:, 2], 1.0)
-    return theta
+    Each observation gives two rows (a·R₃ − R_k)·X = t_k − a·t₃ with X linear in the unknowns.
+    `rays`: _Rays.of(cam, uv_ideal), where the caller has it."""
+    return _Design.of(cam, _Rays.of(cam, uv_ideal) if rays is None else rays, dt, r_mm).solve(cam, w)
 
 
 def _robust_linear_solve(
     cam: _Camera, uv_ideal: np.ndarray, dt: np.ndarray, r_mm: float, huber_px: float, core_s: float,
-    w_obs: np.ndarray | None = None,
+    w_obs: np.ndarray | None = None, rays: _Rays | None = None,
 ) -> tuple[np.ndarray | None, np.ndarray]:
     """_linear_solve started on the frames nearest the contact (|dt| <= core_s), then grown to the
     whole window with Huber weights and hard rejection, so that stray detections (a shoe, the
@@ -248,10 +290,11 @@ def _robust_linear_solve(
     before the contact) can bend the start so far that the growth rejects the true points of that
     side instead: where a side keeps fewer than three points, the start is made again on half the
     core, and the solution that keeps more points on its weaker side is returned."""
-    theta, w = _grown_linear_solve(cam, uv_ideal, dt, r_mm, huber_px, core_s, w_obs)
+    rays = _Rays.of(cam, uv_ideal) if rays is None else rays
+    theta, w = _grown_linear_solve(cam, uv_ideal, dt, r_mm, huber_px, core_s, w_obs, rays)
     if _weaker_side(w, dt) >= 3:
         return theta, w
-    theta2, w2 = _grown_linear_solve(cam, uv_ideal, dt, r_mm, huber_px, 0.5 * core_s, w_obs)
+    theta2, w2 = _grown_linear_solve(cam, uv_ideal, dt, r_mm, huber_px, 0.5 * core_s, w_obs, rays)
     if theta2 is not None and (theta is None or _weaker_side(w2, dt) > _weaker_side(w, dt)):
         return theta2, w2
     return theta, w
@@ -264,14 +307,15 @@ def _weaker_side(w: np.ndarray, dt: np.ndarray) -> int:
 
 def _grown_linear_solve(
     cam: _Camera, uv_ideal: np.ndarray, dt: np.ndarray, r_mm: float, huber_px: float, core_s: float,
-    w_obs: np.ndarray | None = None,
+    w_obs: np.ndarray | None = None, rays: _Rays | None = None,
 ) -> tuple[np.ndarray | None, np.ndarray]:
     w = (np.abs(dt) <= core_s).astype(float)
     if np.sum(w[dt < 0] > 0) < 3 or np.sum(w[dt >= 0] > 0) < 3:
         w = np.ones(len(dt))
+    design = _Design.of(cam, _Rays.of(cam, uv_ideal) if rays is None else rays, dt, r_mm)
     theta = None
     for it in range(5):
-        theta = _linear_solve(cam, uv_ideal, dt, r_mm, w)
+        theta = design.solve(cam, w)
         if theta is None:
             return None, w
         r = _residuals(np.concatenate([[0.0], theta]), cam, uv_ideal, dt, r_mm, 0.0, w_obs).reshape(-1, 2)
@@ -299,11 +343,12 @@ def scan_contact_times(
     """(rms_px, t_c, p) for every t_c on a grid, solved linearly (observations weighted by w)."""
     out = []
     w = np.ones(len(t_s)) if w is None else w
+    rays = _Rays.of(cam, uv_ideal)
     for tc in np.arange(t_lo, t_hi + 1e-12, step_s):
         dt = t_s - tc
         if np.sum(dt < 0) < 3 or np.sum(dt >= 0) < 3:
             continue
-        theta = _linear_solve(cam, uv_ideal, dt, r_mm, w)
+        theta = _linear_solve(cam, uv_ideal, dt, r_mm, w, rays)
         if theta is None:
             continue
         p = np.concatenate([[tc], theta])
@@ -346,6 +391,7 @@ def find_bounce_candidates(
     W = params.window_frames
     half_s = W * _frame_dt_s(t_s)
     errs = np.full(n, np.inf)
+    rays = _Rays.of(cam, uv)
     for k in range(params.min_side_frames - 1, n - params.min_side_frames):
         tc = 0.5 * (t_s[k] + t_s[k + 1])
         lo, hi = _window(t_s, tc, half_s)
@@ -353,7 +399,7 @@ def find_bounce_candidates(
             continue
         dt = t_s[lo:hi] - tc
         theta, w = _robust_linear_solve(cam, uv[lo:hi], dt, params.ball_radius_mm, params.huber_px, CORE_FRAMES * half_s / W,
-                                        wts[lo:hi])
+                                        wts[lo:hi], rays.subset(lo, hi))
         if theta is None:
             continue
         p = np.concatenate([[tc], theta])
