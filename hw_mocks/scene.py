@@ -718,18 +718,22 @@ class CourtWorld:
         shift = 4
         sc = float(1 << shift)
         off = np.array([x0, y0], dtype=np.float64)
-        for i, (_p0, _p1, _rad, alb) in enumerate(limbs):
-            a = px[2 * i] - off
-            b = px[2 * i + 1] - off
-            rr = 0.5 * (radii_px[2 * i] + radii_px[2 * i + 1])
-            pa = (int(round(a[0] * sc)), int(round(a[1] * sc)))
-            pb = (int(round(b[0] * sc)), int(round(b[1] * sc)))
-            grey = int(round(255 * min(1.0, alb * (0.85 + 0.075 * ((i * 7) % 3)))))
+        # every limb's integer geometry at once (numpy rounds half to even, as round() does): the
+        # per-limb Python arithmetic cost as much as the drawing
+        fixed = np.round((px - off) * sc).astype(np.int64).reshape(-1, 2, 2).tolist()  # (limb, end, xy)
+        rr = 0.5 * (radii_px[0::2] + radii_px[1::2])
+        radius_fx = np.round(rr * sc).astype(np.int64).tolist()
+        thick = np.maximum(1, np.round(2 * rr).astype(np.int64)).tolist()
+        alb = np.array([limb[3] for limb in limbs], dtype=np.float64)
+        tint = 0.85 + 0.075 * ((np.arange(len(limbs)) * 7) % 3)
+        greys = np.round(255 * np.minimum(1.0, alb * tint)).astype(np.int64).tolist()
+        for (pa, pb), r_fx, th, grey in zip(fixed, radius_fx, thick, greys):
+            pa, pb = tuple(pa), tuple(pb)
             for img, val in ((mask, 255), (shade, grey)):
                 if pa == pb:
-                    cv2.circle(img, pa, int(round(rr * sc)), val, -1, cv2.LINE_AA, shift)
+                    cv2.circle(img, pa, r_fx, val, -1, cv2.LINE_AA, shift)
                 else:
-                    cv2.line(img, pa, pb, val, max(1, int(round(2 * rr))), cv2.LINE_AA, shift)
+                    cv2.line(img, pa, pb, val, th, cv2.LINE_AA, shift)
         alpha = mask.astype(np.float32) * np.float32(1 / 255)
         prem = shade.astype(np.float32) * np.float32(self._illum_ground / 255)
         return (y0, y1, x0, x1), alpha, prem
