@@ -86,6 +86,11 @@ class MockCamera(Camera):
         self._anchor_k = 0
         self._anchor_t_ns = 0
         self._drop_pending = 0
+        # How much later than a real sensor the mock delivered its last frame: its rendering runs
+        # on the host's CPU, a real sensor's never does. The ring that overflows when the reader
+        # falls `buffers` frames behind runs on the clock without it (the sensor's clock: now
+        # minus this), so frames are lost to the reader's own delays, never to the mock's.
+        self._render_late_ns = 0
         self._stall_until_ns: int | None = None  # realtime: no frames before this time
         self._stall_s_pending = 0.0  # simulated mode: seconds without frames, still to pass
         self._sensor: RenderProcess | None = None
@@ -155,6 +160,7 @@ class MockCamera(Camera):
                 assert self.world_t0_ns is not None
                 self._anchor_t_ns = self.world_t0_ns + self._world_start_ns + self._next_k * period
             self._streaming = True
+            self._render_late_ns = 0
             self._wake.clear()
 
     def stop(self) -> None:
@@ -262,7 +268,8 @@ class MockCamera(Camera):
                 period = self._period_ns()
                 # a slow reader: the ring holds `buffers` frames, older ones were overwritten
                 delay = self._ready_ns(self._anchor_k) - self._anchor_t_ns  # exposure end + readout
-                newest = self._anchor_k + (now - delay - self._anchor_t_ns) // period  # last readable frame
+                sensor_now = now - self._render_late_ns
+                newest = self._anchor_k + (sensor_now - delay - self._anchor_t_ns) // period  # last readable frame
                 if newest - k >= self._buffers:
                     k = int(newest - self._buffers + 1)
                 self._next_k = k
@@ -295,6 +302,8 @@ class MockCamera(Camera):
             return k
 
     def read(self, timeout_s: float = 1.0) -> Frame:
+        called_ns = monotonic_ns()
+        owed_ns = self._render_late_ns
         k = self._pick_frame_realtime(timeout_s) if self.realtime else self._pick_frame_simulated(timeout_s)
         with self._lock:
             for item in [p for p in self._pending if p[0] <= k]:
@@ -316,6 +325,15 @@ class MockCamera(Camera):
             img = self.world.render(t_ns - t0, exposure_us, gain_db, np.random.default_rng(seed))
         frame = Frame(data=img, seq=k, t_ns=t_ns, exposure_us=exposure_us, gain_db=gain_db, pixel_format="GREY",
                       meta={"world_t_ns": t_ns - t0})
+        if self.realtime:  # a real sensor had it there at its ready time, or when asked if later
+            due_ns = max(called_ns - owed_ns, self._ready_ns(k))  # on the sensor's clock
+            with self._lock:
+                self._render_late_ns = max(0, monotonic_ns() - due_ns)
+                owed_ms = self._render_late_ns / 1e6
+            with self._stats_lock:
+                extra = self._stats.extra
+                extra["render_late_ms"] = round(owed_ms, 1)
+                extra["render_late_max_ms"] = round(max(owed_ms, extra.get("render_late_max_ms", 0.0)), 1)
         self._account(k, t_ns)
         return frame
 

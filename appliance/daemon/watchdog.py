@@ -40,7 +40,7 @@ class CaptureStatus:
     gain_db: float | None = None
     frame_rate_hz: float | None = None
     last_error: str = ""
-    extra: dict[str, Any] = field(default_factory=dict)
+    extra: dict[str, Any] = field(default_factory=dict)  # the driver's own figures (CameraStats.extra)
 
 
 def default_opener(cam_cfg: CameraConfig, frames_held: int = 0) -> Camera:
@@ -295,4 +295,5 @@ class CaptureService:
             gain_db=self._applied.get("gain_db"),
             frame_rate_hz=self._applied.get("frame_rate_hz"),
             last_error=self._last_error,
+            extra=dict(s.extra) if s else {},
         )

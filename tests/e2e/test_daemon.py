@@ -487,11 +487,14 @@ def test_ten_rallies_pressed_on_the_button_are_all_called_right(tmp_path: Path, 
             problems.append(f"#{v['id']}: {v['verdict']} {d:+.1f} mm [{lo:+.1f}, {hi:+.1f}] by {by}; "
                             f"truth {want} {truth.distance_to_line_mm:+.1f} mm at x={truth.x_mm:.0f} seen by {truth.seen_by} ({per_cam})")
     print("\n".join(rows))
+    print("the mock sensors ran up to " + ", ".join(f"{c['extra'].get('render_late_max_ms')} ms ({c['name']})"
+                                                    for c in st["cameras"]) + " behind a real sensor's clock")
     # No frame dropped by capture, none by the recorders (reported with the accuracy, last: either
     # must not hide the other).
     dropped = [f"camera {c['name']}: {c['frames_dropped']} frames dropped by capture (longest wait between two "
                f"frames read {c['longest_read_gap_ms']} ms, ending {c['longest_read_gap_at_s']} s after the daemon's "
-               f"start; presses at {press_s}), recorder {c['recorder']}"
+               f"start; presses at {press_s}; the mock sensor ran up to {c['extra'].get('render_late_max_ms')} ms late, "
+               f"which is not counted), recorder {c['recorder']}"
                for c in st["cameras"] if c["frames_dropped"] or c["recorder"]["dropped_by_queue"]
                or c["recorder"]["dropped_disk_full"]]
     # events.jsonl: one durable verdict per press with everything a reviewer needs, and its replay.

@@ -56,6 +56,30 @@ def test_realtime_stream_at_the_frame_rate(world):
     cam.close()
 
 
+def test_a_mock_slow_to_render_loses_no_frame_a_real_sensor_would_have_kept(world, monkeypatch):
+    """The mock renders on the host's CPU, a real sensor never does: frames the reader would have
+    had in time from a real camera are not lost because the mock was slow to draw them. The
+    reader's own delays still lose frames (test above), and the mock says how late it ran."""
+    cam = MockCamera(world, fps=50.0, buffers=2)
+    render = world.render
+
+    def slow(*a, **kw):
+        time.sleep(0.03)  # 1.5 frame periods a frame: the ring of 2 would overflow within 4 frames
+        return render(*a, **kw)
+
+    monkeypatch.setattr(world, "render", slow)
+    cam.open()
+    cam.start()
+    seqs = [cam.read().seq for _ in range(12)]
+    assert seqs == list(range(12)) and cam.stats().frames_dropped == 0
+    late = cam.stats().extra  # each frame ≥ 10 ms later than the one before
+    assert late["render_late_ms"] >= 11 * 10.0 and late["render_late_max_ms"] >= late["render_late_ms"]
+    time.sleep(0.25)  # ... but a reader that is away loses what the ring cannot hold
+    f = cam.read()
+    assert f.seq >= 12 + 10 and cam.stats().frames_dropped == f.seq - 12
+    cam.close()
+
+
 def test_slow_reader_loses_frames_as_gaps(world):
     cam = MockCamera(world, fps=50.0, buffers=2)
     cam.open()
