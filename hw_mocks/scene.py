@@ -695,7 +695,9 @@ class CourtWorld:
         return (y0, y1, x0, x1)
 
     # ---------------------------------------------------------------------- players
-    def _player_layer(self, limbs) -> tuple[Rect, np.ndarray, np.ndarray] | None:
+    def _player_layer(self, limbs, shaded: bool = True) -> tuple[Rect, np.ndarray, np.ndarray | None] | None:
+        """(box, coverage, premultiplied shade) of a player's limbs in the image; the shade only
+        where `shaded` (None otherwise)."""
         cam = self.camera
         ends = np.array([p for limb in limbs for p in (limb[0], limb[1])])
         pc = cam.to_camera(ends)
@@ -714,7 +716,7 @@ class CourtWorld:
         # Drawing anti-aliased on black gives coverage (mask) and premultiplied shade (shade) at once;
         # later limbs blend over earlier ones.
         mask = np.zeros((hh, ww), np.uint8)
-        shade = np.zeros((hh, ww), np.uint8)
+        shade = np.zeros((hh, ww), np.uint8) if shaded else None  # a shadow needs the coverage only
         shift = 4
         sc = float(1 << shift)
         off = np.array([x0, y0], dtype=np.float64)
@@ -730,12 +732,14 @@ class CourtWorld:
         for (pa, pb), r_fx, th, grey in zip(fixed, radius_fx, thick, greys):
             pa, pb = tuple(pa), tuple(pb)
             for img, val in ((mask, 255), (shade, grey)):
+                if img is None:
+                    continue
                 if pa == pb:
                     cv2.circle(img, pa, r_fx, val, -1, cv2.LINE_AA, shift)
                 else:
                     cv2.line(img, pa, pb, val, th, cv2.LINE_AA, shift)
         alpha = mask.astype(np.float32) * np.float32(1 / 255)
-        prem = shade.astype(np.float32) * np.float32(self._illum_ground / 255)
+        prem = None if shade is None else shade.astype(np.float32) * np.float32(self._illum_ground / 255)
         return (y0, y1, x0, x1), alpha, prem
 
     def _draw_player_shadow(self, limbs) -> Rect | None:
@@ -744,7 +748,7 @@ class CourtWorld:
         flat = [(p0 - L * (p0[2] / L[2]), p1 - L * (p1[2] / L[2]), rad, 0.0) for p0, p1, rad, _ in limbs]
         for a, b, _, _ in flat:
             a[2] = b[2] = 0.0
-        lay = self._player_layer(flat)
+        lay = self._player_layer(flat, shaded=False)
         if lay is None:
             return None
         (y0, y1, x0, x1), alpha, _ = lay
@@ -761,6 +765,7 @@ class CourtWorld:
         if lay is None:
             return out
         (y0, y1, x0, x1), alpha, prem = lay
+        assert prem is not None
         reg = self._rad[y0:y1, x0:x1]
         reg *= 1.0 - alpha
         reg += prem
