@@ -11,8 +11,9 @@ setup:
 demo: setup
 	@$(PY) -m appliance.demo
 
+# Unit tests on every core, then the real-time (hardware-in-the-loop, end-to-end) ones alone.
 test: setup
-	@$(PY) -m pytest -q -p no:cacheprovider $(PYTEST_ARGS)
+	@bash scripts/test.sh $(PYTEST_ARGS)
 
 bench: setup
 	@$(PY) -m bench.run_all

@@ -241,24 +241,27 @@ def test_two_cameras_clips_are_called_together_as_the_daemon_calls_them(setup, c
     assert [c["clip"] for c in doc["clips"]] == [str(setup / "a.ts"), str(setup / "b.ts")]
     assert all(c["bounce"]["method"] == "ballistic" for c in doc["clips"])  # each camera's own call beside it
     assert (setup / "r.png").stat().st_size > 0
+    # How the cameras are called together, from here on without the refinement (the same choices,
+    # at a quarter of the time: the refined measurement is the one above)
+    quick = args + ["--no-refine"]
     # the same clip with its clock 6 ms off: the cameras are called by their averaged calls, saying why
     _clip(setup / "late.ts", shot, eye=OTHER_END, phase=0.71, clock_offset_s=0.006, idx=True)
-    assert main([args[0], args[1], str(setup / "late.ts")] + args[3:] + ["--json"]) == 0
+    assert main([quick[0], quick[1], str(setup / "late.ts")] + quick[3:] + ["--json"]) == 0
     late = json.loads(capsys.readouterr().out)
     assert late["joint"] is False and "clock" in late["joint_refused"] and late["bounce"]["method"] == "average"
     # ... which a wider allowance (a daemon's analysis.camera_sync_ms, given by its command) fits jointly
-    assert main([args[0], args[1], str(setup / "late.ts")] + args[3:] + ["--json", "--camera-sync-ms", "10"]) == 0
+    assert main([quick[0], quick[1], str(setup / "late.ts")] + quick[3:] + ["--json", "--camera-sync-ms", "10"]) == 0
     assert json.loads(capsys.readouterr().out)["joint"] is True
-    assert main(args + ["--json", "--no-joint-fit"]) == 0  # analysis.joint_fit = false: the averaged call
+    assert main(quick + ["--json", "--no-joint-fit"]) == 0  # analysis.joint_fit = false: the averaged call
     off = json.loads(capsys.readouterr().out)
     assert off["joint"] is False and off["bounce"]["method"] == "average"
     assert main(args + ["--camera-sync-ms", "0"]) == 2 and "0.01 to 20 ms" in capsys.readouterr().err
     # clips without their .idx: no common clock, so averaged, saying so
     _clip(setup / "bare.ts", shot, eye=OTHER_END, phase=0.71)
-    assert main([args[0], args[1], str(setup / "bare.ts")] + args[3:] + ["--json"]) == 0
+    assert main([quick[0], quick[1], str(setup / "bare.ts")] + quick[3:] + ["--json"]) == 0
     bare = json.loads(capsys.readouterr().out)
     assert bare["joint"] is False and any("one clock" in n for n in bare["notes"])
-    assert main(args) == 0
+    assert main(quick) == 0
     text = capsys.readouterr().out
     assert "a.ts: " in text and "b.ts: " in text and "one flight fitted to all their centres" in text
     # a clip without its calibration is refused, saying what to give
