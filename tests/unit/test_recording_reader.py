@@ -166,7 +166,8 @@ def test_follow_extract_gives_what_is_recorded_at_once_and_the_rest_as_it_is_rec
         feeder.join()
         assert early + rest == list(range(70, 161))  # across a segment's end (100 frames each), none twice
         assert state.complete and state.waited_ms > 0
-        # a window already recorded: no wait, one pass
+        # a window already recorded: no wait, one pass (the recorder's queue written out first)
+        assert wait_until_recorded(tmp_path, "cam1", t(199), 10.0)
         again = FollowState()
         assert [f.record.seq for f in follow_extract(tmp_path, "cam1", t(150), t(180), 10.0, again)] == list(range(150, 181))
         assert again.complete and again.waited_ms == 0.0
