@@ -11,6 +11,7 @@ profile, whose variance is r²/4, so r = 2·sqrt(λ_min) holds blurred or not.
 from __future__ import annotations
 
 import dataclasses
+import functools
 import logging
 import math
 from dataclasses import dataclass
@@ -200,12 +201,20 @@ class OutlineGeometry:
 
     def normal_frame(self) -> np.ndarray:
         """(3, 3) rows: the camera-axes directions of the image-normal components (nx, ny, nz),
-        nz pointing back along the ray towards the camera."""
-        c = np.asarray(self.ray, float)
-        ex = np.array([1.0, 0.0, 0.0]) - c[0] * c
-        ex /= np.linalg.norm(ex)
-        ey = np.cross(c, ex)  # completes a right-handed frame with y down, as the image
-        return np.stack([ex, ey, -c])
+        nz pointing back along the ray towards the camera. Read-only (shared: a fit asks for it
+        at every evaluation of its model)."""
+        return _normal_frame(self.ray)
+
+
+@functools.lru_cache(maxsize=1024)
+def _normal_frame(ray: tuple[float, float, float]) -> np.ndarray:
+    c = np.asarray(ray, float)
+    ex = np.array([1.0, 0.0, 0.0]) - c[0] * c
+    ex /= np.linalg.norm(ex)
+    ey = np.cross(c, ex)  # completes a right-handed frame with y down, as the image
+    frame = np.stack([ex, ey, -c])
+    frame.flags.writeable = False
+    return frame
 
 
 def _sample_count(bu: float, bv: float, step_px: float) -> int:
