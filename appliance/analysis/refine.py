@@ -160,6 +160,17 @@ class SphereFitParams:
     light_min_radius_px: float = 3.5  # balls this large show their shading (the light is judged on them)
     shadow_frames: int = 2  # points within this many frames of the bounce fit the ball's shadow too ...
     shadow_gain: float = 0.05  # ... kept when it removes this share of the residual left without it
+    # The fixed-radius fit has a second minimum about a blur length along the motion from the true
+    # centre (towards the ball's lit side), and a start there (a detection pulled by the lit side)
+    # falls into it. Near the contact, where the centres decide the call, the final fit is run
+    # again from second_start_px ahead and behind along the blur on the same pixels; one wins where it
+    # removes second_start_chi2 more noise variances and its residual is at most
+    # second_start_rms_ratio × the track's median: a fit that explains its patch no better than
+    # that (a line edge or a player the sphere cannot follow) is a poor judge of where the ball is.
+    second_start_px: float = 2.0  # 0: no second starts
+    second_start_frames: int = 3  # the centres that decide the contact (5: no more gain on the dev seeds, 2x the cost)
+    second_start_chi2: float = 30.0
+    second_start_rms_ratio: float = 1.25
 
 
 @dataclass(frozen=True)
@@ -947,19 +958,62 @@ class Refinement:
                          for sh in shadows]
             took.append((k, float(r), len(shadows)))
         results = iter(run(fit_patch, jobs))
-        a, n = self.share, 0
+        chosen: list[tuple[int, float, SphereFit, FitJob]] = []  # (k, radius, fit, the job that gave it)
+        at = 0
         for k, r, m in took:
-            s = next(results)
+            s, job = next(results), jobs[at]
             if m == 2:  # without and with the shadow: the first pass's rule
                 fs = next(results)
                 if fs.ok and not s.ok or _shadow_earns_its_place(s, fs, p):
-                    s = fs
+                    s, job = fs, jobs[at + 1]
+            at += m
+            chosen.append((k, r, s, job))
+        if contact_frame is not None and p.second_start_px > 0:
+            chosen = self._second_starts(chosen, run, contact_frame)
+        a, n = self.share, 0
+        for k, r, s, _ in chosen:
             q = self.pts[k]
             if s.ok and math.hypot(s.u - q.u, s.v - q.v) <= p.max_shift_px:
                 n += 1
                 out[k] = dataclasses.replace(q, u=(1.0 - a) * s.u + a * q.u, v=(1.0 - a) * s.v + a * q.v, radius_px=r,
                                              refined=True)
         return n
+
+    def _second_starts(self, chosen: list[tuple[int, float, SphereFit, FitJob]], run: Callable,
+                       contact_frame: int) -> list[tuple[int, float, SphereFit, FitJob]]:
+        """`chosen` with the fits near `contact_frame` replaced where a start second_start_px ahead
+        or behind along the blur, on the same pixels, explains them clearly better (SphereFitParams says
+        why). The shadow stays as chosen."""
+        p = self.params
+        rms = [s.rms for _, _, s, _ in chosen if s.ok]
+        if not rms:
+            return chosen
+        ceiling = p.second_start_rms_ratio * float(np.median(rms))
+        which: list[int] = []
+        jobs: list[FitJob] = []
+        for i, (k, _, s, job) in enumerate(chosen):
+            length = math.hypot(job.blur_uv[0], job.blur_uv[1])
+            if not s.ok or length < 0.5 or abs(self.pts[k].frame - contact_frame) > p.second_start_frames:
+                continue
+            eu, ev = job.blur_uv[0] / length, job.blur_uv[1] / length
+            for sign in (1.0, -1.0):
+                d = sign * p.second_start_px
+                which.append(i)
+                jobs.append(dataclasses.replace(job, u0=job.u0 + d * eu, v0=job.v0 + d * ev))
+        out = list(chosen)
+        best: dict[int, float] = {}
+        for i, f in zip(which, run(fit_patch, jobs)):
+            k, r, s, job = chosen[i]
+            q = self.pts[k]
+            if not f.ok or not 0 < f.rms <= ceiling or math.hypot(f.u - q.u, f.v - q.v) > p.max_shift_px:
+                continue
+            gain = len(job.data[0]) * (s.rms ** 2 / f.rms ** 2 - 1.0) if job.data is not None else 0.0
+            if gain > p.second_start_chi2 and gain > best.get(i, 0.0):
+                best[i] = gain
+                out[i] = (k, r, f, job)
+        if best:
+            log_event(log, "second_starts", level=logging.DEBUG, tried=len(jobs), taken=len(best))
+        return out
 
     def again(self, radius_px: Mapping[int, float], blur_px: Mapping[int, tuple[float, float]] | None = None,
               pool: "FitPool | None" = None, contact_frame: int | None = None) -> "Track":

@@ -323,3 +323,36 @@ def test_refining_again_chooses_the_shadow_around_the_fitted_contact() -> None:
 
     assert err(seen, 7) < 0.25 < err(blind, 7)
     assert _rmse(seen, truth, range(2, 10)) < _rmse(blind, truth, range(2, 10))
+
+
+def test_a_start_behind_the_ball_finds_its_centre_from_the_second_starts() -> None:
+    """The fixed-radius fit has a second minimum about a blur length behind the ball, towards its
+    lit side; a detection pulled there stays there (accuracy bench seed 1109: three points before
+    the contact 2.6 px off, the call 11 mm off). Near the contact the final fit starts again ahead
+    and behind along the blur and keeps the start that explains the pixels clearly better. Noise-free
+    renders of that world, the points before the contact detected 2.5 px behind the ball."""
+    from hw_mocks.presets import make_world
+
+    world = make_world("begira", 1109, players=1, seen_s=0.08, noise=0.0)
+    cam, bounce, period = world.camera, world.bounces()[0], int(1e9 / world.config.fps)
+    t_ns = [bounce.t_ns + int((k - 0.63) * period) for k in range(-9, 10)]  # frame 10 holds the contact
+    frames = [world.render(t) for t in t_ns]
+    truth = [world.frame_truth(t) for t in t_ns]
+    pts = []
+    for i, (t, ft) in enumerate(zip(t_ns, truth)):
+        u, v = ft.center_px
+        if 6 <= i <= 9:
+            d = np.subtract(truth[i + 1].center_px, truth[i - 1].center_px)
+            u, v = np.array([u, v]) - 2.5 * d / np.linalg.norm(d)
+        pts.append(TrackPoint(frame=i, t_ns=t, u=float(u), v=float(v), radius_px=ft.radius_px / 1.15, score=0.9))
+    radii = {i: ft.radius_px for i, ft in enumerate(truth)}
+
+    def errors(params: SphereFitParams) -> list[float]:
+        work = refinement(frames, Track(points=pts, score=1.0), world.config.exposure_us, float(cam.K[0, 0]),
+                          (float(cam.K[0, 2]), float(cam.K[1, 2])), params=params, up_camera=cam.R[:, 2])
+        again = work.again(radii, contact_frame=10)
+        return [float(np.hypot(p.u - truth[p.frame].center_px[0], p.v - truth[p.frame].center_px[1]))
+                for p in again.points if p.frame in (7, 8)]
+
+    assert min(errors(SphereFitParams(second_start_px=0.0))) > 2.0  # the false minimum
+    assert max(errors(SphereFitParams())) < 0.2
