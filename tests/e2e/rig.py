@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import json
 import multiprocessing as mp
+import os
 import threading
 import time
 from pathlib import Path
@@ -29,8 +30,10 @@ PRESS_AFTER_S = 0.25
 STARTUP_S = 5.0  # the daemon streams within this of the world's time 0; shots after it are used
 # The mock cameras' image. Paper 001's set-up is 720p, but two mock cameras at 1280x720 with their
 # recorders and the analysis do not keep up in real time on the shared 2-core machine (tried: ~900
-# frames dropped by capture, ~1800 by each recorder queue, in one ten-rally run), so 640x360.
-SIM_SIZE = (640, 360)
+# frames dropped by capture, ~1800 by each recorder queue, in one ten-rally run; on 2026-12-24,
+# after the mock sensors' sensor-clock ring, one run passed and one fell behind), so 640x360.
+# COURTSIDE_E2E_SIZE=1280x720 runs the rig at paper 001's size on a machine that keeps up.
+SIM_SIZE = tuple(int(x) for x in os.environ.get("COURTSIDE_E2E_SIZE", "640x360").lower().split("x"))
 
 # The measurement is not yet accurate enough at 640x360 (half paper 001's 720p, where a pixel is twice
 # the millimetres) to hold the issue's 10 mm on every shot. The tests keep the 10 mm bound exact and
