@@ -996,7 +996,7 @@ class Refinement:
             if not s.ok or length < 0.5 or abs(self.pts[k].frame - contact_frame) > p.second_start_frames:
                 continue
             eu, ev = job.blur_uv[0] / length, job.blur_uv[1] / length
-            for sign in (1.0, -1.0):
+            for sign in self._second_start_signs(eu, ev):
                 d = sign * p.second_start_px
                 which.append(i)
                 jobs.append(dataclasses.replace(job, u0=job.u0 + d * eu, v0=job.v0 + d * ev))
@@ -1014,6 +1014,19 @@ class Refinement:
         if best:
             log_event(log, "second_starts", level=logging.DEBUG, tried=len(jobs), taken=len(best))
         return out
+
+    def _second_start_signs(self, eu: float, ev: float) -> tuple[float, ...]:
+        """Which way along the blur direction (eu, ev) to start again: the false minimum lies on the
+        ball's lit side, so with the clip's light known only the start away from it (on the dev
+        seeds every second start that won lay that way), else both."""
+        if self.light is None:
+            return (1.0, -1.0)
+        lx, ly = float(self.light[0]), float(self.light[1])  # camera axes: x, y along the image's u, v
+        norm = math.hypot(lx, ly)
+        cos = (eu * lx + ev * ly) / norm if norm > 1e-9 else 0.0
+        if abs(cos) < 0.2:  # the blur runs across the light: no side to prefer
+            return (1.0, -1.0)
+        return (-1.0,) if cos > 0 else (1.0,)
 
     def again(self, radius_px: Mapping[int, float], blur_px: Mapping[int, tuple[float, float]] | None = None,
               pool: "FitPool | None" = None, contact_frame: int | None = None) -> "Track":
