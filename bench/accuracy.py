@@ -223,10 +223,11 @@ OTHER_OBJECT_PX = 4.0  # a tracked point this far from the ball is something els
 
 
 def centre_errors(world: Any, t_ns: list[int], obs: Any, t_contact_ns: int, fps: float) -> list[list[float]]:
-    """[error px, blur px, frames from the contact] of each centre the ballistic fit saw within its
-    window, against the true silhouette centre at mid-exposure; blur: the true centre's travel
-    over the exposure."""
+    """[error px, blur px, frames from the contact, distance from the camera m] of each centre the
+    ballistic fit saw within its window, against the true silhouette centre at mid-exposure; blur:
+    the true centre's travel over the exposure; distance: the ball's centre from the camera's."""
     period_ns = 1e9 / fps
+    camera_mm = np.asarray(world.camera.center_mm, float)
     out = []
     for f, uv in zip(obs.frame, obs.uv):
         t = int(t_ns[int(f)])
@@ -240,12 +241,14 @@ def centre_errors(world: Any, t_ns: list[int], obs: Any, t_contact_ns: int, fps:
         ends = [world.frame_truth(t + d).center_px for d in (-half_ns, half_ns)]
         blur = float(np.hypot(*np.subtract(ends[1], ends[0]))) if all(e is not None for e in ends) else float("nan")
         err = float(np.hypot(uv[0] - ft.center_px[0], uv[1] - ft.center_px[1]))
-        out.append([round(err, 4), round(blur, 3), round(dt_frames, 3)])
+        dist_m = float(np.linalg.norm(np.subtract(ft.center_mm, camera_mm))) / 1000.0
+        out.append([round(err, 4), round(blur, 3), round(dt_frames, 3), round(dist_m, 3)])
     return out
 
 
 def centre_summary(cases: list[CaseResult]) -> str | None:
-    """One line: how far the centres the ballistic fit used lie from the truth."""
+    """Two lines: how far the centres the ballistic fit used lie from the truth, then the same by
+    blur and by the ball's distance from the camera (the detector bench's groups)."""
     rows = [r for c in cases for r in c.results["ballistic"].get("centres", [])]
     if not rows:
         return None
@@ -258,9 +261,13 @@ def centre_summary(cases: list[CaseResult]) -> str | None:
 
     sharp = a[:, 1] < 1.0
     near = np.abs(a[:, 2]) < 1.5
+    blur, dist = a[:, 1], a[:, 3]
     return (f"centres the ballistic fit used (within {CENTRE_WINDOW_FRAMES} frames of the contact) against the true ones: "
             f"RMSE {rmse(np.ones(len(a), bool))}, blur under 1 px {rmse(sharp)}, within 1.5 frames of the contact "
-            f"{rmse(near)}; {int(far.sum())} more than {OTHER_OBJECT_PX:g} px off (another object) left out")
+            f"{rmse(near)}; {int(far.sum())} more than {OTHER_OBJECT_PX:g} px off (another object) left out\n"
+            f"  by blur: under 1 px {rmse(sharp)}, 1-4 px {rmse((blur >= 1.0) & (blur < 4.0))}, 4 px and more "
+            f"{rmse(blur >= 4.0)}; by distance from the camera: under 5 m {rmse(dist < 5.0)}, 5-8 m "
+            f"{rmse((dist >= 5.0) & (dist < 8.0))}, 8 m and more {rmse(dist >= 8.0)}")
 
 
 def run_case(job: CaseJob) -> CaseResult:

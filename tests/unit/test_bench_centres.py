@@ -28,3 +28,18 @@ def test_centre_errors_measure_each_point_against_the_true_centre_within_the_fit
     assert max(err.values()) < 1e-3
     assert np.all(rows[:, 1] > 1.0)  # a 1/500 s shutter blurs a 20-30 m/s ball over several px
     assert np.all(np.diff(rows[:, 2]) > 0)  # frames from the contact, in order
+    cam = np.asarray(world.camera.center_mm, float)
+    dist_m = [np.linalg.norm(np.subtract(world.frame_truth(t_ns[i]).center_mm, cam)) / 1000.0 for i in inside]
+    assert np.allclose(rows[:, 3], dist_m, atol=1e-3) and np.all((rows[:, 3] > 0.5) & (rows[:, 3] < 15.0))
+
+
+def test_the_centre_summary_splits_by_blur_and_by_distance():
+    from bench.accuracy import CaseResult, centre_summary
+
+    rows = [[0.1, 0.5, 0.0, 3.0], [0.2, 2.0, 1.0, 6.0], [0.3, 5.0, 2.0, 9.0], [9.0, 2.0, 3.0, 6.0]]
+    case = CaseResult(seed=0, distance_from_camera_mm=6000.0, truth_mm=0.0, players=0,
+                      results={"ballistic": {"centres": rows}}, seconds=0.0)
+    text = centre_summary([case])
+    assert "under 1 px 0.100 px (1)" in text and "1-4 px 0.200 px (1)" in text and "4 px and more 0.300 px (1)" in text
+    assert "under 5 m 0.100 px (1)" in text and "5-8 m 0.200 px (1)" in text and "8 m and more 0.300 px (1)" in text
+    assert "1 more than" in text  # the 9 px point (another object) is left out of every group
