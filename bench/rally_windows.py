@@ -23,7 +23,7 @@ from pathlib import Path
 import numpy as np
 
 
-def _row(e: dict, cam, cfg, court, det, clip_dir: Path, run: Path) -> str:
+def _row(e: dict, cam, cfg, court, det, clip_dir: Path, run: Path, points_frames: float = 0.0) -> str:
     from appliance.analysis.calibration import load_calibration
     from appliance.analysis.cli_measure import index_exposures
     from appliance.analysis.measure import decode_clip, measure_track
@@ -59,13 +59,17 @@ def _row(e: dict, cam, cfg, court, det, clip_dir: Path, run: Path) -> str:
     obs = m.observations
     if obs is None:
         return f"#{e['id']} {cam.name}: {m.reason} (live {live_mm}), truth {truth_mm}"
-    errs, true_pts = [], []
+    errs, true_pts, near = [], [], []
+    period_ns = 1e9 / float(cam.fps)
     for frame, t, (u, v), r in zip(obs.frame, obs.t_ns, obs.uv, obs.radius_px):
         ft = world.frame_truth(int(t) - t0)
         if ft.center_mm is None:
             continue
         tu = world.camera.silhouette_center_px(np.array([ft.center_mm]), world.config.ball.radius_mm)[0]
         errs.append((u - tu[0], v - tu[1]))
+        if truth and abs(int(t) - truth[0].t_ns) <= points_frames * period_ns:
+            near.append(f"\n      {(int(t) - truth[0].t_ns) / period_ns:+6.2f} frames from the contact: error "
+                        f"({u - tu[0]:+.2f}, {v - tu[1]:+.2f}) px, radius {r:.2f} px (true {ft.radius_px or float('nan'):.2f})")
         true_pts.append(TrackPoint(int(frame), int(t), float(tu[0]), float(tu[1]), float(r), 0.9))
     oracle = measure_track(true_pts, cal, court, "ballistic")
     # its bounce nearest the measured one: on clean centres a later split (the ball leaving the
@@ -83,13 +87,16 @@ def _row(e: dict, cam, cfg, court, det, clip_dir: Path, run: Path) -> str:
     return (f"#{e['id']:<3d} {cam.name}  truth {mm(truth_mm)}  live {mm(live_mm)}  again {mm(b.distance_to_line_mm if b else None)} "
             f"{ci:14s} {sides:13s} true centres {mm(o_b.distance_to_line_mm if o_b else None)}  "
             f"centres: {len(er)} pts, RMS {np.sqrt((er ** 2).sum(1).mean()) if len(er) else float('nan'):.2f} px, "
-            f"mean ({er[:, 0].mean() if len(er) else float('nan'):+.2f}, {er[:, 1].mean() if len(er) else float('nan'):+.2f}) px")
+            f"mean ({er[:, 0].mean() if len(er) else float('nan'):+.2f}, {er[:, 1].mean() if len(er) else float('nan'):+.2f}) px"
+            + "".join(near))
 
 
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("run_dir", help="a daemon run's directory: courtside.toml, its recordings and out/events.jsonl")
     ap.add_argument("--ids", help="comma-separated trigger ids (default: every verdict)")
+    ap.add_argument("--points", type=float, default=0.0, metavar="FRAMES",
+                    help="also print each centre's error within this many frames of the true contact")
     a = ap.parse_args(argv)
     logging.disable(logging.WARNING)
     from appliance.analysis.detector import BallDetector
@@ -112,7 +119,7 @@ def main(argv: list[str] | None = None) -> int:
         for e in verdicts:
             if want is None or e["id"] in want:
                 for cam in cfg.cameras:
-                    print(_row(e, cam, cfg, court, det, Path(d), run), flush=True)
+                    print(_row(e, cam, cfg, court, det, Path(d), run, a.points), flush=True)
     return 0
 
 
