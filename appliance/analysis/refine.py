@@ -163,7 +163,8 @@ class SphereFitParams:
     # The fixed-radius fit has a second minimum about a blur length along the motion from the true
     # centre (towards the ball's lit side), and a start there (a detection pulled by the lit side)
     # falls into it. Near the contact, where the centres decide the call, the final fit is run
-    # again from second_start_px ahead and behind along the blur on the same pixels; one wins where it
+    # again from second_start_px along the blur on the same pixels (away from the lit side where the
+    # clip's light is known, else both ways: Refinement._second_start_signs); one wins where it
     # removes second_start_chi2 more noise variances and its residual is at most
     # second_start_rms_ratio × the track's median: a fit that explains its patch no better than
     # that (a line edge or a player the sphere cannot follow) is a poor judge of where the ball is.
@@ -981,9 +982,9 @@ class Refinement:
 
     def _second_starts(self, chosen: list[tuple[int, float, SphereFit, FitJob]], run: Callable,
                        contact_frame: int) -> list[tuple[int, float, SphereFit, FitJob]]:
-        """`chosen` with the fits near `contact_frame` replaced where a start second_start_px ahead
-        or behind along the blur, on the same pixels, explains them clearly better (SphereFitParams says
-        why). The shadow stays as chosen."""
+        """`chosen` with the fits near `contact_frame` replaced where a start second_start_px along
+        the blur (_second_start_signs says which way), on the same pixels, explains them clearly
+        better (SphereFitParams says why). The shadow stays as chosen."""
         p = self.params
         rms = [s.rms for _, _, s, _ in chosen if s.ok]
         if not rms:

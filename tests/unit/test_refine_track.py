@@ -328,8 +328,8 @@ def test_refining_again_chooses_the_shadow_around_the_fitted_contact() -> None:
 def test_a_start_behind_the_ball_finds_its_centre_from_the_second_starts() -> None:
     """The fixed-radius fit has a second minimum about a blur length behind the ball, towards its
     lit side; a detection pulled there stays there (accuracy bench seed 1109: three points before
-    the contact 2.6 px off, the call 11 mm off). Near the contact the final fit starts again ahead
-    and behind along the blur and keeps the start that explains the pixels clearly better. Noise-free
+    the contact 2.6 px off, the call 11 mm off). Near the contact the final fit starts again along
+    the blur, away from the lit side, and keeps the start that explains the pixels clearly better. Noise-free
     renders of that world, the points before the contact detected 2.5 px behind the ball."""
     from hw_mocks.presets import make_world
 
