@@ -84,6 +84,11 @@ class BallisticParams:
     # px RMS, 0.4-0.6 px near the contact): the fit's own robust scale is often half of that, and
     # with it ordinary near-contact errors (0.4-1 px) passed for outliers (dev seeds 2040-2159)
     contact_outlier_floor_px: float = 0.3
+    # judge those centres by refitting without each (bounce._deleted_t2) instead of the
+    # linearised studentized residual. For the fit that makes the call (measure's second pass):
+    # in the first pass a drop moves the flight, and with it the radius and blur the centres near
+    # the contact are fitted again with (held-out seed 1193 at 1/500 s: 1 -> 17 mm with it there).
+    contact_outlier_refit: bool = False
 
 
 @dataclass
@@ -547,7 +552,10 @@ def _contact_outlier(
     Near the contact one point has high leverage: the fit bends towards it and its raw residual
     looks small. Its studentized residual e'(I - H_ii)^-1 e / s^2 (H the hat matrix of the
     linearised fit, s a robust residual scale) measures how far it lies from what the others
-    predict without refitting once per point.
+    predict without refitting once per point. With `contact_outlier_refit` a point whose figure
+    exceeds half the threshold is judged again with the fit redone without it (_deleted_t2): where
+    few centres lie on one side a point's leverage comes near 1 and the linearisation no longer
+    holds.
     """
     if params.contact_outlier_t <= 0:
         return None
@@ -572,11 +580,38 @@ def _contact_outlier(
             continue
         try:
             t2 = float(e[j] @ np.linalg.solve(np.eye(2) - H[2 * j:2 * j + 2, 2 * j:2 * j + 2], e[j])) / scale ** 2
-        except np.linalg.LinAlgError:  # a point the fit passes through exactly: nothing to judge
-            continue
+        except np.linalg.LinAlgError:  # a point the fit passes through exactly
+            t2 = math.inf if params.contact_outlier_refit else -1.0
+        # the refit where the linearised figure is not clearly ordinary (it rarely is near the
+        # contact: a refit costs ~10 ms, and measure_track fits every bounce in the window)
+        if params.contact_outlier_refit and t2 > (0.5 * params.contact_outlier_t) ** 2:
+            try:
+                t2 = _deleted_t2(int(i), p, cam, uv, t_s, keep, params, wts, scale)
+            except np.linalg.LinAlgError:
+                continue
         if t2 > worst_t2:
             worst, worst_t2 = int(i), t2
     return worst
+
+
+def _deleted_t2(i: int, p: np.ndarray, cam: _Camera, uv: np.ndarray, t_s: np.ndarray, keep: np.ndarray,
+                params: BallisticParams, wts: np.ndarray, scale: float) -> float:
+    """Point i's squared deleted residual in units of its variance: the flight fitted without it
+    predicts where it should be, and the miss e is weighed against the centres' scale and the
+    prediction's own uncertainty, e'(scale²(I + J_i C J_i'))^-1 e (C = (J'J)^-1 of that fit). On a
+    linear fit it equals the studentized residual; on held-out seed 1193 at 1/4000 s (five
+    centres after the contact, the first 3 px off, 38 mm in the call) it is 6.0 where the
+    linearised one is 3.4."""
+    r_mm, kd = params.ball_radius_mm, params.drag_per_mm
+    without = keep.copy()
+    without[i] = False
+    q = _refine(p, cam, uv, t_s, without, params, wts).x
+    rest, one = np.flatnonzero(without), slice(i, i + 1)
+    J = central_jacobian(lambda z: _residuals(z, cam, uv[rest], t_s[rest], r_mm, kd, wts[rest]), q, FLIGHT_STEPS)
+    J_i = central_jacobian(lambda z: _residuals(z, cam, uv[one], t_s[one], r_mm, kd, wts[one]), q, FLIGHT_STEPS)
+    e = _residuals(q, cam, uv[one], t_s[one], r_mm, kd, wts[one])
+    V = scale ** 2 * (np.eye(2) + J_i @ inverse(J.T @ J) @ J_i.T)
+    return float(e @ np.linalg.solve(V, e))
 
 
 def _unphysical(p: np.ndarray, params: BallisticParams) -> str | None:

@@ -7,6 +7,7 @@ can fail on real footage ends in a NO_BOUNCE with a reason, or a typed error wit
 
 from __future__ import annotations
 
+import dataclasses
 import logging
 import time
 from dataclasses import dataclass, field
@@ -347,7 +348,9 @@ def measure_detections(
             again = work.again(radii, blurs, pool=pool, contact_frame=m.bounce.frame)
             timings["refine"] += (time.perf_counter() - t1) * 1e3
             first_fit_ms = timings.get("fit", 0.0)
-            m2 = measure_track(again.points, calibration, court, method, params, timings)
+            # the call's fit: its centres near the contact judged by refitting without each
+            m2 = measure_track(again.points, calibration, court, method,
+                               dataclasses.replace(prm, contact_outlier_refit=True), timings)
             timings["fit"] = timings.get("fit", 0.0) + first_fit_ms
             if m2.bounce is not None:
                 return m2

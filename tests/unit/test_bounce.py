@@ -242,3 +242,26 @@ def test_the_fitted_flight_gives_the_balls_travel_over_each_exposure(cal):
         assert np.all(err < 0.02 * np.linalg.norm(want[far], axis=1) + 0.05), err.max()
     # an exposure spanning the contact has a bent streak: no straight travel for it
     assert np.isnan(flight_blur_px(fit, cal, [fit.t_ns + 200_000], [exp_s], BALL_R)).all()
+
+
+def test_a_stray_centre_that_decides_the_contact_is_found_by_refitting_without_it():
+    """Held-out seed 1193 at 1/4000 s: the ball leaves the view five frames after the contact and
+    the first of those five centres is 3 px off (the centres measure gave the call's fit, stored
+    with its calibration). Its leverage is near 1, so the linearised studentized residual calls it
+    ordinary (t 3.4) and the call is 38 mm off; refitting without it (t 6.0) drops it, and the call comes within 14 mm."""
+    import json
+    from pathlib import Path
+
+    from appliance.analysis.calibration import calibration_from_json
+
+    doc = json.loads((Path(__file__).parent / "data" / "seed1193_4000_centres.json").read_text())
+    obs = Observations(np.array(doc["frame"]), np.array(doc["t_ns"], np.int64), np.array(doc["uv"], float),
+                       np.array(doc["radius_px"], float), None if doc["weight"] is None else np.array(doc["weight"], float))
+    cal = calibration_from_json(doc["calibration"])
+    prm = BallisticParams(ball_radius_mm=doc["ball_radius_mm"])
+    truth = doc["truth_distance_to_line_mm"]
+    stray = int(obs.frame[np.flatnonzero(obs.t_ns > doc["truth_t_ns"])[0]])  # the first centre after the contact
+    linear = fit_bounce(obs, cal, prm)
+    refit = fit_bounce(obs, cal, dataclasses.replace(prm, contact_outlier_refit=True))
+    assert stray not in linear.outliers and abs(linear.distance_to_line_mm - truth) > 30.0
+    assert stray in refit.outliers and abs(refit.distance_to_line_mm - truth) < 20.0
