@@ -486,9 +486,6 @@ def test_ten_rallies_pressed_on_the_button_are_all_called_right(tmp_path: Path, 
         if not ok_call or abs(d - truth.distance_to_line_mm) > TOLERANCE_MM:
             problems.append(f"#{v['id']}: {v['verdict']} {d:+.1f} mm [{lo:+.1f}, {hi:+.1f}] by {by}; "
                             f"truth {want} {truth.distance_to_line_mm:+.1f} mm at x={truth.x_mm:.0f} seen by {truth.seen_by} ({per_cam})")
-    print("\n".join(rows))
-    print("the mock sensors ran up to " + ", ".join(f"{c['extra'].get('render_late_max_ms')} ms ({c['name']})"
-                                                    for c in st["cameras"]) + " behind a real sensor's clock")
     # No frame dropped by capture, none by the recorders (reported with the accuracy, last: either
     # must not hide the other).
     dropped = [f"camera {c['name']}: {c['frames_dropped']} frames dropped by capture (longest wait between two "
@@ -555,6 +552,10 @@ def test_ten_rallies_pressed_on_the_button_are_all_called_right(tmp_path: Path, 
     assert len(listed) == len(verdicts)
     for line, e in zip(listed, by_kind["verdict"]):
         assert f"  {verdict_line(e['id'], e)}  [" in line and "footage" in line and "(" not in line.rsplit("]", 1)[1], line
+    # printed here, after the checks that read capsys (pytest -rP shows it): each shot's error
+    print("\n".join(rows))
+    print("the mock sensors ran up to " + ", ".join(f"{c['extra'].get('render_late_max_ms')} ms ({c['name']})"
+                                                    for c in st["cameras"]) + " behind a real sensor's clock")
     assert not dropped, "\n".join(dropped)
     # Last, so that a measurement that is not accurate enough yet does not hide the checks above.
     accuracy_shortfall(problems)
