@@ -28,19 +28,22 @@ from hw_mocks.render_process import prestart, raise_priority
 SEED = 2  # a rally whose first shots are all seen by camera a, b or both (see sim.ball_seen)
 PRESS_AFTER_S = 0.25
 STARTUP_S = 5.0  # the daemon streams within this of the world's time 0; shots after it are used
-# The mock cameras' image. Paper 001's set-up is 720p, but two mock cameras at 1280x720 with their
-# recorders and the analysis do not keep up in real time on the shared 2-core machine (tried: ~900
-# frames dropped by capture, ~1800 by each recorder queue, in one ten-rally run; on 2026-12-24,
-# after the mock sensors' sensor-clock ring, one run passed and one fell behind), so 640x360.
-# COURTSIDE_E2E_SIZE=1280x720 runs the rig at paper 001's size on a machine that keeps up.
-SIM_SIZE = tuple(int(x) for x in os.environ.get("COURTSIDE_E2E_SIZE", "640x360").lower().split("x"))
+# The mock cameras' image. Paper 001's set-up is 720p; 960x540 keeps real time on the shared 2-core
+# machine with room to spare: on 2026-12-24 (AMD EPYC, a slow evening) a ten-rally run used 0.90
+# cores on average at 960x540, 0.79 at 640x360 and 1.08 at 1280x720 (the mock sensors then up to
+# 100 ms behind a real sensor's clock, 14-24 ms at 960x540), and at 960x540 it passed, no frame
+# dropped, with a busy loop taking one of the two cores. 640x360 (the size until then) holds too
+# few pixels on a ball for the issue's 10 mm: on the two-camera bench (bench.accuracy_pair) the
+# joint call is within 10 mm on 98.4 % of the shots there, 99.5 % at 960x540 (mean 2.40 -> 1.35
+# mm). COURTSIDE_E2E_SIZE=WxH runs the rig at another size (1280x720: paper 001's).
+SIM_SIZE = tuple(int(x) for x in os.environ.get("COURTSIDE_E2E_SIZE", "960x540").lower().split("x"))
 
-# The measurement is not yet accurate enough at 640x360 (half paper 001's 720p, where a pixel is twice
-# the millimetres) to hold the issue's 10 mm on every shot. The tests keep the 10 mm bound exact and
-# report a miss as an expected failure with the figures, after every functional check has passed;
-# once the measurement holds the bound they simply pass.
-ACCURACY_GAP = ("known shortfall: the measurement at the mock cameras' 640x360 does not yet hold every "
-                "call within 10 mm of the truth (issue 7's closing note)")
+# The measurement holds the issue's 10 mm on 99.5 % of the two-camera bench's shots at 960x540, so
+# a ten-rally run still has about one chance in twenty of one call beyond it. The tests keep the
+# 10 mm bound exact and report a miss as an expected failure with the figures, after every
+# functional check has passed; when every call is within it they simply pass.
+ACCURACY_GAP = (f"known shortfall: the measurement at the mock cameras' {SIM_SIZE[0]}x{SIM_SIZE[1]} does not hold every "
+                "call within 10 mm of the truth on every run (issue 7's closing note)")
 
 
 def accuracy_shortfall(problems: list[str]) -> None:
