@@ -468,6 +468,7 @@ def test_ten_rallies_pressed_on_the_button_are_all_called_right(tmp_path: Path, 
     assert [t["source"] for t in triggers] == ["button"] * RALLIES
     court = rig.cfg.court
     problems = []
+    wrong = []  # wrong calls: a failure whatever the accuracy (none in 378 shots of the two-camera bench)
     rows = []  # every shot, printed (pytest -rP shows it) so a run reports its errors per shot
     for truth, v in zip(truths, sorted(verdicts, key=lambda v: v["id"])):
         d = v.get("distance_to_line_mm")
@@ -483,6 +484,9 @@ def test_ten_rallies_pressed_on_the_button_are_all_called_right(tmp_path: Path, 
         by = "+".join(v["called_by"]) + " joint" if v.get("joint") else v["camera"]
         rows.append(f"#{v['id']}: {v['verdict']} {d:+.1f} mm by {by}, truth {want} {truth.distance_to_line_mm:+.1f} mm "
                     f"at x={truth.x_mm:.0f}: error {d - truth.distance_to_line_mm:+.1f} mm ({per_cam})")
+        if v["verdict"] not in (want, TOO_CLOSE):  # IN called OUT or OUT called IN: never an accuracy shortfall
+            wrong.append(f"#{v['id']}: {v['verdict']} {d:+.1f} mm [{lo:+.1f}, {hi:+.1f}] by {by}; truth {want} "
+                         f"{truth.distance_to_line_mm:+.1f} mm at x={truth.x_mm:.0f} ({per_cam})")
         if not ok_call or abs(d - truth.distance_to_line_mm) > TOLERANCE_MM:
             problems.append(f"#{v['id']}: {v['verdict']} {d:+.1f} mm [{lo:+.1f}, {hi:+.1f}] by {by}; "
                             f"truth {want} {truth.distance_to_line_mm:+.1f} mm at x={truth.x_mm:.0f} seen by {truth.seen_by} ({per_cam})")
@@ -557,5 +561,6 @@ def test_ten_rallies_pressed_on_the_button_are_all_called_right(tmp_path: Path, 
     print("the mock sensors ran up to " + ", ".join(f"{c['extra'].get('render_late_max_ms')} ms ({c['name']})"
                                                     for c in st["cameras"]) + " behind a real sensor's clock")
     assert not dropped, "\n".join(dropped)
+    assert not wrong, "wrong calls:\n" + "\n".join(wrong)
     # Last, so that a measurement that is not accurate enough yet does not hide the checks above.
     accuracy_shortfall(problems)
