@@ -168,3 +168,43 @@ def test_larger_balls_count_less_than_small_ones():
 
     assert centre_sigma_px(3.0, True) < centre_sigma_px(6.0, True) < centre_sigma_px(9.0, True)
     assert centre_sigma_px(3.0, True) < centre_sigma_px(3.0, None) < centre_sigma_px(3.0, False)
+
+
+def test_the_call_does_not_depend_on_where_the_frame_clock_started(cal):
+    """The daemon measures on the sensor clock (~1e13 ns after boot), `courtside measure` on a
+    clip's own times (from 0) moved there afterwards: the same frames must give the same call to
+    the last digit. Absolute times turned into seconds before their differences carry float
+    rounding (1e-12 s) that the sphere fits' accept/reject decisions amplify: a redo of a daemon's
+    window once came out 1.6 mm away from the call."""
+    import cv2
+
+    from synth_bounce import H, W, centres, silhouette_px, true_camera
+
+    shot = _shot(30.0)
+    cam = true_camera()
+    t_s = (np.arange(-14, 14) + 0.37) / 50.0
+    rng = np.random.default_rng(5)
+    frames, dets = [], []
+    for k, t in enumerate(t_s):  # a blurred ball: its image swept over the 2 ms exposure
+        acc = np.zeros((H, W), np.float32)
+        for s in np.linspace(-0.001, 0.001, 9):
+            (u, v), = silhouette_px(cam, centres(shot, np.array([t + s])))
+            r = cam.K[0, 0] * BALL_R / np.linalg.norm(centres(shot, np.array([t + s]))[0] @ cam.R.T + cam.tvec)
+            img = np.zeros((H, W), np.uint8)
+            cv2.circle(img, (int(round(u * 16)), int(round(v * 16))), int(round(r * 16)), 170, -1, cv2.LINE_AA, shift=4)
+            acc += img.astype(np.float32) / 9.0
+        frames.append(np.clip(60.0 + acc + rng.normal(0.0, 2.0, (H, W)), 0, 255).astype(np.uint8))
+        (u, v), = silhouette_px(cam, centres(shot, np.array([t])))
+        dets.append([Detection(k, float(u) + rng.normal(0, 0.3), float(v) + rng.normal(0, 0.3), float(r), 0.9)])
+
+    class Given:
+        def detect(self, f):
+            return dets
+
+    t_ns = [5_000_000_000 + int(round(t * 1e9)) for t in t_s]
+    calls = []
+    for origin_ns in (0, 16_198_174_073_927 - 5_000_000_000, -4_000_000_000):
+        m = measure_frames(frames, [t + origin_ns for t in t_ns], cal, COURT, "ballistic", detector=Given(), exposure_us=2000.0)
+        assert m.bounce is not None and m.timings_ms.get("refine", 0) > 0  # refined: the fits ran
+        calls.append((m.bounce.distance_to_line_mm, m.bounce.t_ns - origin_ns, tuple(m.bounce.ci95_mm)))
+    assert calls[1] == calls[0] and calls[2] == calls[0]
