@@ -1,8 +1,8 @@
 """Two cameras on one line: each camera's own call, their average, and one flight fitted to both.
 
 The daemon's set-up of the demo and the end-to-end tests: the `rally` preset's two cameras, one at
-each end of the stretch (viewpoints a and b), 640x360 at 50 fps by default (the demo's size; the
-end-to-end rig's is 960x540: --size 960x540), each calibrated as an
+each end of the stretch (viewpoints a and b), 640x360 at 50 fps by default (the demo's and the
+end-to-end rig's size until 2026-12-24; both run 960x540 since: --size 960x540), each calibrated as an
 installer does it (court marks and board corners clicked with 0.5 px noise, intrinsics from a lab
 board; bench.accuracy.calibrate_case) and independently of the other. For every shot of a rally
 that bounces within 40 cm of the line, each camera's frames around the bounce (at its own random
@@ -136,7 +136,7 @@ def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--rallies", type=int, default=20, help="rally seeds (12 shots each)")
     ap.add_argument("--seed", type=int, default=100, help="first rally seed (3-22 served while the joint fit was built)")
-    ap.add_argument("--size", default="640x360", help="camera size WxH (the demo's is 640x360, the e2e rig's 960x540)")
+    ap.add_argument("--size", default="640x360", help="camera size WxH (the demo's and the e2e rig's is 960x540)")
     ap.add_argument("--workers", type=int, default=2)
     ap.add_argument("--no-doc", action="store_true", help="do not update docs/benchmarks.md")
     ap.add_argument("--crf", type=int, default=None, help="encode at this x264 CRF instead of the recorder's default")

@@ -131,7 +131,7 @@ def main() -> None:
     for preset, options, label in (
         ("begira", None, "paper 001's set-up (begira preset, H.264 half the time)"),
         ("rally", {"camera": "b", "width": 640, "height": 360},
-         "the demo's and e2e's mock camera b (rally preset, 640x360: 1.5-3 px balls)"),
+         "mock camera b at 640x360, the demo's and e2e rig's size until 2026-12-24 (rally preset: 1.5-3 px balls)"),
         ("begira", SHORT_SHUTTER, "paper 001's set-up at 1/4000 s in bright light (the goal's unblurred frames)"),
         ("begira", HIGH_GAIN, "paper 001's set-up at 1/4000 s in its own light, 24 dB (a dim court, a fast shutter)"),
         (None, None, "wide random scenes (training distribution, harder: small far balls, high gain)"),

@@ -5,7 +5,7 @@ method's own bias, the baseline of the same run).
 Begira scenes (720p, paper 001's set-up, a player in every other one), calibrated from court marks
 with 0.5 px clicks as the accuracy bench does; 5 frames over 3.5 s around the bounce, rendered as
 calibrated and after the mount tipped about the camera's x axis. Then the rally's two mock cameras
-at 640x360, as the e2e rig and the demo calibrate them.
+at 640x360, as the e2e rig and the demo calibrated them until 2026-12-24 (960x540 since).
 """
 
 from __future__ import annotations

@@ -23,7 +23,7 @@ def _ms_per_frame(world, times_ns: list[int]) -> float:
 
 def _two_cameras_fps(sensor_process: bool, seconds: float = 4.0) -> float:
     """Frames/s two MockCameras give together, each read as fast as it goes by its own thread of
-    one process (the daemon's capture threads), on the ten-rally test's 640x360 rally worlds."""
+    one process (the daemon's capture threads), on 640x360 rally worlds (the ten-rally test's size until 2026-12-24; 960x540 since)."""
     import functools
     import threading
 
