@@ -701,6 +701,17 @@ def fit_patch(job: FitJob) -> SphereFit:
     return SphereFit(float(u), float(v), float(r), float(b0), float(b1), rms, explained, ok)
 
 
+def _seconds_from_first(points: Sequence["TrackPoint"]) -> np.ndarray:
+    """The points' times in seconds from the first one's, the difference taken in integer ns:
+    absolute sensor-clock times (~1e13 ns) in seconds carry float rounding that the fits amplify,
+    and the same window then measured differently on another clock origin (the daemon's sensor
+    clock against a clip's own times)."""
+    if not points:
+        return np.zeros(0)
+    t0 = points[0].t_ns
+    return np.array([q.t_ns - t0 for q in points], float) * 1e-9
+
+
 def _end_velocity(points: Sequence["TrackPoint"], k: int, chord: np.ndarray) -> tuple[np.ndarray, bool]:
     """The image velocity at a track's first or last point k, and whether the motion changes there.
     The chord to the next point is the velocity half a step inwards: on a curved path (gravity,
@@ -711,9 +722,7 @@ def _end_velocity(points: Sequence["TrackPoint"], k: int, chord: np.ndarray) -> 
     side = [k, k + 1, k + 2] if k == 0 else [k, k - 1, k - 2]
     if min(side) < 0 or max(side) >= len(points):
         return chord, False
-    # times from the end point, in integer ns first: the sensor clock's absolute times (~1e13 ns)
-    # in seconds would carry float rounding that makes the result depend on where the clock started
-    t = np.array([points[j].t_ns - points[k].t_ns for j in side], float) * 1e-9
+    t = _seconds_from_first([points[j] for j in side])
     if not (np.all(np.diff(t) > 0) or np.all(np.diff(t) < 0)):
         return chord, False
     uv = np.array([[points[j].u, points[j].v] for j in side], float)
@@ -883,7 +892,7 @@ def refinement(
         light = estimate_light(frames, [(pts[k].frame, f, g) for k, f, g in zip(sel, first, geoms) if f is not None], p,
                                run=run, up=up_camera)
     ok = np.array([f is not None and f.ok for f in first], bool)
-    t_s = np.array([pts[k].t_ns - pts[sel[0]].t_ns for k in sel], float) * 1e-9 if sel else np.zeros(0)  # from the first: see _end_velocity
+    t_s = _seconds_from_first([pts[k] for k in sel])
     r_first = np.array([f.radius_px if f is not None else np.nan for f in first], float)
     radius = _smooth_radius(t_s, r_first, ok)  # NaN for a point without its own fit when too few fits to smooth
     if radius_px:
@@ -1080,7 +1089,7 @@ def bounce_frame(track: "Track") -> int:
         return int(jumps[-1])
     if len(pts) < 3:
         return int(pts[len(pts) // 2].frame) if pts else 0
-    t = np.array([q.t_ns - pts[0].t_ns for q in pts], float) * 1e-9  # from the first: see _end_velocity
+    t = _seconds_from_first(pts)
     uv = np.array([[q.u, q.v] for q in pts], float)
     vel = np.diff(uv, axis=0) / np.diff(t)[:, None]
     change = np.linalg.norm(np.diff(vel, axis=0), axis=1)  # at points 1..n-2
