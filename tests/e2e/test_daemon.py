@@ -484,12 +484,12 @@ def test_ten_rallies_pressed_on_the_button_are_all_called_right(tmp_path: Path, 
         by = "+".join(v["called_by"]) + " joint" if v.get("joint") else v["camera"]
         rows.append(f"#{v['id']}: {v['verdict']} {d:+.1f} mm by {by}, truth {want} {truth.distance_to_line_mm:+.1f} mm "
                     f"at x={truth.x_mm:.0f}: error {d - truth.distance_to_line_mm:+.1f} mm ({per_cam})")
+        shot = (f"#{v['id']}: {v['verdict']} {d:+.1f} mm [{lo:+.1f}, {hi:+.1f}] by {by}; truth {want} "
+                f"{truth.distance_to_line_mm:+.1f} mm at x={truth.x_mm:.0f} seen by {truth.seen_by} ({per_cam})")
         if v["verdict"] not in (want, TOO_CLOSE):  # IN called OUT or OUT called IN: never an accuracy shortfall
-            wrong.append(f"#{v['id']}: {v['verdict']} {d:+.1f} mm [{lo:+.1f}, {hi:+.1f}] by {by}; truth {want} "
-                         f"{truth.distance_to_line_mm:+.1f} mm at x={truth.x_mm:.0f} ({per_cam})")
+            wrong.append(shot)
         if not ok_call or abs(d - truth.distance_to_line_mm) > TOLERANCE_MM:
-            problems.append(f"#{v['id']}: {v['verdict']} {d:+.1f} mm [{lo:+.1f}, {hi:+.1f}] by {by}; "
-                            f"truth {want} {truth.distance_to_line_mm:+.1f} mm at x={truth.x_mm:.0f} seen by {truth.seen_by} ({per_cam})")
+            problems.append(shot)
     # No frame dropped by capture, none by the recorders (reported with the accuracy, last: either
     # must not hide the other).
     dropped = [f"camera {c['name']}: {c['frames_dropped']} frames dropped by capture (longest wait between two "
