@@ -25,7 +25,10 @@ bench-accuracy: setup
 # Training only: torch (CPU) from local disk; not part of make test.
 model: setup
 	@$(VENV)/bin/pip install -q -e '.[train]'
-	@$(PY) -m training.train_detector --out appliance/analysis/models/ball_detector.onnx
+	@mkdir -p build
+	@$(PY) -m training.train_detector --out build/ball_detector_stage1.onnx
+	@$(PY) -m training.train_detector --init build/ball_detector_stage1.onnx --clips 240 --short-clips 240 \
+		--minutes 20 --lr 5e-4 --out appliance/analysis/models/ball_detector.onnx
 
 clean:
 	rm -rf $(VENV) build *.egg-info .pytest_cache

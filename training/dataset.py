@@ -38,8 +38,21 @@ class Clip:
     K: np.ndarray | None = None  # the camera's intrinsic matrix (as a calibration would give it)
 
 
-def random_scene(seed: int, width: int = 1280, height: int = 720) -> tuple[SceneConfig, float]:
-    """A random scene and the time (s) of its bounce."""
+SHORT_EXPOSURES_US = (100.0, 250.0, 250.0, 500.0)  # frozen balls: the fine-tune's (short-shutter) scenes
+
+
+def short_shutter_options(seed: int) -> dict[str, object]:
+    """A preset scene's shutter (0.1-0.5 ms) and gain (0-12 dB) for the fine-tune, with the light
+    raised so that the court is as grey as the preset's own 2 ms at 6 dB (45-60 DN)."""
+    rng = np.random.default_rng([seed, 0x5407])
+    exposure_us = float(rng.choice(SHORT_EXPOSURES_US))
+    gain_db = float(rng.uniform(0.0, 12.0))
+    lighting = float(rng.uniform(45.0, 60.0)) * 2000.0 / exposure_us * 10 ** ((6.0 - gain_db) / 20)
+    return {"exposure_us": exposure_us, "gain_db": gain_db, "lighting": lighting}
+
+
+def random_scene(seed: int, width: int = 1280, height: int = 720, short_shutter: bool = False) -> tuple[SceneConfig, float]:
+    """A random scene and the time (s) of its bounce (`short_shutter`: 0.1-0.5 ms exposures, 0-12 dB)."""
     rng = np.random.default_rng([seed, 0xBA11])
     cam_h = rng.uniform(2000, 4200)
     cam_x = -rng.uniform(1500, 4500)
@@ -63,8 +76,8 @@ def random_scene(seed: int, width: int = 1280, height: int = 720) -> tuple[Scene
                                   speed_mm_s=rng.uniform(500, 4000), height_mm=rng.uniform(1550, 1950),
                                   shirt_albedo=rng.uniform(0.1, 0.95), trousers_albedo=rng.uniform(0.05, 0.9),
                                   phase_s=rng.uniform(0, 5)))
-    exposure_us = float(rng.choice([500, 1000, 2000, 2000, 4000, 8000]))
-    gain_db = float(rng.uniform(0, 18))
+    exposure_us = float(rng.choice(SHORT_EXPOSURES_US if short_shutter else [500, 1000, 2000, 2000, 4000, 8000]))
+    gain_db = float(rng.uniform(0, 12 if short_shutter else 18))
     court_albedo = float(rng.uniform(0.15, 0.5))
     # Court grey level 45..140 DN whatever the exposure and gain: the camera is set up by a person.
     lighting = float(rng.uniform(45, 140)) / (court_albedo * exposure_us / 1000.0 * 10 ** (gain_db / 20))
@@ -128,13 +141,14 @@ def h264_roundtrip(frames: list[np.ndarray], crf: int = 18, preset: str = "veryf
 
 def render_clip(seed: int, n_frames: int = 12, h264_share: float = 0.5, width: int = 1280, height: int = 720,
                 preset: str | None = None, encoder: dict[str, str] | None = None,
-                world_options: dict[str, object] | None = None) -> Clip:
+                world_options: dict[str, object] | None = None, short_shutter: bool = False) -> Clip:
     """A clip of a random scene, or of the product's own `preset` world ("begira", "rally").
     `encoder`: libx264 options for the H.264 round trip (default: a random rough setting);
-    `world_options`: make_world keywords for a preset (camera, width, height, …)."""
+    `world_options`: make_world keywords for a preset (camera, width, height, …);
+    `short_shutter`: a random scene at 0.1-0.5 ms (a preset's short shutter goes in world_options)."""
     rng = np.random.default_rng([seed, 0xC11B])
     if preset is None:
-        cfg, t_c = random_scene(seed, width, height)
+        cfg, t_c = random_scene(seed, width, height, short_shutter=short_shutter)
         world = CourtWorld(cfg)
     else:
         from hw_mocks.presets import make_world

@@ -4,7 +4,12 @@
 
 Reproducible data: scene seeds 0..clips-1 for training (evaluation uses seeds from 1_000_000 up),
 torch seeded, CPU only. The training length is a time budget (--minutes; the machine is shared), so
-the number of steps, and the weights, depend on the CPU's speed. Defaults = the shipped model (v5). CenterNet-style loss: focal loss on the centre heatmap, L1 on the cell offset.
+the number of steps, and the weights, depend on the CPU's speed. CenterNet-style loss: focal loss
+on the centre heatmap, L1 on the cell offset.
+
+A second stage fine-tunes a trained model (--init) on fresh renders where half the scenes are shot
+at 0.1-0.5 ms (--short-clips): balls frozen by a short shutter, whose centres the first stage's
+0.5-8 ms exposures rarely show (`make model` runs both stages; see the model card).
 """
 
 from __future__ import annotations
@@ -19,7 +24,7 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 
-from training.dataset import clip_samples, render_clip
+from training.dataset import clip_samples, render_clip, short_shutter_options
 from training.model import CROP, STRIDE, BallNet
 
 
@@ -35,21 +40,31 @@ SCENE_CYCLE: tuple[tuple[str | None, dict[str, object] | None], ...] = (
 )
 
 
-def build_dataset(n_clips: int, seed0: int = 0, cache: str | None = None, n_frames: int = 12) -> dict[str, np.ndarray]:
+# The fine-tune's own scenes start here: new seeds, begira's still below the accuracy bench's 1000.
+SHORT_SEED0 = 500
+
+
+def build_dataset(n_clips: int, seed0: int = 0, cache: str | None = None, n_frames: int = 12,
+                  n_short: int = 0) -> dict[str, np.ndarray]:
+    """Crops of n_clips scenes of SCENE_CYCLE (seeds seed0..), then of n_short short-shutter scenes
+    of the same cycle (seeds SHORT_SEED0..)."""
     if cache and os.path.isfile(cache):
         with np.load(cache) as z:
             return {k: z[k] for k in z.files}
     rng = np.random.default_rng(seed0)
     parts: dict[str, list[np.ndarray]] = {"x": [], "heat": [], "off": [], "mask": []}
     t0 = time.perf_counter()
-    for k in range(n_clips):
+    jobs = [(seed0 + k, k, False) for k in range(n_clips)] + [(SHORT_SEED0 + k, k, True) for k in range(n_short)]
+    for done, (seed, k, short) in enumerate(jobs):
         preset, options = SCENE_CYCLE[k % len(SCENE_CYCLE)]
-        clip = render_clip(seed0 + k, n_frames=n_frames, preset=preset, world_options=options)
+        if short and preset is not None:
+            options = {**(options or {}), **short_shutter_options(seed)}
+        clip = render_clip(seed, n_frames=n_frames, preset=preset, world_options=options, short_shutter=short)
         x, heat, off, mask = clip_samples(clip, rng, jitter_pos=3)
         for name, a in zip(("x", "heat", "off", "mask"), (x, heat, off, mask)):
             parts[name].append(a)
-        if (k + 1) % 50 == 0:
-            print(f"rendered {k + 1}/{n_clips} clips in {time.perf_counter() - t0:.0f} s", file=sys.stderr)
+        if (done + 1) % 50 == 0:
+            print(f"rendered {done + 1}/{len(jobs)} clips in {time.perf_counter() - t0:.0f} s", file=sys.stderr)
     data = {k: np.concatenate(v) for k, v in parts.items()}
     if cache:
         np.savez_compressed(cache, **data)
@@ -98,10 +113,37 @@ def augment(x: torch.Tensor, heat: torch.Tensor, off: torch.Tensor, mask: torch.
     return x, heat, off, mask
 
 
-def train(data: dict[str, np.ndarray], minutes: float, seed: int = 0, width: int = 24) -> BallNet:
+def load_onnx(path: str, width: int = 24) -> BallNet:
+    """A BallNet with the weights of an exported model. The export folded each batch norm into its
+    convolution, so the norms come back as identities carrying the folded bias; fine-tuning keeps
+    them frozen (train() puts them in eval mode)."""
+    import onnx
+    from onnx import numpy_helper
+
+    model = BallNet(width)
+    inits = {i.name: numpy_helper.to_array(i).copy() for i in onnx.load(path).graph.initializer}
+    folded = [a for n, a in inits.items() if not n.startswith("head.")]  # in graph order: weight, bias per block
+    blocks = list(model.body)
+    if len(folded) != 2 * len(blocks):
+        raise ValueError(f"{path}: {len(folded)} folded tensors, expected {2 * len(blocks)} (not a BallNet({width}) export)")
+    with torch.no_grad():
+        for b, (w, bias) in zip(blocks, zip(folded[0::2], folded[1::2])):
+            conv, bn = b[0], b[1]
+            conv.weight.copy_(torch.from_numpy(w))
+            bn.weight.fill_(1.0)
+            bn.bias.copy_(torch.from_numpy(bias))
+            bn.running_mean.zero_()
+            bn.running_var.fill_(1.0 - bn.eps)
+        model.head.weight.copy_(torch.from_numpy(inits["head.weight"]))
+        model.head.bias.copy_(torch.from_numpy(inits["head.bias"]))
+    return model
+
+
+def train(data: dict[str, np.ndarray], minutes: float, seed: int = 0, width: int = 24,
+          init: BallNet | None = None, peak_lr: float = 3e-3) -> BallNet:
     torch.manual_seed(seed)
     g = torch.Generator().manual_seed(seed)
-    model = BallNet(width)
+    model = init if init is not None else BallNet(width)
     X = torch.from_numpy(data["x"]).float()
     H = torch.from_numpy(data["heat"])
     O = torch.from_numpy(data["off"])
@@ -114,6 +156,10 @@ def train(data: dict[str, np.ndarray], minutes: float, seed: int = 0, width: int
     deadline = start + budget
     step = 0
     model.train()
+    if init is not None:  # the folded norms stay identities (load_onnx)
+        for m in model.modules():
+            if isinstance(m, torch.nn.BatchNorm2d):
+                m.eval()
     while time.perf_counter() < deadline:
         perm = torch.randperm(n, generator=g)
         for s in range(0, n - batch + 1, batch):
@@ -128,7 +174,7 @@ def train(data: dict[str, np.ndarray], minutes: float, seed: int = 0, width: int
             opt.step()
             # Schedule by the clock (the machine is shared): warm-up, then cosine to zero at the deadline.
             frac = min(1.0, (time.perf_counter() - start) / budget)
-            lr = 3e-3 * min(1.0, frac / 0.05) * 0.5 * (1.0 + np.cos(np.pi * frac))
+            lr = peak_lr * min(1.0, frac / 0.05) * 0.5 * (1.0 + np.cos(np.pi * frac))
             for group in opt.param_groups:
                 group["lr"] = lr
             step += 1
@@ -158,15 +204,19 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--frames", type=int, default=24, help="consecutive frames rendered per scene")
     ap.add_argument("--cache", default=None, help="npz file to keep the rendered samples in")
     ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--init", default=None, help="fine-tune this exported model instead of training from scratch")
+    ap.add_argument("--short-clips", type=int, default=0, help="extra scenes shot at 0.1-0.5 ms (seeds from 500)")
+    ap.add_argument("--lr", type=float, default=3e-3, help="peak learning rate")
     args = ap.parse_args(argv)
     torch.set_num_threads(args.threads)
     t0 = time.perf_counter()
-    data = build_dataset(args.clips, 0, args.cache, args.frames)
+    data = build_dataset(args.clips, 0, args.cache, args.frames, n_short=args.short_clips)
     n_pos = int(data["mask"].sum())
     print(f"{len(data['x'])} crops, {n_pos} with a ball, {time.perf_counter() - t0:.0f} s", file=sys.stderr)
-    model = train(data, args.minutes, args.seed)
+    model = train(data, args.minutes, args.seed, init=load_onnx(args.init) if args.init else None, peak_lr=args.lr)
     export(model, args.out)
-    info = {"crops": int(len(data["x"])), "balls": n_pos, "clips": args.clips, "frames": args.frames, "minutes": args.minutes,
+    info = {"crops": int(len(data["x"])), "balls": n_pos, "clips": args.clips, "frames": args.frames, "minutes": args.minutes, "short_clips": args.short_clips,
+            "init": args.init, "lr": args.lr,
             "seconds_total": round(time.perf_counter() - t0)}
     print(json.dumps(info))
     return 0
