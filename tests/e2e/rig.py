@@ -34,13 +34,16 @@ STARTUP_S = 5.0  # the daemon streams within this of the world's time 0; shots a
 # 100 ms behind a real sensor's clock, 14-24 ms at 960x540), and at 960x540 it passed, no frame
 # dropped, with a busy loop taking one of the two cores. 640x360 (the size until then) holds too
 # few pixels on a ball for the issue's 10 mm: on the two-camera bench (bench.accuracy_pair) the
-# joint call is within 10 mm on 98.4 % of the shots there, 99.5-100 % at 960x540 (mean 2.40 -> 1.30
-# mm; the float noise moves one shot across). COURTSIDE_E2E_SIZE=WxH runs the rig at another size
+# joint call is within 10 mm on 98.4 % of the shots there (99.5 % with detector v7), at 960x540 on
+# 99.5-100 % (all 190 with v7, mean 1.19 mm). COURTSIDE_E2E_SIZE=WxH runs the rig at another size
 # (1280x720: paper 001's).
 SIM_SIZE = tuple(int(x) for x in os.environ.get("COURTSIDE_E2E_SIZE", "960x540").lower().split("x"))
 
 # The measurement holds the issue's 10 mm on 99.5-100 % of the two-camera bench's shots at 960x540,
-# so a ten-rally run may still now and then have one call beyond it. The tests keep the
+# but a shot's error moves from run to run with the frames' phase against the flight and the
+# encoder's: shot 7 of the ten rallies was 1.6-2.1 mm off in five runs with detector v7 and
+# 10.0 mm in a sixth (a fresh-clone CI run), so a ten-rally run may now and then have one call
+# beyond it. The tests keep the
 # 10 mm bound exact and report a miss as an expected failure with the figures, after every
 # functional check has passed; when every call is within it they simply pass.
 ACCURACY_GAP = (f"known shortfall: the measurement at the mock cameras' {SIM_SIZE[0]}x{SIM_SIZE[1]} does not hold every "
