@@ -468,7 +468,7 @@ def test_ten_rallies_pressed_on_the_button_are_all_called_right(tmp_path: Path, 
     assert [t["source"] for t in triggers] == ["button"] * RALLIES
     court = rig.cfg.court
     problems = []
-    wrong = []  # wrong calls: a failure whatever the accuracy (none in 378 shots of the two-camera bench)
+    wrong = []  # wrong calls: a failure whatever the accuracy (none in the two-camera bench's 382 shots, detector v7)
     rows = []  # every shot, printed (pytest -rP shows it) so a run reports its errors per shot
     for truth, v in zip(truths, sorted(verdicts, key=lambda v: v["id"])):
         d = v.get("distance_to_line_mm")
