@@ -21,6 +21,7 @@ bench: setup
 bench-accuracy: setup
 	@$(PY) -m bench.accuracy
 	@$(PY) -m bench.accuracy_pair
+	@$(PY) -m bench.rig_phases
 
 # Training only: torch (CPU) from local disk; not part of make test.
 model: setup
