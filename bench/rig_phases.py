@@ -7,9 +7,9 @@ on every run, and asks that every call lie within 10 mm of the truth. What moves
 when the mock cameras' frames fall against each flight (each camera starts its clock on its own).
 One run is one draw, so a pass or an XFAIL says little about how often the bound holds. This bench
 draws many: for every shot and phase, each camera's window (the rig's: 1.0 s before the press, 0.3
-s after it, the press 0.25 s after the bounce) is rendered at 960x540, H.264-encoded at the
-recorder's defaults with the keyframe at a random place before the window (as in a continuous
-recording), measured as the daemon measures it (detector, tracker, track refinement, ballistic
+s after it, the press 0.25 s after the bounce, or --press-after-s) is rendered at 960x540,
+H.264-encoded at the recorder's defaults with the keyframe at a random place before the window
+(as in a continuous recording), measured as the daemon measures it (detector, tracker, track refinement, ballistic
 fit) with the rig's own calibrations (appliance.daemon.sim.write_sim_calibration, the same clicks
 on every run), and the two cameras are called as the daemon calls them (the joint fit, or the
 average where it refuses). It prints each shot's errors and, from each shot's rate of calls beyond
@@ -64,8 +64,8 @@ def calibrations(out_dir: Path) -> dict[str, Path]:
     return paths
 
 
-def run_draw(job: tuple[int, int, dict[str, str]]) -> Draw:
-    shot, phase, cal_paths = job
+def run_draw(job: tuple[int, int, dict[str, str], float]) -> Draw:
+    shot, phase, cal_paths, press_after_s = job
     import bench.accuracy as A
     from appliance.analysis.calibration import load_calibration
     from appliance.analysis.detector import BallDetector
@@ -89,7 +89,7 @@ def run_draw(job: tuple[int, int, dict[str, str]]) -> Draw:
     n_frames = int(round((BEFORE_S + AFTER_S) * cfg.fps))
     for n, world in worlds.items():
         cal = load_calibration(cal_paths[n])
-        t0 = truth.t_ns - int((BEFORE_S - PRESS_AFTER_S) * 1e9) + int(rng.integers(0, period_ns))
+        t0 = truth.t_ns - int((BEFORE_S - press_after_s) * 1e9) + int(rng.integers(0, period_ns))
         pre = int(rng.integers(0, GOP_FRAMES))  # frames of the keyframe's group before the window
         t_ns = [t0 + (i - pre) * period_ns for i in range(pre + n_frames)]
         frames, _ = render_frames(world, t_ns)
@@ -147,6 +147,8 @@ def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--phases", type=int, default=24, help="random frame-clock phases per shot")
     ap.add_argument("--shots", type=_shots, default=list(range(1, RALLIES + 1)), help="which of the ten shots, e.g. 7 or 1-10")
+    ap.add_argument("--press-after-s", type=float, default=PRESS_AFTER_S,
+                    help="the press this long after the bounce (the rig's: 0.25; later on a loaded host)")
     ap.add_argument("--workers", type=int, default=2)
     ap.add_argument("--no-doc", action="store_true", help="do not update docs/benchmarks.md")
     a = ap.parse_args(argv)
@@ -156,13 +158,15 @@ def main(argv: list[str] | None = None) -> int:
     t0 = time.perf_counter()
     with tempfile.TemporaryDirectory(prefix="rig_phases_") as tmp:
         cal_paths = {n: str(p) for n, p in calibrations(Path(tmp)).items()}
-        jobs = [(s, p, cal_paths) for p in range(a.phases) for s in a.shots]
+        jobs = [(s, p, cal_paths, a.press_after_s) for p in range(a.phases) for s in a.shots]
         with mp.get_context("fork").Pool(a.workers) as pool:
             draws = pool.map(run_draw, jobs, chunksize=1)
     text = report(draws) + (f"\nthe e2e rig's shots (rally seed {SEED}, two cameras {WIDTH}x{HEIGHT} at 50 fps, recorder's "
-                            f"H.264), {a.phases} phases each; {time.perf_counter() - t0:.0f} s wall")
+                            f"H.264), {a.phases} phases each, pressed {a.press_after_s:g} s after the bounce; "
+                            f"{time.perf_counter() - t0:.0f} s wall")
     print(text)
-    if not a.no_doc and a.phases >= 24 and len(a.shots) == RALLIES:  # only full runs are kept in the docs
+    full = a.phases >= 24 and len(a.shots) == RALLIES and a.press_after_s == PRESS_AFTER_S
+    if not a.no_doc and full:  # only full runs of the rig's set-up are kept in the docs
         from bench.run_all import update_doc
 
         update_doc("rig_phases", text)

@@ -470,22 +470,24 @@ def test_ten_rallies_pressed_on_the_button_are_all_called_right(tmp_path: Path, 
     problems = []
     wrong = []  # wrong calls: a failure whatever the accuracy (none in the two-camera bench's 382 shots, detector v7)
     rows = []  # every shot, printed (pytest -rP shows it) so a run reports its errors per shot
-    for truth, v in zip(truths, sorted(verdicts, key=lambda v: v["id"])):
+    for truth, v, t_pin in zip(truths, sorted(verdicts, key=lambda v: v["id"]), pressed):
         d = v.get("distance_to_line_mm")
+        # how late the press, and so the window, came on a loaded host (bench.rig_phases draws it on time)
+        late = f"pressed {(t_pin - truth.t_ns) / 1e6:.0f} ms after the bounce"
         per_cam = ", ".join(f"{c['camera']} {c.get('verdict')} {(c.get('bounce') or {}).get('distance_to_line_mm')}"
                             for c in v.get("cameras") or [])
         want = true_call(truth.distance_to_line_mm, court.line_width_mm, court.contact_radius_mm, court.line_touch)
         if d is None:
             problems.append(f"#{v['id']}: {v['verdict']} ({v.get('reason')}; {per_cam}); truth "
-                            f"{truth.distance_to_line_mm:+.1f} mm at x={truth.x_mm:.0f} seen by {truth.seen_by}")
+                            f"{truth.distance_to_line_mm:+.1f} mm at x={truth.x_mm:.0f} seen by {truth.seen_by}; {late}")
             continue
         lo, hi = v["ci95_mm"]
         ok_call = v["verdict"] == want or (v["verdict"] == TOO_CLOSE and lo <= truth.distance_to_line_mm <= hi)
         by = "+".join(v["called_by"]) + " joint" if v.get("joint") else v["camera"]
         rows.append(f"#{v['id']}: {v['verdict']} {d:+.1f} mm by {by}, truth {want} {truth.distance_to_line_mm:+.1f} mm "
-                    f"at x={truth.x_mm:.0f}: error {d - truth.distance_to_line_mm:+.1f} mm ({per_cam})")
+                    f"at x={truth.x_mm:.0f}: error {d - truth.distance_to_line_mm:+.1f} mm ({per_cam}; {late})")
         shot = (f"#{v['id']}: {v['verdict']} {d:+.1f} mm [{lo:+.1f}, {hi:+.1f}] by {by}; truth {want} "
-                f"{truth.distance_to_line_mm:+.1f} mm at x={truth.x_mm:.0f} seen by {truth.seen_by} ({per_cam})")
+                f"{truth.distance_to_line_mm:+.1f} mm at x={truth.x_mm:.0f} seen by {truth.seen_by} ({per_cam}; {late})")
         if v["verdict"] not in (want, TOO_CLOSE):  # IN called OUT or OUT called IN: never an accuracy shortfall
             wrong.append(shot)
         if not ok_call or abs(d - truth.distance_to_line_mm) > TOLERANCE_MM:
