@@ -119,11 +119,12 @@ def report(draws: list[Draw]) -> str:
         for way in ("call", "a", "b"):
             e = np.array([abs(d.errors[way]) for d in ds if d.errors.get(way) is not None])
             head = f"{shot:>4} {ds[0].truth_mm:>+8.1f} {ds[0].x_mm:>6.0f}" if way == "call" else " " * 20
+            beyond = int(np.sum(e > TOLERANCE_MM))
             if len(e) == 0:
                 lines.append(f"{head}  {way:4} {0:>3}      -      -      -     -")
-                continue
-            beyond = int(np.sum(e > TOLERANCE_MM))
-            lines.append(f"{head}  {way:4} {len(e):>3} {e.mean():>6.2f} {np.percentile(e, 95):>6.1f} {e.max():>6.1f} {beyond:>5}")
+            else:
+                lines.append(f"{head}  {way:4} {len(e):>3} {e.mean():>6.2f} {np.percentile(e, 95):>6.1f} {e.max():>6.1f} "
+                             f"{beyond:>5}")
             if way == "call":
                 missing = len(ds) - len(e)  # no call at all counts as a miss of the bound
                 p_all *= 1.0 - (beyond + missing) / len(ds)

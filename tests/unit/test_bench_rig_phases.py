@@ -38,6 +38,8 @@ def test_the_report_counts_misses_and_missing_calls_against_the_bound():
     assert "56.2 %" in text  # (1 - 1/4) for each shot
     row = next(line for line in text.splitlines() if line.startswith("   1"))
     assert row.split()[-5:] == ["4", "4.75", "10.8", "12.0", "1"]  # n, mean |error|, P95, max, beyond
+    never = report(draws + [Draw(3, 0, 5.0, 4000.0, {"call": None, "a": None, "b": None})])  # a shot never called
+    assert never.endswith("rates): 0.0 %") and "3 of 9" in never
 
 
 def test_shots_are_the_ten_rallies_only():
