@@ -50,15 +50,36 @@ class Shot:
     joint_refused: str | None = None
 
 
+def measure_camera(name: str, world: Any, cal: Any, court: Any, t_ns: list[int], truth_t_ns: int, detector: Any,
+                   crf: int | None = None, lead_frames: int = 0) -> Any:
+    """One camera's frames at `t_ns` rendered, H.264-encoded at the recorder's defaults (or `crf`)
+    and measured as the daemon measures them; its bounce nearest the truth's time (within 60 ms)
+    as the daemon's CameraBounce, or None where it found none. `lead_frames`: the first frames
+    are only encoded, not measured (the keyframe's group before a window cut from a recording)."""
+    import bench.accuracy as A
+    from appliance.analysis.measure import measure_frames
+    from appliance.daemon.fusion import CameraBounce
+    from hw_mocks.render import render_frames
+
+    frames, _ = render_frames(world, t_ns)
+    frames, times = A._encode_decode(frames, t_ns, world.config.fps, crf)
+    frames, times = frames[lead_frames:], times[lead_frames:]
+    m = measure_frames(frames, times, cal, court, "ballistic", detector=detector, exposure_us=world.config.exposure_us)
+    near = [b for b in m.bounces if abs(b.t_ns - truth_t_ns) < 0.06e9]
+    if not near or m.observations is None:
+        return None
+    b = min(near, key=lambda q: abs(q.t_ns - truth_t_ns))
+    return CameraBounce(name, dataclasses.replace(m, bounce=b), cal)
+
+
 def run_shot(job: tuple[int, int, int, int, int | None]) -> Shot | None:
     seed, k, width, height, crf = job
     import bench.accuracy as A
     from appliance.analysis.detector import BallDetector
     from appliance.analysis.joint import SYNC_S
-    from appliance.analysis.measure import CourtGeometry, measure_frames
-    from appliance.daemon.fusion import CameraBounce, call_cameras
+    from appliance.analysis.measure import CourtGeometry
+    from appliance.daemon.fusion import call_cameras
     from hw_mocks.presets import make_world
-    from hw_mocks.render import render_frames
 
     worlds = {n: make_world("rally", seed, camera=n, period_s=PERIOD_S, width=width, height=height) for n in "ab"}
     bounces = [b for b in worlds["a"].bounces(int(k * PERIOD_S * 1e9), int((k + 1) * PERIOD_S * 1e9)) if abs(b.y_mm) < NEAR_LINE_MM]
@@ -77,15 +98,12 @@ def run_shot(job: tuple[int, int, int, int, int | None]) -> Shot | None:
         cal = A.calibrate_case(world, np.random.default_rng([seed, k, ord(n)]))
         t0 = truth.t_ns - int(HALF_WINDOW_S * 1e9) + int(phase.integers(0, period_ns))
         t_ns = [t0 + i * period_ns for i in range(int(2 * HALF_WINDOW_S * cfg.fps))]
-        frames, _ = render_frames(world, t_ns)
-        frames, t_ns = A._encode_decode(frames, t_ns, cfg.fps, crf)
-        m = measure_frames(frames, t_ns, cal, court, "ballistic", detector=detector, exposure_us=cfg.exposure_us)
-        near = [b for b in m.bounces if abs(b.t_ns - truth.t_ns) < 0.06e9]
-        if not near or m.observations is None:
+        cam = measure_camera(n, world, cal, court, t_ns, truth.t_ns, detector, crf)
+        if cam is None:
             continue
-        b = min(near, key=lambda q: abs(q.t_ns - truth.t_ns))
+        b = cam.measurement.bounce
         out.calls[n] = (b.distance_to_line_mm, b.ci95_mm[0], b.ci95_mm[1])
-        cams.append(CameraBounce(n, dataclasses.replace(m, bounce=b), cal))
+        cams.append(cam)
     if len(cams) == 2:  # the daemon's two ways: analysis.joint_fit false (the average), and true
         court_args = (LINE_WIDTH_MM, CONTACT_RADIUS_MM, LINE_TOUCH, cfg.ball.radius_mm)
         avg, _, _ = call_cameras(cams, *court_args, None)

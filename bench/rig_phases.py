@@ -19,7 +19,6 @@ average where it refuses). It prints each shot's errors and, from each shot's ra
 from __future__ import annotations
 
 import argparse
-import dataclasses
 import multiprocessing as mp
 import tempfile
 import time
@@ -66,14 +65,13 @@ def calibrations(out_dir: Path) -> dict[str, Path]:
 
 def run_draw(job: tuple[int, int, dict[str, str], float]) -> Draw:
     shot, phase, cal_paths, press_after_s = job
-    import bench.accuracy as A
     from appliance.analysis.calibration import load_calibration
     from appliance.analysis.detector import BallDetector
     from appliance.analysis.joint import SYNC_S
-    from appliance.analysis.measure import CourtGeometry, measure_frames
-    from appliance.daemon.fusion import CameraBounce, call_cameras
+    from appliance.analysis.measure import CourtGeometry
+    from appliance.daemon.fusion import call_cameras
     from appliance.daemon.sim import sim_world, truth_bounces
-    from hw_mocks.render import render_frames
+    from bench.accuracy_pair import measure_camera
 
     k = FIRST_SHOT + shot - 1
     worlds = {n: sim_world(_camera(n)) for n in "ab"}
@@ -92,17 +90,10 @@ def run_draw(job: tuple[int, int, dict[str, str], float]) -> Draw:
         t0 = truth.t_ns - int((BEFORE_S - press_after_s) * 1e9) + int(rng.integers(0, period_ns))
         pre = int(rng.integers(0, GOP_FRAMES))  # frames of the keyframe's group before the window
         t_ns = [t0 + (i - pre) * period_ns for i in range(pre + n_frames)]
-        frames, _ = render_frames(world, t_ns)
-        frames, t_ns = A._encode_decode(frames, t_ns, cfg.fps)
-        frames, t_ns = frames[pre:], t_ns[pre:]
-        m = measure_frames(frames, t_ns, cal, court, "ballistic", detector=detector, exposure_us=cfg.exposure_us)
-        near = [b for b in m.bounces if abs(b.t_ns - truth.t_ns) < 0.06e9]
-        out.errors[n] = None
-        if not near or m.observations is None:
-            continue
-        b = min(near, key=lambda q: abs(q.t_ns - truth.t_ns))
-        out.errors[n] = b.distance_to_line_mm - truth.distance_to_line_mm
-        cams.append(CameraBounce(n, dataclasses.replace(m, bounce=b), cal))
+        cam = measure_camera(n, world, cal, court, t_ns, truth.t_ns, detector, lead_frames=pre)
+        out.errors[n] = None if cam is None else cam.measurement.bounce.distance_to_line_mm - truth.distance_to_line_mm
+        if cam is not None:
+            cams.append(cam)
     out.errors["call"] = None
     if cams:
         called, _, _ = call_cameras(cams, LINE_WIDTH_MM, CONTACT_RADIUS_MM, LINE_TOUCH, cfg.ball.radius_mm, SYNC_S)
