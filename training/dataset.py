@@ -12,6 +12,9 @@ negatives are the hard ones the product meets: limbs, shoes, shadows, compressio
 from __future__ import annotations
 
 import io
+import os
+import sys
+import time
 from dataclasses import dataclass
 
 import av
@@ -240,3 +243,51 @@ def clip_samples(clip: Clip, rng: np.random.Generator, jitter_pos: int = 2, n_ra
         return (np.zeros((0, 3, CROP, CROP), np.uint8), np.zeros((0, g, g), np.float32),
                 np.zeros((0, 2, g, g), np.float32), np.zeros((0, g, g), np.float32))
     return np.stack(X), np.stack(H), np.stack(O), np.stack(M)
+
+
+# Half the scenes are the product's own preset worlds: paper 001's set-up, the rally at 720p, and
+# the two views of the daemon's mock cameras at 640×360 (balls of 1.5–3 px crossing lines and
+# their own shadows at the bounce, which v4 had never seen and lost there). Scene seeds are
+# 0..clips−1: rally seeds are 4, 6, 7 mod 8, never the e2e rally's seed 2; begira seeds stay below
+# the accuracy bench's 1000 while clips ≤ 1000; evaluation uses seeds ≥ 1 000 000.
+SCENE_CYCLE: tuple[tuple[str | None, dict[str, object] | None], ...] = (
+    (None, None), (None, None), ("begira", None), (None, None),
+    ("rally", {"camera": "a", "width": 640, "height": 360}), (None, None), ("rally", None),
+    ("rally", {"camera": "b", "width": 640, "height": 360}),
+)
+
+
+# The fine-tune's own scenes start here: new seeds, begira's still below the accuracy bench's 1000.
+SHORT_SEED0 = 500
+
+
+def build_dataset(n_clips: int, seed0: int = 0, cache: str | None = None, n_frames: int = 12,
+                  n_short: int = 0) -> dict[str, np.ndarray]:
+    """Crops of n_clips scenes of SCENE_CYCLE (seeds seed0..), then of n_short short-shutter scenes
+    of the same cycle (seeds SHORT_SEED0..)."""
+    # The cache remembers what it was rendered from: another recipe (clip counts, frames, seeds)
+    # renders afresh instead of training on the old samples.
+    recipe = np.array([n_clips, seed0, n_frames, n_short, SHORT_SEED0], dtype=np.int64)
+    if cache and os.path.isfile(cache):
+        with np.load(cache) as z:
+            if "recipe" in z.files and np.array_equal(z["recipe"], recipe):
+                return {k: z[k] for k in z.files if k != "recipe"}
+        print(f"{cache} holds samples of another recipe: rendering them again", file=sys.stderr)
+    rng = np.random.default_rng(seed0)
+    parts: dict[str, list[np.ndarray]] = {"x": [], "heat": [], "off": [], "mask": []}
+    t0 = time.perf_counter()
+    jobs = [(seed0 + k, k, False) for k in range(n_clips)] + [(SHORT_SEED0 + k, k, True) for k in range(n_short)]
+    for done, (seed, k, short) in enumerate(jobs):
+        preset, options = SCENE_CYCLE[k % len(SCENE_CYCLE)]
+        if short and preset is not None:
+            options = {**(options or {}), **short_shutter_options(seed)}
+        clip = render_clip(seed, n_frames=n_frames, preset=preset, world_options=options, short_shutter=short)
+        x, heat, off, mask = clip_samples(clip, rng, jitter_pos=3)
+        for name, a in zip(("x", "heat", "off", "mask"), (x, heat, off, mask)):
+            parts[name].append(a)
+        if (done + 1) % 50 == 0:
+            print(f"rendered {done + 1}/{len(jobs)} clips in {time.perf_counter() - t0:.0f} s", file=sys.stderr)
+    data = {k: np.concatenate(v) for k, v in parts.items()}
+    if cache:
+        np.savez_compressed(cache, recipe=recipe, **data)
+    return data

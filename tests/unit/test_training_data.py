@@ -41,3 +41,21 @@ def test_short_shutter_random_scene_keeps_the_scene_and_shortens_the_exposure() 
         # the court's grey (lighting × albedo × exposure × gain) is drawn from the same range
         grey = short.lighting * short.court_albedo * short.exposure_us / 1000.0 * 10 ** (short.gain_db / 20)
         assert 45.0 <= grey <= 140.0
+
+
+def test_dataset_cache_is_used_only_for_the_recipe_it_was_rendered_from(tmp_path, monkeypatch) -> None:
+    import training.dataset as ds
+
+    cache = str(tmp_path / "samples.npz")
+    first = ds.build_dataset(1, cache=cache, n_frames=4)
+    assert len(first["x"]) > 0
+    calls = []
+    real = ds.render_clip
+    monkeypatch.setattr(ds, "render_clip", lambda *a, **k: calls.append(a) or real(*a, **k))
+    again = ds.build_dataset(1, cache=cache, n_frames=4)
+    assert calls == [] and set(again) == set(first)  # the same recipe: read back, nothing rendered
+    assert all(np.array_equal(again[k], first[k]) for k in first)
+    more = ds.build_dataset(1, cache=cache, n_frames=4, n_short=1)  # another recipe: rendered afresh
+    assert len(calls) == 2 and len(more["x"]) > len(first["x"])
+    calls.clear()
+    assert np.array_equal(ds.build_dataset(1, cache=cache, n_frames=4, n_short=1)["x"], more["x"]) and calls == []
