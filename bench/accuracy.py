@@ -263,7 +263,7 @@ def centre_summary(cases: list[CaseResult]) -> str | None:
     near = np.abs(a[:, 2]) < 1.5
     blur, dist = a[:, 1], a[:, 3]
     return (f"centres the ballistic fit used (within {CENTRE_WINDOW_FRAMES} frames of the contact) against the true ones: "
-            f"RMSE {rmse(np.ones(len(a), bool))}, blur under 1 px {rmse(sharp)}, within 1.5 frames of the contact "
+            f"RMSE {rmse(np.ones(len(a), bool))}, within 1.5 frames of the contact "
             f"{rmse(near)}; {int(far.sum())} more than {OTHER_OBJECT_PX:g} px off (another object) left out\n"
             f"  by blur: under 1 px {rmse(sharp)}, 1-4 px {rmse((blur >= 1.0) & (blur < 4.0))}, 4 px and more "
             f"{rmse(blur >= 4.0)}; by distance from the camera: under 5 m {rmse(dist < 5.0)}, 5-8 m "
