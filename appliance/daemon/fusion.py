@@ -4,9 +4,11 @@ Cameras that agree (their 95 % intervals overlap) are combined by inverse-varian
 narrows the interval; where the daemon could fit one flight to all their centres
 (analysis.joint_fit), that fit makes the call instead (joint_call; call_cameras takes both steps,
 for the daemon, `courtside measure` of several clips and the bench). Cameras that contradict each
-other (disjoint intervals: at least one of them is wrong, and nothing here says which) give no
-confident call: TOO_CLOSE_TO_CALL over the hull of their intervals, with the reason — a wrong
-IN/OUT is worse than sending it to the umpire.
+other (disjoint intervals: at least one of them is wrong, and nothing here says which) are called
+on the hull of their intervals, with the reason: IN or OUT only when the whole hull lies on one
+side (whichever camera is right, the call is the same), TOO_CLOSE_TO_CALL when it straddles the
+boundary — a wrong IN/OUT is worse than sending it to the umpire, and so is sending the umpire a
+ball both cameras put 80 mm out.
 """
 
 from __future__ import annotations
@@ -56,7 +58,9 @@ def fuse(bounces: dict[str, dict[str, Any]], line_width_mm: float, contact_radiu
     if max(lo) > min(hi):  # two intervals that do not meet: the cameras contradict each other
         text = ", ".join(f"{n} {dist[n]:+.0f} [{float(b['ci95_mm'][0]):+.0f}..{float(b['ci95_mm'][1]):+.0f}]"
                          for n, b in same)
-        return FusedCall(TOO_CLOSE, dist[best_name], (min(lo), max(hi)), [n for n, _ in same],
+        hull = (min(lo), max(hi))
+        v = decide(dist[best_name], hull, line_width_mm, contact_radius_mm, line_touch)
+        return FusedCall(v.call, dist[best_name], hull, [n for n, _ in same],
                          reason=f"cameras disagree: {text} mm", per_camera=dist)
     w = [1.0 / _sigma(b["ci95_mm"]) ** 2 for _, b in same]
     d = sum(wi * dist[n] for wi, (n, _) in zip(w, same)) / sum(w)

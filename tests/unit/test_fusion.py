@@ -36,11 +36,18 @@ def test_the_fused_interval_covers_the_truth_as_often_as_promised() -> None:
     assert 0.93 < covered / 2000 < 0.97  # disagreements (disjoint intervals) widen, not narrow
 
 
-def test_contradicting_cameras_make_no_confident_call() -> None:
+def test_contradicting_cameras_are_called_on_the_hull_of_their_intervals() -> None:
+    # both far inside: whichever camera is right the ball is IN; the disagreement is said
     f = fuse({"a": _b(-1430.0, 80.0), "b": _b(-330.0, 90.0)}, **COURT)
-    assert f.verdict == "TOO_CLOSE_TO_CALL"
+    assert f.verdict == "IN" and f.distance_to_line_mm == pytest.approx(-1430.0)  # the more certain camera's
     assert f.ci95_mm == (-1510.0, -240.0)
     assert "disagree" in f.reason and "a -1430" in f.reason and "b -330" in f.reason
+    # a camera each side of the boundary (12 mm, line_touch "in"): no confident call
+    split = fuse({"a": _b(-20.0, 6.0), "b": _b(40.0, 8.0)}, **COURT)
+    assert split.verdict == "TOO_CLOSE_TO_CALL" and split.ci95_mm == (-26.0, 48.0) and "disagree" in split.reason
+    # both OUT but the hull reaches over the boundary: no confident call either
+    near = fuse({"a": _b(15.0, 4.0), "b": _b(60.0, 10.0)}, **COURT)
+    assert near.verdict == "TOO_CLOSE_TO_CALL" and near.ci95_mm == (11.0, 70.0)
 
 
 def test_one_camera_alone_keeps_its_call_and_other_bounces_are_not_mixed_in() -> None:
