@@ -186,7 +186,9 @@ class SimButtonBridge:
 
         from hw_mocks.button_box import VirtualButtonBox
 
-        self.box = VirtualButtonBox(directory or tempfile.mkdtemp(prefix="courtside-sim-box-"))
+        # the box's link lives in a directory of its own, removed with the box when it was made here
+        self._own_dir = None if directory else tempfile.mkdtemp(prefix="courtside-sim-box-")
+        self.box = VirtualButtonBox(directory or self._own_dir)
         self.bridge = bridge_factory(self.box.path)
         log_event(log, "sim_button_box", path=self.box.path)
 
@@ -197,6 +199,10 @@ class SimButtonBridge:
     def stop(self) -> None:
         self.bridge.stop()
         self.box.stop()
+        if self._own_dir is not None:
+            import shutil
+
+            shutil.rmtree(self._own_dir, ignore_errors=True)
 
     def press(self, hold_ms: int = 60) -> None:
         self.box.press(hold_ms=hold_ms)

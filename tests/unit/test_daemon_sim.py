@@ -93,3 +93,28 @@ def test_the_mock_sensor_holds_the_configured_buffers_unless_the_registry_says_o
 
     assert SimCameras().opener(dataclasses.replace(_cam("a"), buffers=48))._buffers == 48
     assert SimCameras().opener(_cam("a"))._buffers == 32  # the config's default
+
+
+def test_the_simulated_button_box_removes_the_directory_it_made_for_its_link(tmp_path: Path) -> None:
+    import os
+
+    from appliance.daemon.sim import SimButtonBridge
+
+    class Bridge:  # the real ButtonBridge is tested against the box elsewhere
+        def __init__(self, port: str) -> None:
+            self.port = port
+
+        def start(self) -> None: ...
+
+        def stop(self) -> None: ...
+
+    sim = SimButtonBridge(Bridge)
+    link_dir = os.path.dirname(sim.bridge.port)
+    sim.start()
+    assert os.path.exists(sim.bridge.port)  # the box's tty link, which the bridge opens
+    sim.stop()
+    assert not os.path.exists(link_dir)
+    given = SimButtonBridge(Bridge, str(tmp_path))  # a directory it was given stays
+    given.start()
+    given.stop()
+    assert tmp_path.is_dir()
