@@ -10,20 +10,39 @@ one), and set beside the truth:
 the bounce's distance, the centres' error on each tracked frame (the world's silhouette centre),
 and the same fit on the true centres of the same frames (what the calibration alone leaves). It
 says whether a miss comes from the centres, the calibration or the frames the camera saw.
+
+Where two or more cameras measured the bounce, the joint fit (the daemon's call) is made again
+from their measurements, then with the world's centres of the same frames, with the cameras' true
+calibrations, and with both: the same question for the call as made.
 """
 
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import logging
 import sys
 import tempfile
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 
 
-def _row(e: dict, cam, cfg, court, det, clip_dir: Path, run: Path, points_frames: float = 0.0) -> str:
+@dataclass
+class _Part:
+    """One camera's measurement of a window, beside the world's centres and camera (for the joint rows)."""
+
+    name: str
+    measurement: object
+    cal: object
+    true_uv: np.ndarray  # the world's centre of each observation; NaN where the world has none
+    true_cal: object
+    truth_mm: float | None
+
+
+def _row(e: dict, cam, cfg, court, det, clip_dir: Path, run: Path, points_frames: float = 0.0,
+         parts: list[_Part] | None = None) -> str:
     from appliance.analysis.calibration import load_calibration
     from appliance.analysis.cli_measure import index_exposures
     from appliance.analysis.measure import decode_clip, measure_track
@@ -60,12 +79,14 @@ def _row(e: dict, cam, cfg, court, det, clip_dir: Path, run: Path, points_frames
     if obs is None:
         return f"#{e['id']} {cam.name}: {m.reason} (live {live_mm}), truth {truth_mm}"
     errs, true_pts, near = [], [], []
+    true_uv = np.full((len(obs), 2), np.nan)
     period_ns = 1e9 / float(cam.fps)
-    for frame, t, (u, v), r in zip(obs.frame, obs.t_ns, obs.uv, obs.radius_px):
+    for j, (frame, t, (u, v), r) in enumerate(zip(obs.frame, obs.t_ns, obs.uv, obs.radius_px)):
         ft = world.frame_truth(int(t) - t0)
         if ft.center_mm is None:
             continue
         tu = world.camera.silhouette_center_px(np.array([ft.center_mm]), world.config.ball.radius_mm)[0]
+        true_uv[j] = tu
         errs.append((u - tu[0], v - tu[1]))
         if truth and abs(int(t) - truth[0].t_ns) <= points_frames * period_ns:
             near.append(f"\n      {(int(t) - truth[0].t_ns) / period_ns:+6.2f} frames from the contact: error "
@@ -77,6 +98,11 @@ def _row(e: dict, cam, cfg, court, det, clip_dir: Path, run: Path, points_frames
     near_t = m.bounce.t_ns if m.bounce else (truth[0].t_ns if truth else None)
     o_b = min(oracle.bounces, key=lambda q: abs(q.t_ns - near_t)) if oracle.bounces and near_t is not None else oracle.bounce
     er = np.array(errs) if errs else np.zeros((0, 2))
+    if parts is not None and m.bounce is not None and m.bounce.method == "ballistic":
+        wc = world.camera
+        true_cal = dataclasses.replace(cal, K=wc.K.copy(), dist=wc.dist.copy(), rvec=np.asarray(wc.rvec, float).copy(),
+                                       tvec=np.asarray(wc.tvec, float).copy(), param_cov=None)
+        parts.append(_Part(cam.name, m, cal, true_uv, true_cal, truth_mm))
 
     def mm(x) -> str:
         return "   --  " if x is None else f"{x:+7.1f}"
@@ -89,6 +115,33 @@ def _row(e: dict, cam, cfg, court, det, clip_dir: Path, run: Path, points_frames
             f"centres: {len(er)} pts, RMS {np.sqrt((er ** 2).sum(1).mean()) if len(er) else float('nan'):.2f} px, "
             f"mean ({er[:, 0].mean() if len(er) else float('nan'):+.2f}, {er[:, 1].mean() if len(er) else float('nan'):+.2f}) px"
             + "".join(near))
+
+
+def _joint_row(ident: int, parts: list[_Part], court, sync_s: float) -> str | None:
+    """The joint fit of the cameras' measurements again, then with the world's centres, the true
+    calibrations, and both (the points without a world centre left out of those)."""
+    from appliance.analysis.bounce import BallisticParams, BounceError
+    from appliance.analysis.joint import View, fit_joint
+
+    if len(parts) < 2 or parts[0].truth_mm is None:
+        return None
+
+    def joint(true_centres: bool, true_cal: bool) -> str:
+        views = []
+        for q in parts:
+            obs = q.measurement.observations
+            if true_centres:
+                have = ~np.isnan(q.true_uv[:, 0])
+                obs = dataclasses.replace(obs.subset(have), uv=q.true_uv[have])
+            views.append(View(q.name, obs, q.true_cal if true_cal else q.cal, q.measurement.bounce))
+        try:
+            f = fit_joint(views, BallisticParams(ball_radius_mm=court.ball_diameter_mm / 2.0), sync_s=sync_s)
+        except BounceError as exc:
+            return f"refused ({exc.reason})"
+        return f"{f.distance_to_line_mm:+7.1f} [{f.ci95_mm[0]:+.0f}, {f.ci95_mm[1]:+.0f}]"
+
+    return (f"#{ident:<3d} joint  truth {parts[0].truth_mm:+7.1f}  again {joint(False, False)}  true centres "
+            f"{joint(True, False)}  true calibrations {joint(False, True)}  both {joint(True, True)}")
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -118,8 +171,13 @@ def main(argv: list[str] | None = None) -> int:
     with tempfile.TemporaryDirectory() as d:
         for e in verdicts:
             if want is None or e["id"] in want:
+                parts: list[_Part] = []
                 for cam in cfg.cameras:
-                    print(_row(e, cam, cfg, court, det, Path(d), run, a.points), flush=True)
+                    print(_row(e, cam, cfg, court, det, Path(d), run, a.points, parts), flush=True)
+                if cfg.analysis.joint_fit:
+                    line = _joint_row(e["id"], parts, court, cfg.analysis.camera_sync_ms * 1e-3)
+                    if line:
+                        print(line, flush=True)
     return 0
 
 
