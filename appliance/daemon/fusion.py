@@ -21,7 +21,7 @@ from typing import Any, Sequence
 
 import numpy as np
 
-from appliance.analysis.verdict import TOO_CLOSE, decide
+from appliance.analysis.verdict import decide
 from appliance.log import log_event
 
 log = logging.getLogger("courtside.daemon.fusion")
