@@ -15,7 +15,7 @@ workers=$(nproc 2>/dev/null || echo 1)
 start=$(date +%s)
 "${PYTEST[@]}" -n "$workers" tests/unit
 unit=$?
-"${PYTEST[@]}" tests/hil tests/e2e
+"${PYTEST[@]}" -rx tests/hil tests/e2e  # -rx: an accuracy shortfall (XFAIL) prints its figures
 realtime=$?
 echo "make test: unit tests exit $unit, real-time tests exit $realtime, $(( $(date +%s) - start )) s in all"
 [ "$unit" -ne 0 ] && exit "$unit"

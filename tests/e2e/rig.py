@@ -51,10 +51,18 @@ ACCURACY_GAP = (f"known shortfall: the measurement at the mock cameras' {SIM_SIZ
                 "call within 10 mm of the truth on every run (issue 7's closing note)")
 
 
-def accuracy_shortfall(problems: list[str]) -> None:
-    """Called after all functional checks: an accuracy miss is reported as XFAIL with its figures."""
+def accuracy_shortfall(problems: list[str], run_dir: Path | None = None, rows: list[str] | None = None) -> None:
+    """Called after all functional checks: an accuracy miss is reported as XFAIL with its figures,
+    every shot's row, and where the run's footage is to measure it again (pytest keeps the last
+    three runs' directories)."""
     if problems:
-        pytest.xfail(ACCURACY_GAP + ":\n" + "\n".join(problems))
+        text = ACCURACY_GAP + ":\n" + "\n".join(problems)
+        if rows:
+            text += "\nevery shot:\n" + "\n".join(rows)
+        if run_dir is not None:
+            text += (f"\nthe run's footage, calibrations and events: {run_dir}; measure them again against the truth "
+                     f"with `.venv/bin/python -m bench.rally_windows {run_dir}`")
+        pytest.xfail(text)
 
 
 def until(cond: Callable[[], Any], timeout_s: float, what: str = "condition") -> Any:

@@ -565,4 +565,4 @@ def test_ten_rallies_pressed_on_the_button_are_all_called_right(tmp_path: Path, 
     assert not dropped, "\n".join(dropped)
     assert not wrong, "wrong calls:\n" + "\n".join(wrong)
     # Last, so that a measurement that is not accurate enough yet does not hide the checks above.
-    accuracy_shortfall(problems)
+    accuracy_shortfall(problems, tmp_path, rows)
