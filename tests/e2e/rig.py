@@ -43,8 +43,9 @@ SIM_SIZE = tuple(int(x) for x in os.environ.get("COURTSIDE_E2E_SIZE", "960x540")
 # but a shot's error moves from run to run with the frames' phase against the flight and the
 # encoder's: shot 7 of the ten rallies was 1.6-2.1 mm off in five runs with detector v7 and
 # 10.0 mm in a sixth (a fresh-clone CI run), so a ten-rally run may now and then have one call
-# beyond it (two of ten fresh-clone CI runs had one; bench.rig_phases, these ten shots at 48
-# random phases each, found 2 of 480 beyond, both shot 7's). The tests keep the 10 mm bound exact and report a
+# beyond it (two of ten fresh-clone CI runs had one, and one of 60 runs back to back; bench.rig_phases,
+# these ten shots at 48 random phases each, found 2 of 480 beyond, all shot 7's, which each camera
+# sees for only 5-6 frames before the bounce). The tests keep the 10 mm bound exact and report a
 # miss as an expected failure with the figures, after every functional check has passed; when
 # every call is within it they simply pass.
 ACCURACY_GAP = (f"known shortfall: the measurement at the mock cameras' {SIM_SIZE[0]}x{SIM_SIZE[1]} does not hold every "
