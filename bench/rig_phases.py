@@ -1,13 +1,13 @@
 """The end-to-end rig's ten shots, each seen at many random phases of the cameras' frame clocks.
 
-    python -m bench.rig_phases [--phases 24] [--workers 2] [--shots 1-10]
+    python -m bench.rig_phases [--phases 24] [--workers 2] [--shots 1-10] [--size 960x540]
 
 The ten-rally test (tests/e2e/test_daemon.py) presses the button on the same ten shots of one rally
 on every run, and asks that every call lie within 10 mm of the truth. What moves from run to run is
 when the mock cameras' frames fall against each flight (each camera starts its clock on its own).
 One run is one draw, so a pass or an XFAIL says little about how often the bound holds. This bench
 draws many: for every shot and phase, each camera's window (the rig's: 1.0 s before the press, 0.3
-s after it, the press 0.25 s after the bounce, or --press-after-s) is rendered at 960x540,
+s after it, the press 0.25 s after the bounce, or --press-after-s) is rendered at 960x540 (or --size),
 H.264-encoded at the recorder's defaults with the keyframe at a random place before the window
 (as in a continuous recording), measured as the daemon measures it (detector, tracker, track refinement, ballistic
 fit) with the rig's own calibrations (appliance.daemon.sim.write_sim_calibration, the same clicks
@@ -45,26 +45,26 @@ class Draw:
     errors: dict[str, float | None] = field(default_factory=dict)  # a, b, call -> measured - truth
 
 
-def _camera(name: str):  # -> CameraConfig
+def _camera(name: str, size: tuple[int, int] = (WIDTH, HEIGHT)):  # -> CameraConfig
     from appliance.config import CameraConfig, SimConfig
 
-    return CameraConfig(name=name, driver="mock", width=WIDTH, height=HEIGHT, fps=50.0,
+    return CameraConfig(name=name, driver="mock", width=size[0], height=size[1], fps=50.0,
                         sim=SimConfig(preset="rally", seed=SEED, viewpoint=name, period_s=PERIOD_S))
 
 
-def calibrations(out_dir: Path) -> dict[str, Path]:
+def calibrations(out_dir: Path, size: tuple[int, int] = (WIDTH, HEIGHT)) -> dict[str, Path]:
     """The rig's calibrations (deterministic: the same clicks on every run), written once."""
     from appliance.daemon.sim import write_sim_calibration
 
     paths = {}
     for n in "ab":
         paths[n] = out_dir / f"calib_{n}.json"
-        write_sim_calibration(_camera(n), paths[n])
+        write_sim_calibration(_camera(n, size), paths[n])
     return paths
 
 
-def run_draw(job: tuple[int, int, dict[str, str], float]) -> Draw:
-    shot, phase, cal_paths, press_after_s = job
+def run_draw(job: tuple[int, int, dict[str, str], float, tuple[int, int]]) -> Draw:
+    shot, phase, cal_paths, press_after_s, size = job
     from appliance.analysis.calibration import load_calibration
     from appliance.analysis.detector import BallDetector
     from appliance.analysis.joint import SYNC_S
@@ -74,7 +74,7 @@ def run_draw(job: tuple[int, int, dict[str, str], float]) -> Draw:
     from bench.accuracy_pair import measure_camera
 
     k = FIRST_SHOT + shot - 1
-    worlds = {n: sim_world(_camera(n)) for n in "ab"}
+    worlds = {n: sim_world(_camera(n, size)) for n in "ab"}
     (truth,) = truth_bounces(worlds, 0, int(k * PERIOD_S * 1e9), int((k + 1) * PERIOD_S * 1e9))  # as Rig.shot
     cfg = worlds["a"].config
     court = CourtGeometry(line_width_mm=LINE_WIDTH_MM, ball_diameter_mm=cfg.ball.diameter_mm,
@@ -135,6 +135,17 @@ def _shots(text: str) -> list[int]:
     return shots
 
 
+def _size(text: str) -> tuple[int, int]:
+    w, sep, h = text.lower().partition("x")
+    try:
+        size = (int(w), int(h))
+    except ValueError:
+        size = (0, 0)
+    if not sep or size[0] < 160 or size[1] < 90:
+        raise argparse.ArgumentTypeError(f"{text}: give the image as WxH, at least 160x90, e.g. 960x540 or 1280x720")
+    return size
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--phases", type=int, default=24, help="random frame-clock phases per shot")
@@ -142,6 +153,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--press-after-s", type=float, default=PRESS_AFTER_S,
                     help="the press this long after the bounce (the rig's: 0.25; later on a loaded host)")
     ap.add_argument("--workers", type=int, default=2)
+    ap.add_argument("--size", type=_size, default=(WIDTH, HEIGHT),
+                    help=f"the mock cameras' image, WxH (the rig's: {WIDTH}x{HEIGHT}; COURTSIDE_E2E_SIZE runs the rig at another)")
     ap.add_argument("--no-doc", action="store_true", help="do not update docs/benchmarks.md")
     a = ap.parse_args(argv)
     import logging
@@ -149,15 +162,15 @@ def main(argv: list[str] | None = None) -> int:
     logging.disable(logging.WARNING)
     t0 = time.perf_counter()
     with tempfile.TemporaryDirectory(prefix="rig_phases_") as tmp:
-        cal_paths = {n: str(p) for n, p in calibrations(Path(tmp)).items()}
-        jobs = [(s, p, cal_paths, a.press_after_s) for p in range(a.phases) for s in a.shots]
+        cal_paths = {n: str(p) for n, p in calibrations(Path(tmp), a.size).items()}
+        jobs = [(s, p, cal_paths, a.press_after_s, a.size) for p in range(a.phases) for s in a.shots]
         with mp.get_context("fork").Pool(a.workers) as pool:
             draws = pool.map(run_draw, jobs, chunksize=1)
-    text = report(draws) + (f"\nthe e2e rig's shots (rally seed {SEED}, two cameras {WIDTH}x{HEIGHT} at 50 fps, recorder's "
+    text = report(draws) + (f"\nthe e2e rig's shots (rally seed {SEED}, two cameras {a.size[0]}x{a.size[1]} at 50 fps, recorder's "
                             f"H.264), {a.phases} phases each, pressed {a.press_after_s:g} s after the bounce; "
                             f"{time.perf_counter() - t0:.0f} s wall")
     print(text)
-    full = a.phases >= 24 and len(a.shots) == RALLIES and a.press_after_s == PRESS_AFTER_S
+    full = a.phases >= 24 and len(a.shots) == RALLIES and a.press_after_s == PRESS_AFTER_S and a.size == (WIDTH, HEIGHT)
     if not a.no_doc and full:  # only full runs of the rig's set-up are kept in the docs
         from bench.run_all import update_doc
 

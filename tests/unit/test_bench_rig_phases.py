@@ -49,3 +49,12 @@ def test_shots_are_the_ten_rallies_only():
     for bad in ("0", "11", "3-12"):
         with pytest.raises(argparse.ArgumentTypeError):
             _shots(bad)
+
+
+def test_size_is_width_by_height():
+    from bench.rig_phases import _size
+
+    assert _size("1280x720") == (1280, 720) and _size("960X540") == (960, 540)
+    for bad in ("960", "x540", "960x", "axb", "100x50"):
+        with pytest.raises(argparse.ArgumentTypeError):
+            _size(bad)
