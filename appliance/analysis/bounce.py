@@ -27,7 +27,7 @@ from __future__ import annotations
 import logging
 import math
 from dataclasses import dataclass, field
-from typing import Callable, Sequence
+from typing import Any, Callable, Sequence
 
 import numpy as np
 from scipy.optimize import least_squares
@@ -506,11 +506,11 @@ def fit_bounce(
         keep = new_keep
         best = _refine(best.x, cam, uv, t_s, keep, params, wts)
     assert best is not None
-    drop = _contact_outlier(best.x, cam, uv, t_s, keep, params, wts, frame_dt)
+    drop, refit = _contact_outlier(best.x, cam, uv, t_s, keep, params, wts, frame_dt)
     if drop is not None:
         keep = keep.copy()
         keep[drop] = False
-        best = _refine(best.x, cam, uv, t_s, keep, params, wts)
+        best = refit if refit is not None else _refine(best.x, cam, uv, t_s, keep, params, wts)
         log_event(log, "bounce_contact_outlier", frame=int(win.frame[drop]))
     p = best.x
     dt = t_s - p[0]
@@ -546,8 +546,9 @@ def fit_bounce(
 def _contact_outlier(
     p: np.ndarray, cam: _Camera, uv: np.ndarray, t_s: np.ndarray, keep: np.ndarray, params: BallisticParams,
     wts: np.ndarray, frame_dt: float,
-) -> int | None:
-    """The index of the centre near the contact that the fit explains worst, if it is an outlier.
+) -> tuple[int | None, Any]:
+    """The index of the centre near the contact that the fit explains worst, if it is an outlier,
+    and the fit without it where judging it took that fit (else None: the caller fits it).
 
     Near the contact one point has high leverage: the fit bends towards it and its raw residual
     looks small. Its studentized residual e'(I - H_ii)^-1 e / s^2 (H the hat matrix of the
@@ -558,7 +559,7 @@ def _contact_outlier(
     holds.
     """
     if params.contact_outlier_t <= 0:
-        return None
+        return None, None
     idx = np.flatnonzero(keep)
     r_mm, kd = params.ball_radius_mm, params.drag_per_mm
 
@@ -571,7 +572,7 @@ def _contact_outlier(
     scale = max(float(np.median(np.hypot(e[:, 0], e[:, 1]))) / 1.1774, params.contact_outlier_floor_px)  # 1.1774: a 2D normal's median radius
     dt = t_s - p[0]
     n_in, n_out = int(np.sum(keep & (dt < 0))), int(np.sum(keep & (dt >= 0)))
-    worst, worst_t2 = None, params.contact_outlier_t ** 2
+    worst, worst_t2, worst_fit = None, params.contact_outlier_t ** 2, None
     for j, i in enumerate(idx):
         if abs(dt[i]) >= params.contact_outlier_frames * frame_dt:
             continue
@@ -584,19 +585,21 @@ def _contact_outlier(
             t2 = math.inf if params.contact_outlier_refit else -1.0
         # the refit where the linearised figure is not clearly ordinary (it rarely is near the
         # contact: a refit costs ~10 ms, and measure_track fits every bounce in the window)
+        fit = None
         if params.contact_outlier_refit and t2 > (0.5 * params.contact_outlier_t) ** 2:
             try:
-                t2 = _deleted_t2(int(i), p, cam, uv, t_s, keep, params, wts, scale)
+                t2, fit = _deleted_t2(int(i), p, cam, uv, t_s, keep, params, wts, scale)
             except np.linalg.LinAlgError:
                 continue
         if t2 > worst_t2:
-            worst, worst_t2 = int(i), t2
-    return worst
+            worst, worst_t2, worst_fit = int(i), t2, fit
+    return worst, worst_fit
 
 
 def _deleted_t2(i: int, p: np.ndarray, cam: _Camera, uv: np.ndarray, t_s: np.ndarray, keep: np.ndarray,
-                params: BallisticParams, wts: np.ndarray, scale: float) -> float:
-    """Point i's squared deleted residual in units of its variance: the flight fitted without it
+                params: BallisticParams, wts: np.ndarray, scale: float) -> tuple[float, Any]:
+    """Point i's squared deleted residual in units of its variance, and the fit without it (the
+    call's fit where i is dropped): the flight fitted without it
     predicts where it should be, and the miss e is weighed against the centres' scale and the
     prediction's own uncertainty, e'(scale²(I + J_i C J_i'))^-1 e (C = (J'J)^-1 of that fit). On a
     linear fit it equals the studentized residual; on held-out seed 1193 at 1/4000 s (five
@@ -605,13 +608,14 @@ def _deleted_t2(i: int, p: np.ndarray, cam: _Camera, uv: np.ndarray, t_s: np.nda
     r_mm, kd = params.ball_radius_mm, params.drag_per_mm
     without = keep.copy()
     without[i] = False
-    q = _refine(p, cam, uv, t_s, without, params, wts).x
+    fit = _refine(p, cam, uv, t_s, without, params, wts)
+    q = fit.x
     rest, one = np.flatnonzero(without), slice(i, i + 1)
     J = central_jacobian(lambda z: _residuals(z, cam, uv[rest], t_s[rest], r_mm, kd, wts[rest]), q, FLIGHT_STEPS)
     J_i = central_jacobian(lambda z: _residuals(z, cam, uv[one], t_s[one], r_mm, kd, wts[one]), q, FLIGHT_STEPS)
     e = _residuals(q, cam, uv[one], t_s[one], r_mm, kd, wts[one])
     V = scale ** 2 * (np.eye(2) + J_i @ inverse(J.T @ J) @ J_i.T)
-    return float(e @ np.linalg.solve(V, e))
+    return float(e @ np.linalg.solve(V, e)), fit
 
 
 def _unphysical(p: np.ndarray, params: BallisticParams) -> str | None:
