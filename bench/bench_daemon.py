@@ -94,8 +94,13 @@ def main(argv: list[str] | None = None) -> int:
             ev = _wait_event(Path(cfg.outputs.dir), trigger_id, "replay", 90) if v.get("replay") else None
             if ev:
                 replays.append(ev)
-            earliest = truth.t_ns + int(1e9)
-            print(f"  #{trigger_id}: {line}  (press -> console {lat_s[-1]:.2f} s)")
+            late_ms = (t_press * 1e9 - truth.t_ns) / 1e6 - PRESS_AFTER_BOUNCE_S * 1e3
+            # The next shot still to come: a slow analysis can outlast the shots after this one, and
+            # a press on a bounce already past would come seconds late, its bounce outside the window.
+            earliest = max(truth.t_ns + int(1e9), monotonic_ns() + int(0.1e9))
+            print(f"  #{trigger_id}: {line}  (truth {truth.distance_to_line_mm:+.0f} mm, seen by "
+                  f"{'+'.join(truth.seen_by)}; press -> console {lat_s[-1]:.2f} s"
+                  + (f"; pressed {late_ms:.0f} ms late" if late_ms > 50 else "") + ")")
         st = request(app.sock, "status")
     finally:
         app.close()
