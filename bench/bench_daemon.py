@@ -1,6 +1,6 @@
 """Trigger to verdict through the whole appliance, and the replay clip's render time.
 
-A real `courtside run` on the demo config (two mock cameras at 640x360 50 fps, the virtual button
+A real `courtside run` on the demo config (its two mock cameras, 960x540 50 fps, the virtual button
 box and the console on ptys). For each of N shots of the rally: press the button 0.3 s after the
 bounce and time press -> the verdict line on the console (what the operator waits for). It
 includes the wait for the after_s part of the window to be recorded, by design (the daemon decodes
@@ -109,7 +109,8 @@ def main(argv: list[str] | None = None) -> int:
     det = BallDetector(cfg.analysis.model or None, threads=cfg.analysis.threads)
     _analysis_alone(cfg, triggers[0], det)  # warm, as the daemon's analysis process is
     alone = [_analysis_alone(cfg, t, det) for t in triggers]
-    print(f"trigger to verdict (press -> console line), {len(lat_s)} presses, 2 cameras 640x360, window "
+    cams = " and ".join(sorted({f"{c.width}x{c.height}" for c in cfg.cameras}))
+    print(f"trigger to verdict (press -> console line), {len(lat_s)} presses, {len(cfg.cameras)} cameras {cams}, window "
           f"{cfg.trigger.before_s:g}+{cfg.trigger.after_s:g} s:")
     print(f"  median {statistics.median(lat_s):.2f} s, max {max(lat_s):.2f} s "
           f"(analysis process: median {statistics.median(worker_ms) / 1000:.2f} s)")
