@@ -16,6 +16,7 @@ Baselines measured in the same run, on this machine:
 from __future__ import annotations
 
 import argparse
+import shutil
 import statistics
 import tempfile
 import time
@@ -67,14 +68,26 @@ def _encode_alone(n_frames: int, width: int, height: int, fps: float) -> float:
 
 
 def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--shots", type=int, default=SHOTS)
+    ap.add_argument("--keep", action="store_true",
+                    help="keep the run's directory (config, daemon.log, ~1 GB of recordings, events) and print it")
+    args = ap.parse_args(argv)
+    work = Path(tempfile.mkdtemp(prefix="courtside-bench-daemon-"))
+    try:
+        return _bench(args.shots, work)
+    finally:
+        if args.keep:
+            print(f"run directory kept: {work}")
+        else:
+            shutil.rmtree(work, ignore_errors=True)
+
+
+def _bench(shots: int, work: Path) -> int:
     from appliance.daemon.status_socket import request
     from appliance.demo import PRESS_AFTER_BOUNCE_S, _wait_event, launch
     from drivers.base import monotonic_ns
 
-    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--shots", type=int, default=SHOTS)
-    args = ap.parse_args(argv)
-    work = Path(tempfile.mkdtemp(prefix="courtside-bench-daemon-"))
     app = launch(work, say=lambda *_: None)
     cfg = app.cfg
     lat_s: list[float] = []
@@ -83,7 +96,7 @@ def main(argv: list[str] | None = None) -> int:
     replays: list[dict] = []
     try:
         earliest = monotonic_ns() + int((cfg.trigger.before_s + 0.3) * 1e9)
-        for _ in range(args.shots):
+        for _ in range(shots):
             truth = app.next_bounce(earliest)
             t_press = app.press_after(truth)
             trigger_id, line = app.read_verdict_line()
