@@ -151,16 +151,18 @@ def report(shots: list[Shot]) -> str:
 
 
 def main(argv: list[str] | None = None) -> int:
+    from appliance.analysis.cli_calibrate import image_size_arg
+
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--rallies", type=int, default=20, help="rally seeds (12 shots each)")
     ap.add_argument("--seed", type=int, default=100, help="first rally seed (3-22 served while the joint fit was built)")
-    ap.add_argument("--size", default="640x360", help="camera size WxH (the demo's and the e2e rig's is 960x540)")
+    ap.add_argument("--size", type=image_size_arg, default="640x360", help="camera size WxH (the demo's and the e2e rig's is 960x540)")
     ap.add_argument("--workers", type=int, default=2)
     ap.add_argument("--no-doc", action="store_true", help="do not update docs/benchmarks.md")
     ap.add_argument("--crf", type=int, default=None, help="encode at this x264 CRF instead of the recorder's default")
     ap.add_argument("--cases", help="write one JSON line per shot (truth, each way's call) here")
     a = ap.parse_args(argv)
-    width, height = (int(x) for x in a.size.lower().split("x"))
+    width, height = a.size
     jobs = [(s, k, width, height, a.crf) for s in range(a.seed, a.seed + a.rallies) for k in range(SHOTS)]
     import logging
 

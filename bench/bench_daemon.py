@@ -1,6 +1,6 @@
 """Trigger to verdict through the whole appliance, and the replay clip's render time.
 
-A real `courtside run` on the demo config (its two mock cameras, 960x540 50 fps, the virtual button
+A real `courtside run` on the demo config (its two mock cameras, at the config's size, the virtual button
 box and the console on ptys). For each of N shots of the rally: press the button 0.3 s after the
 bounce and time press -> the verdict line on the console (what the operator waits for). It
 includes the wait for the after_s part of the window to be recorded, by design (the daemon decodes

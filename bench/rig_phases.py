@@ -136,13 +136,11 @@ def _shots(text: str) -> list[int]:
 
 
 def _size(text: str) -> tuple[int, int]:
-    w, sep, h = text.lower().partition("x")
-    try:
-        size = (int(w), int(h))
-    except ValueError:
-        size = (0, 0)
-    if not sep or size[0] < 160 or size[1] < 90:
-        raise argparse.ArgumentTypeError(f"{text}: give the image as WxH, at least 160x90, e.g. 960x540 or 1280x720")
+    from appliance.analysis.cli_calibrate import image_size_arg
+
+    size = image_size_arg(text)
+    if size[0] < 160 or size[1] < 90:
+        raise argparse.ArgumentTypeError(f"{text}: the image must be at least 160x90, e.g. 960x540 or 1280x720")
     return size
 
 

@@ -16,7 +16,8 @@ import numpy as np
 from appliance.errors import EXIT_OK, UsageError
 
 
-def _size(text: str) -> tuple[int, int]:
+def image_size_arg(text: str) -> tuple[int, int]:
+    """An image size written WIDTHxHEIGHT (`1280x720`), as an argparse type."""
     try:
         w, h = text.lower().split("x")
         return int(w), int(h)
@@ -28,7 +29,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--marks", help="marks JSON clicked on a camera image")
     parser.add_argument("--out", help="calibration JSON to write")
     parser.add_argument("--intrinsics", help="intrinsics JSON from `calibrate intrinsics` (else those in the marks file, else estimated)")
-    parser.add_argument("--image-size", type=_size, help="the camera's recording size WxH (refuses marks of another size)")
+    parser.add_argument("--image-size", type=image_size_arg, help="the camera's recording size WxH (refuses marks of another size)")
     parser.add_argument("--max-rms-px", type=float, default=2.0, help="refuse a calibration above this reprojection error (default 2)")
     parser.add_argument("--refine", default="auto", help="intrinsics refined on the marks: auto, none, or a list like f,k1 (f, c, k1, k2)")
     sub = parser.add_subparsers(dest="calib_action", metavar="ACTION")
