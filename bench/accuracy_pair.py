@@ -118,8 +118,14 @@ def report(shots: list[Shot]) -> str:
     from appliance.analysis.verdict import TOO_CLOSE, decide, true_call
 
     both = [s for s in shots if "joint" in s.calls]
-    lines = [f"{len(shots)} shots near the line, {len(both)} measured by both cameras; errors in mm (both-camera shots for every row)",
-             "way          n   mean median    P95    max   <5mm  <10mm CI95cov  width  right close WRONG"]
+    lines = [f"{len(shots)} shots near the line, {len(both)} measured by both cameras; errors in mm (both-camera shots for every row)"]
+    if not both:  # nothing to set side by side (a short run, or cameras too small to track the ball)
+        for way in ("a", "b"):
+            e = np.array([abs(s.calls[way][0] - s.truth_mm) for s in shots if way in s.calls])
+            lines.append(f"{way}: measured {len(e)} of {len(shots)} shots" + (f", mean {e.mean():.2f} mm, max {e.max():.1f} mm" if len(e) else ""))
+        lines.append("no shot was measured by both cameras: no joint or average row (run more rallies or a larger --size)")
+        return "\n".join(lines)
+    lines.append("way          n   mean median    P95    max   <5mm  <10mm CI95cov  width  right close WRONG")
     for way in WAYS:
         rows = [(s.calls[way], s.truth_mm) for s in both]
         e = np.array([abs(c[0] - t) for c, t in rows])
