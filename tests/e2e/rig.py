@@ -6,6 +6,7 @@ from the world, mapped onto the sensor clock through the cameras' shared world o
 
 from __future__ import annotations
 
+import argparse
 import json
 import multiprocessing as mp
 import os
@@ -17,6 +18,7 @@ from typing import Any, Callable
 import numpy as np
 import pytest
 
+from appliance.analysis.cli_calibrate import image_size_arg
 from appliance.analysis.detector import shipped_model_path
 from appliance.config import Config, load_config
 from appliance.daemon.notify import Notifier
@@ -28,6 +30,15 @@ from hw_mocks.render_process import prestart, raise_priority
 SEED = 2  # a rally whose first shots are all seen by camera a, b or both (see sim.ball_seen)
 PRESS_AFTER_S = 0.25
 STARTUP_S = 5.0  # the daemon streams within this of the world's time 0; shots after it are used
+
+
+def _sim_size(text: str) -> tuple[int, int]:
+    try:
+        return image_size_arg(text)
+    except argparse.ArgumentTypeError as exc:  # one message at collection, not a ValueError's traceback
+        raise pytest.UsageError(f"COURTSIDE_E2E_SIZE: {exc}") from None
+
+
 # The mock cameras' image. Paper 001's set-up is 720p; 960x540 keeps real time on the shared 2-core
 # machine with room to spare: on 2026-12-24 (AMD EPYC, a slow evening) a ten-rally run used 0.90
 # cores on average at 960x540, 0.79 at 640x360 and 1.08 at 1280x720 (the mock sensors then up to
@@ -37,7 +48,7 @@ STARTUP_S = 5.0  # the daemon streams within this of the world's time 0; shots a
 # joint call is within 10 mm on 98.4 % of the shots there (99.5 % with detector v7), at 960x540 on
 # 99.5-100 % (all 190 with v7, mean 1.19 mm). COURTSIDE_E2E_SIZE=WxH runs the rig at another size
 # (1280x720: paper 001's).
-SIM_SIZE = tuple(int(x) for x in os.environ.get("COURTSIDE_E2E_SIZE", "960x540").lower().split("x"))
+SIM_SIZE = _sim_size(os.environ.get("COURTSIDE_E2E_SIZE", "960x540"))
 
 # The measurement holds the issue's 10 mm on 99.5-100 % of the two-camera bench's shots at 960x540,
 # but a shot's error moves from run to run with the frames' phase against the flight and the
