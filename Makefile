@@ -25,7 +25,7 @@ bench-accuracy: setup
 
 # Training only: torch (CPU) from local disk; not part of make test.
 model: setup
-	@$(VENV)/bin/pip install -q -e '.[train]'
+	@$(VENV)/bin/pip install -q -c constraints.txt -e '.[train]'
 	@mkdir -p build
 	@$(PY) -m training.train_detector --out build/ball_detector_stage1.onnx
 	@$(PY) -m training.train_detector --init build/ball_detector_stage1.onnx --clips 240 --short-clips 240 \

@@ -1,7 +1,8 @@
 #!/usr/bin/env bash
 # Idempotent set-up for a fresh Debian 12 machine (run as root, or with sudo available):
 # Debian packages that are missing, then .venv with the project installed editable.
-# A second run only checks (dpkg query + a stamp on pyproject.toml) and returns quickly.
+# Python packages at the versions of constraints.txt. A second run only checks (dpkg query + a
+# stamp on pyproject.toml and constraints.txt) and returns quickly.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 
@@ -34,10 +35,10 @@ if [ ! -x .venv/bin/python ]; then
   "$PY" -m venv .venv
 fi
 stamp=.venv/.courtside-installed
-want=$(sha256sum pyproject.toml | cut -d' ' -f1)
+want=$(cat pyproject.toml constraints.txt | sha256sum | cut -d' ' -f1)
 if [ ! -f "$stamp" ] || [ "$(cat "$stamp")" != "$want" ]; then
   echo "setup: installing courtside and its dependencies into .venv"
   .venv/bin/pip install -q --upgrade pip
-  .venv/bin/pip install -q -e '.[test]'
+  .venv/bin/pip install -q -c constraints.txt -e '.[test]'
   echo "$want" > "$stamp"
 fi
