@@ -41,8 +41,17 @@ class _Part:
     truth_mm: float | None
 
 
-def _row(e: dict, cam, cfg, court, det, clip_dir: Path, run: Path, points_frames: float = 0.0,
-         parts: list[_Part] | None = None) -> str:
+def _run_path(run: Path, configured: str) -> Path:
+    """A directory of the run's config inside `run` (the run's directory may have been copied
+    elsewhere since: a CI run's basetemp), else where the config says."""
+    inside = run / Path(configured).name
+    return inside if inside.is_dir() else Path(configured)
+
+
+def _row(e: dict, cam, cfg, court, det, clip_dir: Path, run: Path,
+         points_frames: float = 0.0) -> tuple[str, _Part | None]:
+    """One camera's row for trigger `e`, and its part of the joint rows (None where its call is not
+    a ballistic fit)."""
     from appliance.analysis.calibration import load_calibration
     from appliance.analysis.cli_measure import index_exposures
     from appliance.analysis.measure import decode_clip, measure_track
@@ -54,18 +63,18 @@ def _row(e: dict, cam, cfg, court, det, clip_dir: Path, run: Path, points_frames
 
     world, t0 = sim.sim_world(cam), int(cam.sim.world_t0_ns)
     # the window the daemon kept beside its call (outputs.keep_window), else cut from the recording
-    clip = run / "out" / f"{e['id']:06d}_{cam.name}.ts"
+    clip = _run_path(run, cfg.outputs.dir) / f"{e['id']:06d}_{cam.name}.ts"
     if not (clip.is_file() and clip.with_suffix(".idx").is_file()):
         t_from = e["t_trigger_ns"] - int(cfg.trigger.before_s * 1e9)
         t_to = e["t_trigger_ns"] + int(cfg.trigger.after_s * 1e9)
         clip = clip_dir / f"{e['id']:06d}_{cam.name}.ts"
-        rec_dir = run / "rec" if (run / "rec").is_dir() else Path(cfg.recording.dir)  # a run dir copied elsewhere
+        rec_dir = _run_path(run, cfg.recording.dir)
         write_clip(rec_dir, cam.name, t_from, t_to, clip)
     frames, t_pts = decode_clip(clip)
     exposure = index_exposures(clip.with_suffix(".idx"), t_pts)
     t_ns = np.asarray(read_index(clip.with_suffix(".idx")).records["t_ns"], np.int64)  # the sensor clock
     if len(t_ns) != len(frames):
-        return f"#{e['id']} {cam.name}: {len(frames)} frames decoded, {len(t_ns)} indexed; skipped"
+        return f"#{e['id']} {cam.name}: {len(frames)} frames decoded, {len(t_ns)} indexed; skipped", None
     truth = sim.truth_bounces({cam.name: world}, t0, int(t_ns[0]), int(t_ns[-1]))
     truth_mm = truth[0].distance_to_line_mm if truth else None
     live = next((c for c in e.get("cameras") or [] if c.get("camera") == cam.name), {})
@@ -77,7 +86,7 @@ def _row(e: dict, cam, cfg, court, det, clip_dir: Path, run: Path, points_frames
     m = measure_window(frames, list(t_ns), exposure, cal, court, "ballistic", det, int(e["t_trigger_ns"]), {})
     obs = m.observations
     if obs is None:
-        return f"#{e['id']} {cam.name}: {m.reason} (live {live_mm}), truth {truth_mm}"
+        return f"#{e['id']} {cam.name}: {m.reason} (live {live_mm}), truth {truth_mm}", None
     errs, true_pts, near = [], [], []
     true_uv = np.full((len(obs), 2), np.nan)
     period_ns = 1e9 / float(cam.fps)
@@ -98,11 +107,12 @@ def _row(e: dict, cam, cfg, court, det, clip_dir: Path, run: Path, points_frames
     near_t = m.bounce.t_ns if m.bounce else (truth[0].t_ns if truth else None)
     o_b = min(oracle.bounces, key=lambda q: abs(q.t_ns - near_t)) if oracle.bounces and near_t is not None else oracle.bounce
     er = np.array(errs) if errs else np.zeros((0, 2))
-    if parts is not None and m.bounce is not None and m.bounce.method == "ballistic":
+    part = None
+    if m.bounce is not None and m.bounce.method == "ballistic":
         wc = world.camera
         true_cal = dataclasses.replace(cal, K=wc.K.copy(), dist=wc.dist.copy(), rvec=np.asarray(wc.rvec, float).copy(),
                                        tvec=np.asarray(wc.tvec, float).copy(), param_cov=None)
-        parts.append(_Part(cam.name, m, cal, true_uv, true_cal, truth_mm))
+        part = _Part(cam.name, m, cal, true_uv, true_cal, truth_mm)
 
     def mm(x) -> str:
         return "   --  " if x is None else f"{x:+7.1f}"
@@ -114,7 +124,7 @@ def _row(e: dict, cam, cfg, court, det, clip_dir: Path, run: Path, points_frames
             f"{ci:14s} {sides:13s} true centres {mm(o_b.distance_to_line_mm if o_b else None)}  "
             f"centres: {len(er)} pts, RMS {np.sqrt((er ** 2).sum(1).mean()) if len(er) else float('nan'):.2f} px, "
             f"mean ({er[:, 0].mean() if len(er) else float('nan'):+.2f}, {er[:, 1].mean() if len(er) else float('nan'):+.2f}) px"
-            + "".join(near))
+            + "".join(near)), part
 
 
 def _joint_row(ident: int, parts: list[_Part], court, sync_s: float) -> str | None:
@@ -165,7 +175,7 @@ def main(argv: list[str] | None = None) -> int:
     court = CourtGeometry.from_config(cfg.court)
     det = BallDetector()
     want = {int(x) for x in a.ids.split(",")} if a.ids else None
-    verdicts = [e for e in read_events(run / "out") if e.get("kind") == "verdict" and e.get("t_trigger_ns")]
+    verdicts = [e for e in read_events(_run_path(run, cfg.outputs.dir)) if e.get("kind") == "verdict" and e.get("t_trigger_ns")]
     print("distances in mm from the line's outer edge; live = the daemon's call for the camera, again = re-measured "
           "here, true centres = the same fit on the world's centres of the same frames")
     with tempfile.TemporaryDirectory() as d:
@@ -173,7 +183,10 @@ def main(argv: list[str] | None = None) -> int:
             if want is None or e["id"] in want:
                 parts: list[_Part] = []
                 for cam in cfg.cameras:
-                    print(_row(e, cam, cfg, court, det, Path(d), run, a.points, parts), flush=True)
+                    row, part = _row(e, cam, cfg, court, det, Path(d), run, a.points)
+                    print(row, flush=True)
+                    if part is not None:
+                        parts.append(part)
                 if cfg.analysis.joint_fit:
                     line = _joint_row(e["id"], parts, court, cfg.analysis.camera_sync_ms * 1e-3)
                     if line:
