@@ -58,6 +58,7 @@ class TrackerParams:
     min_length: int = 10  # measured frames (paper 000)
     max_pred_error_px: float = 5.0  # mean prediction error of an accepted trajectory (paper 000) ...
     error_step_px: float = 30.0  # ... in px while the step is shorter than this, in its share of the step beyond
+    head_error_factor: float = 4.0  # a track's first point this many times max_pred_error_px off the next points' flight is not the ball
     max_gap_frames: int = 6  # frames bridged without a detection before a trajectory ends
     max_step_px: float = 320.0  # farthest an unknown-speed seed pair may be apart per frame (a 30 m/s
     # shot near the camera of the begira preset steps up to ~280 px at 50 fps)
@@ -276,10 +277,31 @@ def _accept(h: _Hyp, p: TrackerParams) -> bool:
     return extent >= p.min_motion_px
 
 
+def _head_strays(points: list[TrackPoint], jump_frames: list[int], p: TrackerParams) -> bool:
+    """Whether the first point is off the flight of the next three. A seed pair's first point is
+    never predicted (the filter starts from it), so a shoe or a clutter blob one or two frames before
+    the ball's first detection can head its track, and wins the merge of hypotheses that agree on
+    their last points because it adds a score. Judged as the tracker judges a prediction error: the
+    quadratic through the next three points (their own times), in units of the step once it is long."""
+    if len(points) < 5 or any(q.frame in jump_frames for q in points[1:4]):  # a bounce there: no model to judge by
+        return False
+    t = np.array([q.t_ns - points[1].t_ns for q in points[:4]], float) * 1e-9
+    uv = np.array([(q.u, q.v) for q in points[1:4]])
+    w = np.array([np.prod([(t[0] - t[j]) / (t[i] - t[j]) for j in range(1, 4) if j != i]) for i in range(1, 4)])
+    guess = w @ uv
+    per_frame = math.hypot(points[2].u - points[1].u, points[2].v - points[1].v) / (points[2].frame - points[1].frame)
+    step = per_frame * (points[1].frame - points[0].frame)  # how far the ball moves to the first point's frame
+    error = math.hypot(points[0].u - guess[0], points[0].v - guess[1]) / max(1.0, step / p.error_step_px)
+    return error > p.head_error_factor * p.max_pred_error_px
+
+
 def _track(h: _Hyp, p: TrackerParams) -> Track:
+    points = list(h.points)
+    while _head_strays(points, h.jump_frames, p) and len(points) > p.min_length:
+        points.pop(0)
     mean_err = _mean_error(h.errors)
-    mean_score = float(np.mean([pt.score for pt in h.points]))
-    return Track(points=list(h.points), score=mean_score * math.exp(-mean_err / (2.0 * p.max_pred_error_px)),
+    mean_score = float(np.mean([pt.score for pt in points]))
+    return Track(points=points, score=mean_score * math.exp(-mean_err / (2.0 * p.max_pred_error_px)),
                  jump_frames=list(h.jump_frames))
 
 

@@ -156,3 +156,41 @@ def test_a_track_ends_where_the_ball_leaves_the_view() -> None:
 
     assert any(mixes(tr) for tr in free), "without the view's size the ball's track runs on into the shoe"
     assert bound and not any(mixes(tr) for tr in bound)
+
+
+@pytest.mark.parametrize("gap", [1, 2])
+def test_a_blob_just_before_the_balls_first_detection_does_not_head_its_track(gap: int) -> None:
+    """A seed pair's first point is never predicted, and a longer history outranks a shorter one
+    with the same last points: a shoe one or two frames before the ball enters would head the track."""
+    rng = np.random.default_rng(9)
+    u, v = ball_path(60)
+    first = 20  # the ball enters the view here
+    dets: list[list[Detection]] = []
+    for k in range(60):
+        row = [Detection(k, u[k] + rng.normal(0, 0.3), v[k] + rng.normal(0, 0.3), 6.0, 0.9)] if k >= first else []
+        if k == first - gap:
+            row.append(Detection(k, u[first] - 90.0, v[first] + 50.0, 4.0, 0.8))  # a shoe 100 px away
+        dets.append(row)
+    t_ns = [int(round(k * 1e9 / FPS)) + 10**12 for k in range(60)]
+    track = track_ball(dets, t_ns)
+    assert track is not None
+    assert track.points[0].frame == first
+    assert all(abs(p.u - u[p.frame]) < 2.0 and abs(p.v - v[p.frame]) < 2.0 for p in track.points)
+    # the check is the tracker's: with it off, the blob heads the track
+    loose = track_ball(dets, t_ns, TrackerParams(head_error_factor=float("inf")))
+    assert loose is not None and loose.points[0].frame == first - gap
+
+
+def test_a_ball_slowing_at_the_start_of_its_track_keeps_its_first_point() -> None:
+    """The head check allows the flight's own curvature and the detector's noise (fast balls near the camera too)."""
+    rng = np.random.default_rng(10)
+    for trial in range(20):
+        n = 14
+        t = np.arange(n) / FPS
+        speed = rng.uniform(200.0, 13000.0)  # 4 to 260 px per frame
+        slowing = rng.uniform(0.0, min(25000.0, speed / 0.3))  # px/s²: ~10 px a frame² near the camera
+        u = 60.0 + speed * t - 0.5 * slowing * t**2
+        v = 100.0 + 0.3 * speed * t + 0.5 * 3000.0 * t**2
+        dets = [[Detection(k, u[k] + rng.normal(0, 0.5), v[k] + rng.normal(0, 0.5), 8.0, 0.9)] for k in range(n)]
+        track = track_ball(dets, [int(round(x * 1e9)) + 10**12 for x in t])
+        assert track is not None and track.points[0].frame == 0, (trial, speed)
