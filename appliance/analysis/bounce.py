@@ -10,7 +10,10 @@ are linear in (x_c, y_c, v_in, v_out), so a dense scan over t_c solves each hypo
 wrong minima of a ball flying straight at or away from the camera. The linear hypotheses are
 solved robustly (seeded on the frames nearest the split, then Huber-reweighted with hard
 rejection), so a stray detection or the ball's shadow does not move them; windows are taken by
-time, so a gap in the track does not pull far points in.
+time, so a gap in the track does not pull far points in. The arcs end where the ball meets the
+court again: a low bounce lands a second time within the window (a ball leaving at 1.3 m/s is
+back 0.27 s later), so `bounds_ns` keeps a fit to the centres between its neighbouring landings
+(measure._between_landings finds them; joint.py cuts each camera's window the same way).
 
 What limits it (accuracy bench, 0.3 px centre noise per axis): the contact's position along the
 flight is fixed by where the two arcs meet, which is poorly conditioned when the ball flies
@@ -435,13 +438,55 @@ def find_bounce_candidates(
 
 
 # --------------------------------------------------------------------------- fit
+def arc_span_s(v_in_mm_s: Sequence[float], v_out_mm_s: Sequence[float]) -> tuple[float, float]:
+    """The times from the contact, (before, after), where the incoming arc last left the court and
+    the outgoing arc comes down on it again (no drag: the vertical motion alone). A low bounce lands
+    again within the fit's window (a ball leaving at 1.3 m/s is back 0.27 s later, 13 frames at 50
+    fps), and the centres beyond belong to another pair of arcs."""
+    vz_in, vz_out = float(v_in_mm_s[2]), float(v_out_mm_s[2])
+    before = 2.0 * vz_in / G_MM_S2 if vz_in < 0 else -math.inf
+    after = 2.0 * vz_out / G_MM_S2 if vz_out > 0 else math.inf
+    return before, after
+
+
 def fit_bounce(
     obs: Observations,
     cal: Calibration,
     params: BallisticParams = BallisticParams(),
     split_index: int | None = None,
+    bounds_ns: tuple[int, int] | None = None,
 ) -> BounceFit:
-    """Fit two ballistic arcs meeting on the court around the bounce after `split_index`."""
+    """Fit two ballistic arcs meeting on the court around the bounce after `split_index`.
+    `bounds_ns`: the ball's contacts with the court before and after this one (the neighbouring
+    bounces); only the centres between them, clear of their exposures, belong to these two arcs."""
+    if bounds_ns is not None:
+        frame_dt = _frame_dt_s((obs.t_ns - obs.t_ns[0]).astype(float) * 1e-9)
+        margin_ns = (0.5 * params.exposure_s + 0.25 * frame_dt) * 1e9
+        inside = (obs.t_ns > bounds_ns[0] + margin_ns) & (obs.t_ns < bounds_ns[1] - margin_ns)
+        if split_index is not None:
+            split_index = int(np.sum(inside[: split_index + 1])) - 1
+        obs = obs.subset(inside)
+        if split_index is not None and not 0 <= split_index < len(obs) - 1:
+            raise BounceError("the ball is not seen on both sides of the bounce", reason="ball_not_seen_at_bounce")
+    return _fit_bounce_window(obs, cal, params, split_index)
+
+
+def _between_contacts(t_ns: np.ndarray, fit: "BounceFit", params: BallisticParams, frame_dt_s: float) -> np.ndarray:
+    """Which of these times lie between the fitted arcs' other contacts with the court. The margin:
+    a frame whose exposure reaches one of them sees a bent streak, and the contacts' times are
+    fitted (a vertical speed 13 mm/s off moves the next one by 2.7 ms)."""
+    before, after = arc_span_s(fit.v_in_mm_s, fit.v_out_mm_s)
+    dt = (np.asarray(t_ns, np.int64) - int(fit.t_ns)).astype(float) * 1e-9
+    margin = 0.5 * params.exposure_s + 0.25 * frame_dt_s
+    return (dt > before + margin) & (dt < after - margin)
+
+
+def _fit_bounce_window(
+    obs: Observations,
+    cal: Calibration,
+    params: BallisticParams,
+    split_index: int | None,
+) -> BounceFit:
     n = len(obs)
     if n < 2 * params.min_side_frames:
         raise BounceError(f"only {n} ball positions; the fit needs {2 * params.min_side_frames}", reason="too_few_points")

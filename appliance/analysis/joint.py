@@ -36,8 +36,8 @@ import numpy as np
 from scipy.optimize import least_squares
 
 from appliance.analysis.bounce import (
-    FLIGHT_STEPS, Z95, BallisticParams, BounceError, BounceFit, Observations, _cal_residuals, _correlation_inflation,
-    _frame_dt_s, _unphysical, _window, central_jacobian, inverse,
+    FLIGHT_STEPS, Z95, BallisticParams, BounceError, BounceFit, Observations, _between_contacts, _cal_residuals,
+    _correlation_inflation, _frame_dt_s, _unphysical, _window, central_jacobian, inverse,
 )
 from appliance.analysis.calibration import Calibration
 from appliance.log import log_event
@@ -104,7 +104,10 @@ def _part(v: View, t0_ns: int, params: BallisticParams) -> _Part:
     sel = np.arange(len(v.obs))[lo:hi]
     sub = v.obs.subset(sel)
     t_s = t_all[sel]
-    keep = ~np.isin(sub.frame, v.fit.outliers) & (np.abs(t_s - tc) >= 0.5 * params.exposure_s)
+    # the camera's own fit's strays, a streak bent by the contact, and the centres past the flight's
+    # other contacts with the court (bounce.arc_span_s): those belong to another pair of arcs
+    keep = (~np.isin(sub.frame, v.fit.outliers) & (np.abs(t_s - tc) >= 0.5 * params.exposure_s)
+            & _between_contacts(sub.t_ns, v.fit, params, _frame_dt_s(t_all)))
     sub = sub.subset(keep)
     scale = max(float(v.fit.rms_px), params.sigma_floor_px)
     return _Part(v.name, v.cal, sub.uv, t_s[keep], sub.weights(), scale, float(v.fit.rms_px), v.cal.params(),

@@ -16,8 +16,8 @@ from typing import Any, Callable, Iterator, Sequence
 
 import numpy as np
 
-from appliance.analysis.bounce import (BallisticParams, BounceError, BounceFit, Observations, find_bounce_candidates, fit_bounce,
-                                      flight_blur_px, flight_radii_px)
+from appliance.analysis.bounce import (BallisticParams, BounceError, BounceFit, Observations, arc_span_s,
+                                      find_bounce_candidates, fit_bounce, flight_blur_px, flight_radii_px)
 from appliance.analysis.calibration import Calibration
 from appliance.analysis.streaming import detect_while_decoding
 from appliance.analysis.verdict import NO_BOUNCE, decide
@@ -186,6 +186,46 @@ def _implausible(fit: BounceFit, obs: Observations, calibration: Calibration, fr
     return None
 
 
+LANDING_AGREE_FRAMES = 3.0  # a split this close to where a fitted arc meets the court again is that landing
+
+
+def _between_landings(found: dict[int, BounceFit], splits: list[int], obs: Observations, calibration: Calibration,
+                      params: BallisticParams, frame_dt_ns: float) -> dict[int, BounceFit]:
+    """The bounces fitted again, each on the centres between its neighbouring landings. A low
+    bounce lands again inside the fit's window (a ball leaving at 1.3 m/s is back 0.27 s later, 13
+    frames); the first centres past that landing lie within a pixel or two of the first arc's
+    continuation, pass the outlier rejection and bend the fit, and the second bounce's own window
+    holds the first's arcs. A split counts as the landing only where a fitted arc meets the court
+    near it (bounce.arc_span_s), so a split where the ball leaves the view bounds nothing. Where
+    too little is left between two landings, the fit over the whole window stands."""
+    half_ns = params.window_frames * frame_dt_ns
+    agree_ns = LANDING_AGREE_FRAMES * frame_dt_ns
+    t_split = [int((int(obs.t_ns[k]) + int(obs.t_ns[k + 1])) // 2) for k in splits]
+    bounds = {i: [-(2**62), 2**62] for i in range(len(splits))}
+    linked = False
+    for i, f in found.items():
+        before_s, after_s = arc_span_s(f.v_in_mm_s, f.v_out_mm_s)
+        for j, tj in enumerate(t_split):
+            d = tj - int(f.t_ns)
+            if j != i and 0 < d < half_ns and abs(d - after_s * 1e9) < agree_ns:  # j: where i's ball lands again
+                bounds[i][1], bounds[j][0], linked = min(bounds[i][1], tj), max(bounds[j][0], t_split[i]), True
+            if j != i and -half_ns < d < 0 and abs(d - before_s * 1e9) < agree_ns:  # j: the landing before i
+                bounds[i][0], bounds[j][1], linked = max(bounds[i][0], tj), min(bounds[j][1], t_split[i]), True
+    if not linked:
+        return found
+    out = dict(found)
+    for i, (lo, hi) in bounds.items():
+        if (lo, hi) == (-(2**62), 2**62):
+            continue
+        try:
+            out[i] = fit_bounce(obs, calibration, params, split_index=splits[i], bounds_ns=(lo, hi))
+            log_event(log, "bounce_between_landings", t_ns=int(out[i].t_ns), y_mm=round(out[i].distance_to_line_mm, 2),
+                      whole_window_mm=round(found[i].distance_to_line_mm, 2) if i in found else None)
+        except BounceError:
+            pass
+    return out
+
+
 def one_per_bounce(fits: Sequence[BounceFit], min_gap_ns: float) -> list[BounceFit]:
     """Fits in time order, one per bounce: two splits whose contacts lie closer than min_gap_ns
     are one bounce seen twice (no ball bounces twice within a frame or so); the surer one stays."""
@@ -217,18 +257,21 @@ def measure_track(
         return _no_bounce("no_ball", timings, track_uv=track_uv, track_frames=track_frames)
     frame_dt = float(np.median(np.diff(obs.t_ns)))
     cands = find_bounce_candidates(obs, calibration, prm)
-    fits: list[BounceFit] = []
+    found: dict[int, BounceFit] = {}
     last_error: BounceError | None = None
-    for k, _err in cands:
+    for i, (k, _err) in enumerate(cands):
         try:
             if method == "ballistic":
-                fits.append(fit_bounce(obs, calibration, prm, split_index=k))
+                found[i] = fit_bounce(obs, calibration, prm, split_index=k)
             else:
                 from appliance.analysis.begira2d import begira_fit
 
-                fits.append(begira_fit(obs, calibration, prm.ball_radius_mm, split_index=k))
+                found[i] = begira_fit(obs, calibration, prm.ball_radius_mm, split_index=k)
         except BounceError as exc:
             last_error = exc
+    if method == "ballistic":
+        found = _between_landings(found, [k for k, _ in cands], obs, calibration, prm, frame_dt)
+    fits = [found[i] for i in sorted(found)]
     timings["fit"] = (time.perf_counter() - t0) * 1e3
     extra = {"track_uv": track_uv, "track_frames": track_frames}
     if not fits:

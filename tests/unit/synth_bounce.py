@@ -45,10 +45,20 @@ class Shot:
     v_out: np.ndarray
 
 
-def centres(shot: Shot, t_s: np.ndarray) -> np.ndarray:
+def centres(shot: Shot, t_s: np.ndarray, land_again: bool = False) -> np.ndarray:
+    """Ball centres at t_s from the contact. `land_again`: the outgoing arc comes down on the
+    court a second time (and leaves it at 0.9x along, 0.6x up) instead of passing through it."""
     c = np.array([shot.x_mm, shot.y_mm, BALL_R])
     v = np.where((t_s < 0)[:, None], shot.v_in, shot.v_out)
-    return c + v * t_s[:, None] + 0.5 * GRAVITY * (t_s**2)[:, None]
+    X = c + v * t_s[:, None] + 0.5 * GRAVITY * (t_s**2)[:, None]
+    t2 = 2.0 * shot.v_out[2] / -GRAVITY[2]
+    after = t_s > t2
+    if land_again and np.any(after):
+        c2 = c + shot.v_out * t2 + 0.5 * GRAVITY * t2**2
+        v3 = (shot.v_out + GRAVITY * t2) * np.array([0.9, 0.9, -0.6])
+        d = t_s[after] - t2
+        X[after] = c2 + v3 * d[:, None] + 0.5 * GRAVITY * (d**2)[:, None]
+    return X
 
 
 def silhouette_px(cam: Calibration, X: np.ndarray) -> np.ndarray:
@@ -68,14 +78,16 @@ def random_shot(rng: np.random.Generator) -> Shot:
 
 def observe(shot: Shot, rng: np.random.Generator, noise_px: float = 0.3, n_side: int = 12, fps: float = 50.0,
             t0_ns: int = 5_000_000_000, drop: tuple[int, ...] = (), eye: tuple[float, float, float] | None = None,
-            clock_offset_ns: int = 0) -> Observations:
+            clock_offset_ns: int = 0, n_after: int | None = None, land_again: bool = False) -> Observations:
     """`eye`: the camera's position (default true_camera's); `clock_offset_ns`: added to the frame
-    times the camera reports (a camera whose clock runs ahead)."""
+    times the camera reports (a camera whose clock runs ahead); `n_after`: frames after the contact
+    (default n_side); `land_again`: see centres."""
     cam = true_camera() if eye is None else true_camera(eye)
-    idx = np.arange(-n_side, n_side)
+    idx = np.arange(-n_side, n_side if n_after is None else n_after)
     t_s = (idx + rng.uniform(0.05, 0.95)) / fps
-    uv = silhouette_px(cam, centres(shot, t_s)) + rng.normal(0.0, noise_px, (len(t_s), 2))
+    X = centres(shot, t_s, land_again)
+    uv = silhouette_px(cam, X) + rng.normal(0.0, noise_px, (len(t_s), 2))
     keep = np.array([i not in drop for i in range(len(idx))])
     frames = idx - idx[0]
-    r = cam.K[0, 0] * BALL_R / np.linalg.norm(centres(shot, t_s) @ cam.R.T + cam.tvec, axis=1)
+    r = cam.K[0, 0] * BALL_R / np.linalg.norm(X @ cam.R.T + cam.tvec, axis=1)
     return Observations(frames[keep], (t0_ns + clock_offset_ns + np.round(t_s * 1e9)).astype(np.int64)[keep], uv[keep], r[keep])

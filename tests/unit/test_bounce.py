@@ -265,3 +265,39 @@ def test_a_stray_centre_that_decides_the_contact_is_found_by_refitting_without_i
     refit = fit_bounce(obs, cal, dataclasses.replace(prm, contact_outlier_refit=True))
     assert stray not in linear.outliers and abs(linear.distance_to_line_mm - truth) > 30.0
     assert stray in refit.outliers and abs(refit.distance_to_line_mm - truth) < 20.0
+
+
+
+def test_a_low_bounce_is_fitted_on_the_centres_before_it_lands_again(cal):
+    """A ball leaving the court at 1.3 m/s is back on it 0.265 s later, inside the fit's 18-frame
+    window. The first centres after that landing lie within a pixel or two of the first arc's
+    continuation, pass the outlier rejection and bend the fit; bounded by the landing they do not."""
+    shot = Shot(5000.0, 85.0, np.array([-19600.0, -6400.0, -2300.0]), np.array([-18600.0, -6000.0, 1300.0]))
+    eye = (12000.0, 2500.0, 3000.0)
+    obs = observe(shot, np.random.default_rng(21), noise_px=0.0, n_side=9, n_after=20, eye=eye, land_again=True)
+    landing_ns = 5_000_000_000 + int(2 * 1300.0 / 9806.65 * 1e9)
+    whole = fit_bounce(obs, true_camera(eye), PARAMS, split_index=8)
+    bounded = fit_bounce(obs, true_camera(eye), PARAMS, split_index=8, bounds_ns=(0, landing_ns))
+    assert abs(bounded.distance_to_line_mm - 85.0) < 0.05 and bounded.n_out in (12, 13)
+    assert abs(whole.distance_to_line_mm - 85.0) > 1.0  # this draw's phase: bent by 2.8 mm
+    with pytest.raises(BounceError):  # nothing left on one side
+        fit_bounce(obs, true_camera(eye), PARAMS, split_index=8, bounds_ns=(0, 5_010_000_000))
+
+
+def test_the_measurement_bounds_each_bounce_by_the_next_one_where_its_arc_lands():
+    from appliance.analysis.measure import CourtGeometry, measure_track
+    from appliance.analysis.tracker import TrackPoint
+
+    shot = Shot(5000.0, 85.0, np.array([-19600.0, -6400.0, -2300.0]), np.array([-18600.0, -6000.0, 1300.0]))
+    eye = (12000.0, 2500.0, 3000.0)
+    court = CourtGeometry(line_width_mm=50.0, ball_diameter_mm=2 * BALL_R, contact_radius_mm=12.0, line_touch="in")
+    for seed in (21, 23, 27, 28):  # draws whose whole-window fit is bent by 2.3-3.2 mm
+        obs = observe(shot, np.random.default_rng(seed), noise_px=0.0, n_side=9, n_after=20, eye=eye, land_again=True)
+        pts = [TrackPoint(int(f), int(t), float(u), float(v), float(r), 0.9) for f, t, (u, v), r in
+               zip(obs.frame, obs.t_ns, obs.uv, obs.radius_px)]
+        m = measure_track(pts, true_camera(eye), court, "ballistic", PARAMS)
+        first = min(m.bounces, key=lambda b: abs(b.t_ns - 5_000_000_000))
+        assert len(m.bounces) == 2 and abs(first.t_ns - 5_000_000_000) < 1_000_000
+        assert abs(first.distance_to_line_mm - 85.0) < 0.1, seed
+
+

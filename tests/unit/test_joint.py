@@ -170,3 +170,26 @@ def test_three_noisy_cameras_call_closer_than_two(cals):
         inside.append(f3.ci95_mm[0] <= shot.y_mm <= f3.ci95_mm[1])
     assert np.sqrt(np.mean(np.square(e3))) <= np.sqrt(np.mean(np.square(e2)))
     assert np.mean(inside) >= 0.8
+
+
+def test_the_joint_fit_leaves_out_what_each_camera_sees_after_the_ball_lands_again():
+    """A low bounce lands a second time inside the window; each camera's own fit stops there, and
+    so must the one flight fitted to both (its window is cut again from each camera's track)."""
+    cams = true_camera(), true_camera(OTHER_END)
+    rng = np.random.default_rng(25)
+    shot = Shot(5200.0, 60.0, np.array([12000.0, 1500.0, -2400.0]), np.array([11000.0, 1400.0, 1300.0]))
+    from appliance.analysis.measure import CourtGeometry, measure_track
+    from appliance.analysis.tracker import TrackPoint
+
+    court = CourtGeometry(line_width_mm=50.0, ball_diameter_mm=2 * BALL_R, contact_radius_mm=12.0, line_touch="in")
+    views = []
+    for cam, eye in zip(cams, (None, OTHER_END)):
+        obs = observe(shot, rng, noise_px=0.0, n_side=10, n_after=20, eye=eye, land_again=True)
+        pts = [TrackPoint(int(f), int(t), float(u), float(v), float(r), 0.9)
+               for f, t, (u, v), r in zip(obs.frame, obs.t_ns, obs.uv, obs.radius_px)]
+        own = min(measure_track(pts, cam, court, "ballistic", PARAMS).bounces, key=lambda b: abs(b.t_ns - 5_000_000_000))
+        views.append(View("ab"[len(views)], obs, cam, own))
+        assert abs(own.distance_to_line_mm - 60.0) < 0.5
+    fit = fit_joint(views, PARAMS)
+    assert abs(fit.distance_to_line_mm - 60.0) < 0.5
+    assert fit.n_out <= 2 * 13  # 0.265 s of outgoing arc a camera
