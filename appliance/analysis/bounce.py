@@ -460,8 +460,7 @@ def fit_bounce(
     `bounds_ns`: the ball's contacts with the court before and after this one (the neighbouring
     bounces); only the centres between them, clear of their exposures, belong to these two arcs."""
     if bounds_ns is not None:
-        frame_dt = _frame_dt_s((obs.t_ns - obs.t_ns[0]).astype(float) * 1e-9)
-        margin_ns = (0.5 * params.exposure_s + 0.25 * frame_dt) * 1e9
+        margin_ns = _landing_margin_s(params, _frame_dt_s((obs.t_ns - obs.t_ns[0]).astype(float) * 1e-9)) * 1e9
         inside = (obs.t_ns > bounds_ns[0] + margin_ns) & (obs.t_ns < bounds_ns[1] - margin_ns)
         if split_index is not None:
             split_index = int(np.sum(inside[: split_index + 1])) - 1
@@ -471,13 +470,18 @@ def fit_bounce(
     return _fit_bounce_window(obs, cal, params, split_index)
 
 
+def _landing_margin_s(params: BallisticParams, frame_dt_s: float) -> float:
+    """How far from another landing a centre must lie to belong to these arcs: a frame whose
+    exposure reaches it sees a bent streak, and a landing's time is fitted (a vertical speed 13
+    mm/s off moves the next one by 2.7 ms)."""
+    return 0.5 * params.exposure_s + 0.25 * frame_dt_s
+
+
 def _between_contacts(t_ns: np.ndarray, fit: "BounceFit", params: BallisticParams, frame_dt_s: float) -> np.ndarray:
-    """Which of these times lie between the fitted arcs' other contacts with the court. The margin:
-    a frame whose exposure reaches one of them sees a bent streak, and the contacts' times are
-    fitted (a vertical speed 13 mm/s off moves the next one by 2.7 ms)."""
+    """Which of these times lie between the fitted arcs' other contacts with the court."""
     before, after = arc_span_s(fit.v_in_mm_s, fit.v_out_mm_s)
     dt = (np.asarray(t_ns, np.int64) - int(fit.t_ns)).astype(float) * 1e-9
-    margin = 0.5 * params.exposure_s + 0.25 * frame_dt_s
+    margin = _landing_margin_s(params, frame_dt_s)
     return (dt > before + margin) & (dt < after - margin)
 
 

@@ -100,14 +100,15 @@ def _calibration_basis(cal: Calibration) -> np.ndarray:
 def _part(v: View, t0_ns: int, params: BallisticParams) -> _Part:
     t_all = (v.obs.t_ns - t0_ns).astype(float) * 1e-9
     tc = (v.fit.t_ns - t0_ns) * 1e-9
-    lo, hi = _window(t_all, tc, params.window_frames * _frame_dt_s(t_all))
+    frame_dt = _frame_dt_s(t_all)
+    lo, hi = _window(t_all, tc, params.window_frames * frame_dt)
     sel = np.arange(len(v.obs))[lo:hi]
     sub = v.obs.subset(sel)
     t_s = t_all[sel]
     # the camera's own fit's strays, a streak bent by the contact, and the centres past the flight's
     # other contacts with the court (bounce.arc_span_s): those belong to another pair of arcs
     keep = (~np.isin(sub.frame, v.fit.outliers) & (np.abs(t_s - tc) >= 0.5 * params.exposure_s)
-            & _between_contacts(sub.t_ns, v.fit, params, _frame_dt_s(t_all)))
+            & _between_contacts(sub.t_ns, v.fit, params, frame_dt))
     sub = sub.subset(keep)
     scale = max(float(v.fit.rms_px), params.sigma_floor_px)
     return _Part(v.name, v.cal, sub.uv, t_s[keep], sub.weights(), scale, float(v.fit.rms_px), v.cal.params(),

@@ -201,22 +201,21 @@ def _between_landings(found: dict[int, BounceFit], splits: list[int], obs: Obser
     half_ns = params.window_frames * frame_dt_ns
     agree_ns = LANDING_AGREE_FRAMES * frame_dt_ns
     t_split = [int((int(obs.t_ns[k]) + int(obs.t_ns[k + 1])) // 2) for k in splits]
-    bounds = {i: [-(2**62), 2**62] for i in range(len(splits))}
-    linked = False
+    bounds: dict[int, list[int]] = {}  # split index -> [after this landing, before that one]
+
+    def bound(i: int) -> list[int]:
+        return bounds.setdefault(i, [-(2**62), 2**62])
+
     for i, f in found.items():
         before_s, after_s = arc_span_s(f.v_in_mm_s, f.v_out_mm_s)
         for j, tj in enumerate(t_split):
             d = tj - int(f.t_ns)
             if j != i and 0 < d < half_ns and abs(d - after_s * 1e9) < agree_ns:  # j: where i's ball lands again
-                bounds[i][1], bounds[j][0], linked = min(bounds[i][1], tj), max(bounds[j][0], t_split[i]), True
+                bound(i)[1], bound(j)[0] = min(bound(i)[1], tj), max(bound(j)[0], t_split[i])
             if j != i and -half_ns < d < 0 and abs(d - before_s * 1e9) < agree_ns:  # j: the landing before i
-                bounds[i][0], bounds[j][1], linked = max(bounds[i][0], tj), min(bounds[j][1], t_split[i]), True
-    if not linked:
-        return found
+                bound(i)[0], bound(j)[1] = max(bound(i)[0], tj), min(bound(j)[1], t_split[i])
     out = dict(found)
     for i, (lo, hi) in bounds.items():
-        if (lo, hi) == (-(2**62), 2**62):
-            continue
         try:
             out[i] = fit_bounce(obs, calibration, params, split_index=splits[i], bounds_ns=(lo, hi))
             log_event(log, "bounce_between_landings", t_ns=int(out[i].t_ns), y_mm=round(out[i].distance_to_line_mm, 2),
