@@ -27,6 +27,7 @@ through the implicit-function sensitivity of the solution to the calibration par
 
 from __future__ import annotations
 
+import dataclasses
 import logging
 import math
 from dataclasses import dataclass, field
@@ -135,6 +136,8 @@ class BounceFit:
     n_out: int
     outliers: list[int] = field(default_factory=list)  # frame numbers rejected
     method: str = "ballistic"
+    # the neighbouring landings the fit was kept between (fit_bounce's bounds_ns), or None
+    bounds_ns: tuple[int, int] | None = None
 
 
 # --------------------------------------------------------------------------- model
@@ -459,15 +462,15 @@ def fit_bounce(
     """Fit two ballistic arcs meeting on the court around the bounce after `split_index`.
     `bounds_ns`: the ball's contacts with the court before and after this one (the neighbouring
     bounces); only the centres between them, clear of their exposures, belong to these two arcs."""
-    if bounds_ns is not None:
-        margin_ns = _landing_margin_s(params, _frame_dt_s((obs.t_ns - obs.t_ns[0]).astype(float) * 1e-9)) * 1e9
-        inside = (obs.t_ns > bounds_ns[0] + margin_ns) & (obs.t_ns < bounds_ns[1] - margin_ns)
-        if split_index is not None:
-            split_index = int(np.sum(inside[: split_index + 1])) - 1
-        obs = obs.subset(inside)
-        if split_index is not None and not 0 <= split_index < len(obs) - 1:
-            raise BounceError("the ball is not seen on both sides of the bounce", reason="ball_not_seen_at_bounce")
-    return _fit_bounce_window(obs, cal, params, split_index)
+    if bounds_ns is None:
+        return _fit_bounce_window(obs, cal, params, split_index)
+    inside = between_bounds(obs.t_ns, bounds_ns, params, _frame_dt_s((obs.t_ns - obs.t_ns[0]).astype(float) * 1e-9))
+    if split_index is not None:
+        split_index = int(np.sum(inside[: split_index + 1])) - 1
+    obs = obs.subset(inside)
+    if split_index is not None and not 0 <= split_index < len(obs) - 1:
+        raise BounceError("the ball is not seen on both sides of the bounce", reason="ball_not_seen_at_bounce")
+    return dataclasses.replace(_fit_bounce_window(obs, cal, params, split_index), bounds_ns=bounds_ns)
 
 
 def _landing_margin_s(params: BallisticParams, frame_dt_s: float) -> float:
@@ -475,6 +478,14 @@ def _landing_margin_s(params: BallisticParams, frame_dt_s: float) -> float:
     exposure reaches it sees a bent streak, and a landing's time is fitted (a vertical speed 13
     mm/s off moves the next one by 2.7 ms)."""
     return 0.5 * params.exposure_s + 0.25 * frame_dt_s
+
+
+def between_bounds(t_ns: np.ndarray, bounds_ns: tuple[int, int], params: BallisticParams, frame_dt_s: float) -> np.ndarray:
+    """Which of these times lie between two landings (fit_bounce's bounds_ns), clear of their
+    exposures (_landing_margin_s)."""
+    t = np.asarray(t_ns, np.int64)
+    margin_ns = _landing_margin_s(params, frame_dt_s) * 1e9
+    return (t > bounds_ns[0] + margin_ns) & (t < bounds_ns[1] - margin_ns)
 
 
 def _between_contacts(t_ns: np.ndarray, fit: "BounceFit", params: BallisticParams, frame_dt_s: float) -> np.ndarray:

@@ -37,7 +37,7 @@ from scipy.optimize import least_squares
 
 from appliance.analysis.bounce import (
     FLIGHT_STEPS, Z95, BallisticParams, BounceError, BounceFit, Observations, _between_contacts, _cal_residuals,
-    _correlation_inflation, _frame_dt_s, _unphysical, _window, central_jacobian, inverse,
+    _correlation_inflation, between_bounds, _frame_dt_s, _unphysical, _window, central_jacobian, inverse,
 )
 from appliance.analysis.calibration import Calibration
 from appliance.log import log_event
@@ -106,9 +106,13 @@ def _part(v: View, t0_ns: int, params: BallisticParams) -> _Part:
     sub = v.obs.subset(sel)
     t_s = t_all[sel]
     # the camera's own fit's strays, a streak bent by the contact, and the centres past the flight's
-    # other contacts with the court (bounce.arc_span_s): those belong to another pair of arcs
-    keep = (~np.isin(sub.frame, v.fit.outliers) & (np.abs(t_s - tc) >= 0.5 * params.exposure_s)
-            & _between_contacts(sub.t_ns, v.fit, params, frame_dt))
+    # other contacts with the court (where its arcs meet the court again, bounce.arc_span_s), or past
+    # the landings its track showed and the own fit was kept between (its bounds_ns): those belong
+    # to another pair of arcs
+    landings = _between_contacts(sub.t_ns, v.fit, params, frame_dt)
+    if v.fit.bounds_ns is not None:
+        landings &= between_bounds(sub.t_ns, v.fit.bounds_ns, params, frame_dt)
+    keep = ~np.isin(sub.frame, v.fit.outliers) & (np.abs(t_s - tc) >= 0.5 * params.exposure_s) & landings
     sub = sub.subset(keep)
     scale = max(float(v.fit.rms_px), params.sigma_floor_px)
     return _Part(v.name, v.cal, sub.uv, t_s[keep], sub.weights(), scale, float(v.fit.rms_px), v.cal.params(),

@@ -279,6 +279,7 @@ def test_a_low_bounce_is_fitted_on_the_centres_before_it_lands_again(cal):
     whole = fit_bounce(obs, true_camera(eye), PARAMS, split_index=8)
     bounded = fit_bounce(obs, true_camera(eye), PARAMS, split_index=8, bounds_ns=(0, landing_ns))
     assert abs(bounded.distance_to_line_mm - 85.0) < 0.05 and bounded.n_out in (12, 13)
+    assert bounded.bounds_ns == (0, landing_ns) and whole.bounds_ns is None  # the joint fit cuts there too
     assert abs(whole.distance_to_line_mm - 85.0) > 1.0  # this draw's phase: bent by 2.8 mm
     with pytest.raises(BounceError):  # nothing left on one side
         fit_bounce(obs, true_camera(eye), PARAMS, split_index=8, bounds_ns=(0, 5_010_000_000))

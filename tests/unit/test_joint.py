@@ -193,3 +193,24 @@ def test_the_joint_fit_leaves_out_what_each_camera_sees_after_the_ball_lands_aga
     fit = fit_joint(views, PARAMS)
     assert abs(fit.distance_to_line_mm - 60.0) < 0.5
     assert fit.n_out <= 2 * 13  # 0.265 s of outgoing arc a camera
+
+
+def test_the_joint_fit_leaves_out_what_a_camera_s_own_fit_left_out_past_a_landing():
+    """A camera's own fit kept between the landings its track shows (bounds_ns) hands them to the
+    joint fit: where its arcs would meet the court later (an outgoing arc bent upwards), the joint
+    fit must not take the centres past the landing the own fit left out."""
+    from appliance.analysis.bounce import arc_span_s
+    from appliance.analysis.joint import _part
+
+    shot = Shot(5000.0, 85.0, np.array([-19600.0, -6400.0, -2300.0]), np.array([-18600.0, -6000.0, 1300.0]))
+    eye = (12000.0, 2500.0, 3000.0)
+    cam = true_camera(eye)
+    obs = observe(shot, np.random.default_rng(21), noise_px=0.0, n_side=9, n_after=20, eye=eye, land_again=True)
+    landing_ns = 5_000_000_000 + int(2 * 1300.0 / 9806.65 * 1e9)
+    own = fit_bounce(obs, cam, PARAMS, split_index=8, bounds_ns=(0, landing_ns))
+    late = dataclasses.replace(own, v_out_mm_s=own.v_out_mm_s * np.array([1.0, 1.0, 1.2]))  # lands 53 ms late
+    assert arc_span_s(late.v_in_mm_s, late.v_out_mm_s)[1] * 1e9 > landing_ns - own.t_ns + 2 * 20e6
+    t0 = int(obs.t_ns[0])
+    kept = lambda fit: t0 + np.round(_part(View("a", obs, cam, fit), t0, PARAMS).t_s * 1e9).astype(np.int64)
+    assert kept(late).max() < landing_ns  # the own fit's bound
+    assert kept(dataclasses.replace(late, bounds_ns=None)).max() > landing_ns + 20_000_000  # the arcs' alone
