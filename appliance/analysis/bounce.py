@@ -480,9 +480,10 @@ def _landing_margin_s(params: BallisticParams, frame_dt_s: float) -> float:
     return 0.5 * params.exposure_s + 0.25 * frame_dt_s
 
 
-def between_bounds(t_ns: np.ndarray, bounds_ns: tuple[int, int], params: BallisticParams, frame_dt_s: float) -> np.ndarray:
-    """Which of these times lie between two landings (fit_bounce's bounds_ns), clear of their
-    exposures (_landing_margin_s)."""
+def between_bounds(t_ns: np.ndarray, bounds_ns: tuple[float, float], params: BallisticParams,
+                   frame_dt_s: float) -> np.ndarray:
+    """Which of these times lie between two landings (fit_bounce's bounds_ns; ±inf where there is
+    none), clear of their exposures (_landing_margin_s)."""
     t = np.asarray(t_ns, np.int64)
     margin_ns = _landing_margin_s(params, frame_dt_s) * 1e9
     return (t > bounds_ns[0] + margin_ns) & (t < bounds_ns[1] - margin_ns)
@@ -490,10 +491,8 @@ def between_bounds(t_ns: np.ndarray, bounds_ns: tuple[int, int], params: Ballist
 
 def _between_contacts(t_ns: np.ndarray, fit: "BounceFit", params: BallisticParams, frame_dt_s: float) -> np.ndarray:
     """Which of these times lie between the fitted arcs' other contacts with the court."""
-    before, after = arc_span_s(fit.v_in_mm_s, fit.v_out_mm_s)
-    dt = (np.asarray(t_ns, np.int64) - int(fit.t_ns)).astype(float) * 1e-9
-    margin = _landing_margin_s(params, frame_dt_s)
-    return (dt > before + margin) & (dt < after - margin)
+    before_s, after_s = arc_span_s(fit.v_in_mm_s, fit.v_out_mm_s)
+    return between_bounds(t_ns, (fit.t_ns + before_s * 1e9, fit.t_ns + after_s * 1e9), params, frame_dt_s)
 
 
 def _fit_bounce_window(

@@ -37,7 +37,7 @@ from scipy.optimize import least_squares
 
 from appliance.analysis.bounce import (
     FLIGHT_STEPS, Z95, BallisticParams, BounceError, BounceFit, Observations, _between_contacts, _cal_residuals,
-    _correlation_inflation, between_bounds, _frame_dt_s, _unphysical, _window, central_jacobian, inverse,
+    _correlation_inflation, _frame_dt_s, _unphysical, _window, between_bounds, central_jacobian, inverse,
 )
 from appliance.analysis.calibration import Calibration
 from appliance.log import log_event
