@@ -30,6 +30,7 @@ model: setup
 	@$(PY) -m training.train_detector --out build/ball_detector_stage1.onnx
 	@$(PY) -m training.train_detector --init build/ball_detector_stage1.onnx --clips 240 --short-clips 240 \
 		--minutes 20 --lr 5e-4 --out appliance/analysis/models/ball_detector.onnx
+	@$(PY) -m training.train_centre --cache build/centre_patches.npz --out appliance/analysis/models/ball_centre.onnx
 
 clean:
 	rm -rf $(VENV) build *.egg-info .pytest_cache

@@ -146,6 +146,7 @@ class CourtConfig:
 class AnalysisConfig:
     method: str = _f("ballistic", "bounce measurement method", choices=("ballistic", "begira2d"))
     model: str = _f("", "ONNX ball detector (empty: the shipped model)")
+    centre_model: str = _f("", "ONNX ball centre network, the second look at the tracked ball (empty: the shipped model)")
     threads: int = _f(1, "onnxruntime threads", minimum=1, maximum=64)
     nice: int = _f(10, "CPU niceness of the analysis process (capture never waits for it)", minimum=0, maximum=19)
     max_queue: int = _f(16, "triggers waiting for analysis", minimum=1, maximum=1000)

@@ -155,10 +155,12 @@ def oracle_points(world: Any, t_ns: list[int], noise_px: float, rng: np.random.G
 
 
 class _Detected:
-    """A detector that hands back detections already made (the two methods share them)."""
+    """A detector that hands back detections already made (the two methods share them), with the
+    real detector's centre network (None: the track keeps the detections' centres)."""
 
-    def __init__(self, detections: list[Any]) -> None:
+    def __init__(self, detections: list[Any], centre_net: Any = None) -> None:
         self.detections = detections
+        self.centre_net = centre_net
 
     def detect(self, frames: Any) -> list[Any]:
         return self.detections
@@ -298,15 +300,19 @@ def run_case(job: CaseJob) -> CaseResult:
         t_render = list(t_ns)  # the truth's times (the decoded PTS are rounded to 1/90000 s)
         if encode:
             frames, t_ns = _encode_decode(frames, t_ns, cfg.fps, job.crf)
-        detections = BallDetector().detect(frames)  # once: both methods measure the same detections
+        detector = BallDetector()
+        detections = detector.detect(frames)  # once: both methods measure the same detections
     else:
         points = oracle_points(world, t_ns, float(centres.split(":")[1]), rng)
     results: dict[str, dict[str, Any]] = {}
     for method in METHODS:
         if detections is not None:  # the daemon's path: measure_frames with the frames' exposure;
-            # paper 001's method keeps the detector's centres (its own, not our sphere fit)
-            exp = cfg.exposure_us if refine and method == "ballistic" else None
-            m = measure_frames(frames, t_ns, cal, court, method, detector=_Detected(detections),
+            # paper 001's method keeps the detector network's centres (its own, not our centre
+            # network's second look nor our sphere fit)
+            ours = method == "ballistic"
+            exp = cfg.exposure_us if refine and ours else None
+            m = measure_frames(frames, t_ns, cal, court, method,
+                               detector=_Detected(detections, detector.centre_net if ours else None),
                                exposure_us=exp, refine_half_window=half_window)
         else:
             m = measure_track(points, cal, court, method)
@@ -316,7 +322,7 @@ def run_case(job: CaseJob) -> CaseResult:
             continue
         v = decide(b.distance_to_line_mm, b.ci95_mm, court.line_width_mm, court.contact_radius_mm, court.line_touch)
         results[method] = {"estimate": b.distance_to_line_mm, "lo": b.ci95_mm[0], "hi": b.ci95_mm[1], "verdict": v.call, "reason": None,
-                           "analysis_ms": sum(m.timings_ms.get(k, 0.0) for k in ("track", "refine", "fit", "verdict"))}
+                           "analysis_ms": sum(m.timings_ms.get(k, 0.0) for k in ("track", "centre", "refine", "fit", "verdict"))}
         if method == "ballistic" and detections is not None and m.observations is not None:
             results[method]["centres"] = centre_errors(world, t_render, m.observations, b.t_ns, cfg.fps)
     d = float(np.hypot(truth.x_mm - cam.center_mm[0], truth.y_mm - cam.center_mm[1]))

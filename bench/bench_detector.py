@@ -15,13 +15,15 @@ from typing import Callable
 import cv2
 import numpy as np
 
+from appliance.analysis.centre import look_again
 from appliance.analysis.detector import CROP, BallDetector, _gather_crops, crop_stack, propose
 from appliance.analysis.refine import bounce_frame, refine_track
 from appliance.analysis.tracker import track_ball
 from training.dataset import render_clip
 from training.evaluate import EVAL_SEED0, evaluate, evaluate_refinement, format_refine_report, format_report
 
-# BENCH_DETECTOR_MODEL=path.onnx scores another model (a candidate from `make model`) the same way.
+# BENCH_DETECTOR_MODEL=path.onnx (BENCH_CENTRE_MODEL=path.onnx) scores another detector (centre)
+# network, a candidate from `make model`, the same way.
 N_EVAL = int(os.environ.get("BENCH_DETECTOR_CLIPS", "40"))
 N_REFINE = int(os.environ.get("BENCH_REFINE_CLIPS", "12"))
 N_SPLIT = int(os.environ.get("BENCH_SPLIT_FRAMES", "30"))  # render_clip spans at most 0.6 s (30 frames at 50 fps)
@@ -106,6 +108,11 @@ def _split(det: BallDetector) -> None:
     if track is None:
         print("refine_track: no track in the split clip")
         return
+    if det.centre_net is not None:
+        net = det.centre_net
+        second = _median_ms(lambda: look_again(g, track.points, net))
+        print(f"centre network's second look at a {len(track.points)}-point track: {second:.1f} ms "
+              f"({second / len(track.points):.2f} ms/point, batched)")
     K = clip.K
     args = (g, track, clip.exposure_us, float(K[0, 0]), (float(K[0, 2]), float(K[1, 2])))
     full = _median_ms(lambda: refine_track(*args), repeats=1)
@@ -117,11 +124,12 @@ def _split(det: BallDetector) -> None:
 
 
 def main() -> None:
-    det = BallDetector(os.environ.get("BENCH_DETECTOR_MODEL") or None, threads=1)  # default: the shipped model
+    det = BallDetector(os.environ.get("BENCH_DETECTOR_MODEL") or None, threads=1,  # default: the shipped models
+                       centre_model_path=os.environ.get("BENCH_CENTRE_MODEL") or None)
     _split(det)
     rep = evaluate_refinement(det, range(EVAL_SEED0, EVAL_SEED0 + N_REFINE))
     print(f"tracked-point refinement (refine_track) on {N_REFINE} held-out begira clips of 30 frames, H.264 at the"
-          " recorder's settings; before = detector centres, after = the sphere fit, blended = what the measurement uses; goal <= 0.3 px")
+          " recorder's settings; before = the centre network's second look at the tracked points, after = the sphere fit, blended = what the measurement uses; goal <= 0.3 px")
     print(format_refine_report(rep) + "\n")
     rep = evaluate_refinement(det, range(EVAL_SEED0, EVAL_SEED0 + N_REFINE), world_options=SHORT_SHUTTER)
     print(f"the same at 1/4000 s in bright light (begira, {SHORT_SHUTTER}): nearly every frame unblurred; goal <= 0.3 px")

@@ -2,8 +2,9 @@
 
 Per frame the top-scoring detection is the detector's answer (as in TrackNet/WASB): a true positive
 when it lies within `tol_px` of the truth, a false positive otherwise (and then the ball, if there
-was one, is also missed). Centre RMSE is over true positives; "unblurred" means the ball travels
-less than one pixel during the exposure.
+was one, is also missed). Centre RMSE is over true positives, of the detector network's centre and
+of the centre network's second look at it (as the measurement looks at the tracked ball);
+"unblurred" means the ball travels less than one pixel during the exposure.
 """
 
 from __future__ import annotations
@@ -26,6 +27,7 @@ class Tally:
     fn: int = 0
     sq_err: list[float] = field(default_factory=list)
     r_err: list[float] = field(default_factory=list)
+    sq_err_second: list[float] = field(default_factory=list)  # the centre network's second look
 
     def add(self, other: "Tally") -> None:
         self.tp += other.tp
@@ -33,6 +35,7 @@ class Tally:
         self.fn += other.fn
         self.sq_err += other.sq_err
         self.r_err += other.r_err
+        self.sq_err_second += other.sq_err_second
 
     @property
     def precision(self) -> float:
@@ -50,6 +53,10 @@ class Tally:
     @property
     def rmse_px(self) -> float:
         return float(np.sqrt(np.mean(self.sq_err))) if self.sq_err else float("nan")
+
+    @property
+    def rmse_second_px(self) -> float:
+        return float(np.sqrt(np.mean(self.sq_err_second))) if self.sq_err_second else float("nan")
 
     @property
     def radius_mae_px(self) -> float:
@@ -79,7 +86,10 @@ def _bin(value: float, bins: tuple[tuple[float, float, str], ...]) -> str:
 def evaluate_clip(detector: BallDetector, clip: Clip, tol_px: float = 4.0) -> list[tuple[Tally, float, float]]:
     """Per scored frame: its tally, the ball's blur (px) and distance (mm). End frames are skipped
     (the detector needs a neighbour on each side)."""
+    from appliance.analysis.centre import look_again
+
     dets = detector.detect(clip.frames)
+    net = getattr(detector, "centre_net", None)
     out: list[tuple[Tally, float, float]] = []
     for i in range(1, len(clip.frames) - 1):
         t = Tally()
@@ -96,6 +106,9 @@ def evaluate_clip(detector: BallDetector, clip: Clip, tol_px: float = 4.0) -> li
                 t.tp += 1
                 t.sq_err.append(e * e)
                 t.r_err.append(top.radius_px - float(clip.radii[i] or 0.0))
+                if net is not None:
+                    again = look_again(clip.frames, [top], net)[0]
+                    t.sq_err_second.append(float((again.u - truth[0]) ** 2 + (again.v - truth[1]) ** 2))
             else:
                 t.fp += 1
                 t.fn += 1
@@ -123,10 +136,12 @@ def evaluate(detector: BallDetector, seeds: Iterable[int], n_frames: int = 12, h
 
 
 def format_report(rep: Report) -> str:
-    lines = [f"frames {rep.frames}", "group           n    P      R      F1     RMSE px  radius MAE px"]
+    lines = [f"frames {rep.frames}; RMSE px: the detector network's centre, then the centre network's second look at it",
+             "group           n    P      R      F1     RMSE px  2nd look  radius MAE px"]
 
     def row(name: str, t: Tally) -> str:
-        return f"{name:<14} {t.tp + t.fn:>4}  {t.precision:.3f}  {t.recall:.3f}  {t.f1:.3f}  {t.rmse_px:7.3f}  {t.radius_mae_px:7.3f}"
+        return (f"{name:<14} {t.tp + t.fn:>4}  {t.precision:.3f}  {t.recall:.3f}  {t.f1:.3f}  {t.rmse_px:7.3f}"
+                f"  {t.rmse_second_px:8.3f}  {t.radius_mae_px:7.3f}")
 
     lines.append(row("all", rep.overall))
     lines.append(row("unblurred", rep.unblurred))
@@ -173,12 +188,15 @@ class RefineReport:
 def evaluate_refinement(detector: BallDetector, seeds: Iterable[int], n_frames: int = 30,
                         preset: str = "begira", tol_px: float = 4.0,
                         world_options: dict[str, object] | None = None) -> RefineReport:
-    """Detect → track → refine_track on clips round-tripped at the recorder's encoder settings;
-    errors of the tracked points before (detector centres) and after refinement. Points farther
+    """Detect → track → the centre network's second look → refine_track on clips round-tripped at
+    the recorder's encoder settings; errors of the tracked points before (the second look's
+    centres, as the measurement has them) and after refinement. Points farther
     than tol_px from the truth are another object (not a centre error) and are left out of both.
     `world_options`: make_world keywords, as for evaluate (e.g. a shorter shutter)."""
+    import dataclasses
     import time
 
+    from appliance.analysis.centre import look_again
     from appliance.analysis.refine import refine_track
     from appliance.analysis.tracker import track_ball
     from training.dataset import recorder_x264_options
@@ -197,6 +215,7 @@ def evaluate_refinement(detector: BallDetector, seeds: Iterable[int], n_frames: 
         track = track_ball(detector.detect(clip.frames), t_ns)
         if track is None:
             continue
+        track = dataclasses.replace(track, points=look_again(clip.frames, track.points, getattr(detector, "centre_net", None)))
         t0 = time.perf_counter()
         K = clip.K
         ref = refine_track(clip.frames, track, clip.exposure_us, float(K[0, 0]), (float(K[0, 2]), float(K[1, 2])))

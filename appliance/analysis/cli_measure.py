@@ -59,6 +59,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--line-touch", choices=("in", "out"))
     parser.add_argument("--method", choices=("ballistic", "begira2d"))
     parser.add_argument("--model", help="ONNX ball detector (default: the shipped one)")
+    parser.add_argument("--centre-model", help="ONNX ball centre network (default: the shipped one)")
     parser.add_argument("--no-refine", action="store_true", help="leave the detector's centres unrefined "
                         "(as analysis.refine_track = false)")
     parser.add_argument("--no-joint-fit", action="store_true", help="several clips: average the cameras' own calls "
@@ -177,6 +178,7 @@ def run(args: argparse.Namespace) -> int:
     if args.replay and Path(args.replay).suffix.lower() not in (".mp4", ".ts"):
         raise UsageError(f"--replay {args.replay}: the clip is written as .mp4 or .ts", hint="name the file NAME.mp4 or NAME.ts")
     model = args.model or (cfg.analysis.model if cfg else None) or None
+    centre_model = args.centre_model or (cfg.analysis.centre_model if cfg else None) or None
     threads = cfg.analysis.threads if cfg else 1
     if len(args.calibration) != len(args.clip):
         raise UsageError(f"{len(args.clip)} clips and {len(args.calibration)} calibrations",
@@ -210,7 +212,7 @@ def run(args: argparse.Namespace) -> int:
     presses = _presses(args.clip, clocks, args.press_ns)
     try:
         measured = [measure_clip(c, cal, court, method=method, model_path=model, threads=threads, exposure_us=e.value, pool=pool,
-                                 press_ns=press)
+                                 press_ns=press, centre_model_path=centre_model)
                     for c, cal, e, press in zip(args.clip, cals, exposures, presses)]
     finally:
         if pool is not None:

@@ -20,6 +20,7 @@ from typing import Sequence
 import cv2
 import numpy as np
 
+from appliance.analysis.centre import CentreModelError, CentreNet, patch_stack
 from appliance.analysis.refine import refine_center
 from appliance.errors import CourtsideError, UsageError
 from appliance.log import log_event
@@ -29,6 +30,7 @@ log = logging.getLogger("courtside.analysis.detector")
 CROP = 48  # network input side (training/model.py)
 STRIDE = 4  # network output cell size
 SCALE = 4  # proposal resolution divisor
+CENTRES = ("net", "refined")
 
 
 class ModelError(CourtsideError):
@@ -58,7 +60,8 @@ class DetectorParams:
     # Centre of a detection: "net" (the network's cell offset, which has learnt that a lit ball is
     # brighter on top: 0.74 px RMSE on held-out begira scenes) or "refined" (the silhouette
     # centroid unless it strayed: 0.81 px there, pulled towards the light). The refinement always
-    # gives the radius and vetoes hits the pixels do not support.
+    # gives the radius and vetoes hits the pixels do not support. The tracked ball's centres get a
+    # second look at full resolution afterwards (BallDetector.centre_net, appliance/analysis/centre.py).
     centre: str = "net"
     batch: int = 256
 
@@ -68,7 +71,10 @@ def shipped_model_path() -> str:
 
 
 class BallDetector:
-    def __init__(self, model_path: str | None = None, threads: int = 1, params: DetectorParams | None = None) -> None:
+    def __init__(self, model_path: str | None = None, threads: int = 1, params: DetectorParams | None = None,
+                 centre_model_path: str | None = None, second_look: bool = True) -> None:
+        """`centre_model_path`: the centre network (None: the shipped one), loaded unless
+        `second_look` is False (then `centre_net` is None and the track keeps the detector's centres)."""
         import onnxruntime as ort  # heavy: imported only when a detector is made
 
         path = model_path or shipped_model_path()
@@ -91,6 +97,15 @@ class BallDetector:
         self._input = inp.name
         self.model_path = path
         self.params = params or DetectorParams()
+        if self.params.centre not in CENTRES:
+            raise UsageError(f"detector centre {self.params.centre!r} is not one of {', '.join(CENTRES)}",
+                             hint="use net or refined")
+        self.centre_net: CentreNet | None = None
+        if second_look:
+            try:
+                self.centre_net = CentreNet(centre_model_path, threads=threads)
+            except CentreModelError as exc:
+                raise ModelError(exc.message, hint=exc.hint) from exc
 
     # ------------------------------------------------------------------ public
     def detect(
@@ -310,14 +325,7 @@ def _roi_bounds(roi: tuple[int, int, int, int] | None, w: int, h: int) -> tuple[
 
 def crop_stack(gray: Sequence[np.ndarray], i: int, ox: int, oy: int) -> np.ndarray:
     """(3, CROP, CROP) float32 of frames i-1, i, i+1 with top-left (ox, oy); ends and edges replicated."""
-    n = len(gray)
-    h, w = gray[i].shape
-    idx = (max(i - 1, 0), i, min(i + 1, n - 1))
-    if 0 <= ox and ox + CROP <= w and 0 <= oy and oy + CROP <= h:  # fast path: plain slices
-        return np.stack([gray[j][oy : oy + CROP, ox : ox + CROP] for j in idx]).astype(np.float32)
-    xs = np.clip(np.arange(ox, ox + CROP), 0, w - 1)
-    ys = np.clip(np.arange(oy, oy + CROP), 0, h - 1)
-    return np.stack([gray[j][np.ix_(ys, xs)] for j in idx]).astype(np.float32)
+    return patch_stack(gray, i, ox, oy, CROP).astype(np.float32)
 
 
 def _gather_crops(gray: Sequence[np.ndarray], proposals: list[list[tuple[float, float]]]) -> tuple[np.ndarray, list[tuple[int, int, int]]]:

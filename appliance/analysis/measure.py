@@ -298,13 +298,14 @@ def measure_track(
                        observations=obs, **extra)
 
 
-def _detector(detector: Any, model_path: str | None, threads: int) -> Any:
-    """The detector given, or one of the model at model_path (None: the shipped model)."""
+def _detector(detector: Any, model_path: str | None, threads: int, centre_model_path: str | None = None) -> Any:
+    """The detector given, or one of the models at model_path and centre_model_path (None: the
+    shipped ones)."""
     if detector is not None:
         return detector
     from appliance.analysis.detector import BallDetector
 
-    return BallDetector(model_path or None, threads=threads)
+    return BallDetector(model_path or None, threads=threads, centre_model_path=centre_model_path or None)
 
 
 def measure_frames(
@@ -322,9 +323,10 @@ def measure_frames(
     refine_half_window: int | None = None,
     pool: Any = None,
 ) -> Measurement:
-    """Gray frames (h, w) uint8 with their sensor times → Measurement. `exposure_us` (one value, or
-    one per frame as the recording index has it) turns on the sub-pixel refinement of the ball's
-    track (refine.refine_track); None leaves the detector's centres. `refine_half_window` refines
+    """Gray frames (h, w) uint8 with their sensor times → Measurement. The ball's track gets the
+    detector's centre network's second look (its `centre_net`, if it has one). `exposure_us` (one
+    value, or one per frame as the recording index has it) turns on the sub-pixel refinement of the
+    track (refine.refine_track); None leaves those centres. `refine_half_window` refines
     only the points within that many frames of the bounce (None: every point). `pool`
     (fitpool.FitPool) runs the refinement's fits on several cores (None: in this process)."""
     timings = {} if timings is None else timings
@@ -333,11 +335,13 @@ def measure_frames(
     h, w = frames[0].shape[:2]
     calibration.check_image_size(w, h)
     t0 = time.perf_counter()
-    detections = _detector(detector, model_path, threads).detect(frames)
+    detector = _detector(detector, model_path, threads)
+    detections = detector.detect(frames)
     timings["detect"] = (time.perf_counter() - t0) * 1e3
     return measure_detections(detections, t_ns, calibration, court, method, params, timings,
-                              frames=frames if exposure_us is not None else None, exposure_us=exposure_us,
-                              refine_half_window=refine_half_window, pool=pool)
+                              frames=frames, exposure_us=exposure_us,
+                              refine_half_window=refine_half_window, pool=pool,
+                              centre_net=getattr(detector, "centre_net", None))
 
 
 def measure_detections(
@@ -352,7 +356,10 @@ def measure_detections(
     exposure_us: float | Sequence[float] | None = None,
     refine_half_window: int | None = None,
     pool: Any = None,
+    centre_net: Any = None,
 ) -> Measurement:
+    """measure_frames on the frames' detections. `centre_net` (centre.CentreNet) looks again at
+    the ball's track in `frames` (None: the detections' centres stay)."""
     from appliance.analysis.tracker import TrackerParams, candidate_tracks
 
     timings = {} if timings is None else timings
@@ -366,6 +373,12 @@ def measure_detections(
     ball, two = _choose_ball(tracks, calibration, prm)
     if two:
         return _no_bounce("two_balls", timings)
+    if frames is not None and centre_net is not None:
+        from appliance.analysis.centre import look_again
+
+        t1 = time.perf_counter()
+        ball = dataclasses.replace(ball, points=look_again(frames, ball.points, centre_net))
+        timings["centre"] = (time.perf_counter() - t1) * 1e3
     if frames is not None and exposure_us is not None:
         from appliance.analysis.refine import refinement
 
@@ -433,6 +446,7 @@ def measure_before_press(
     exposure_us: Sequence[float] | float | None = None,
     pool: Any = None,
     params: BallisticParams | None = None,
+    centre_net: Any = None,
 ) -> Measurement:
     """measure_detections with the call on the last bounce before the press at `t_press_ns`.
 
@@ -442,7 +456,7 @@ def measure_before_press(
     after it belong to another arc), reusing the detections."""
     timings = {} if timings is None else timings
     m = measure_detections(detections, t_ns, calibration, court, method, params, timings,
-                           frames=frames, exposure_us=exposure_us, pool=pool)
+                           frames=frames, exposure_us=exposure_us, pool=pool, centre_net=centre_net)
     later = [b for b in m.bounces if b.t_ns > t_press_ns]
     if not later or (m.bounce is not None and m.bounce.t_ns <= t_press_ns):
         return m
@@ -452,7 +466,8 @@ def measure_before_press(
     per_frame = exposure_us is not None and np.ndim(exposure_us) > 0
     m2 = measure_detections(detections[:cut], list(t_ns)[:cut], calibration, court, method, params, again,
                             frames=None if frames is None else frames[:cut],
-                            exposure_us=list(exposure_us)[:cut] if per_frame else exposure_us, pool=pool)  # type: ignore[arg-type]
+                            exposure_us=list(exposure_us)[:cut] if per_frame else exposure_us, pool=pool,  # type: ignore[arg-type]
+                            centre_net=centre_net)
     timings["remeasure"] = sum(again.values())
     if m2.bounce is None or m2.bounce.t_ns > t_press_ns:
         return m
@@ -524,16 +539,18 @@ def measure_clip(
     exposure_us: float | Sequence[float] | Callable[[np.ndarray], float | Sequence[float] | None] | None = None,
     pool: Any = None,
     press_ns: int | None = None,
+    centre_model_path: str | None = None,
 ) -> tuple[Measurement, list[np.ndarray]]:
     """Decode and measure a clip; returns the measurement and the frames (for the report).
     `exposure_us` as measure_frames', or a function of the decoded frame times (ns) that gives
     them (the clip's index knows each frame's shutter, matched by time); `pool` as measure_frames'.
     `press_ns` (on the clip's own frame times): the call is on the last bounce before it, as the
-    daemon calls a trigger's window (measure_before_press); None: on the clip's last bounce."""
+    daemon calls a trigger's window (measure_before_press); None: on the clip's last bounce.
+    `model_path`, `centre_model_path`: the detector's networks when no `detector` is given."""
     timings: dict[str, float] = {}
     t0 = time.perf_counter()
     p = _clip_path(path)
-    detector = _detector(detector, model_path, threads)
+    detector = _detector(detector, model_path, threads, centre_model_path)
     pairs, detections = detect_while_decoding(_iter_clip(p), detector, lambda pair: pair[0], timings,
                                               check_first=lambda g: calibration.check_image_size(g.shape[1], g.shape[0]))
     frames, t_ns = _in_time_order(pairs)
@@ -543,12 +560,12 @@ def measure_clip(
         timings["detect"] = (time.perf_counter() - t1) * 1e3
     if callable(exposure_us):
         exposure_us = exposure_us(t_ns)
+    centre_net = getattr(detector, "centre_net", None)
     if press_ns is None:
         m = measure_detections(detections, t_ns, calibration, court, method, params, timings,
-                               frames=frames if exposure_us is not None else None, exposure_us=exposure_us, pool=pool)
+                               frames=frames, exposure_us=exposure_us, pool=pool, centre_net=centre_net)
     else:
         m = measure_before_press(detections, t_ns, calibration, court, method, int(press_ns), timings,
-                                 frames=frames if exposure_us is not None else None, exposure_us=exposure_us, pool=pool,
-                                 params=params)
+                                 frames=frames, exposure_us=exposure_us, pool=pool, params=params, centre_net=centre_net)
     m.timings_ms["total"] = (time.perf_counter() - t0) * 1e3
     return m, frames

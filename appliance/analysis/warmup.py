@@ -5,7 +5,8 @@ The first measurement in a fresh analysis process took ~2.2–2.9 s where the la
 code on its first fit in each worker, and the first large numpy temporaries are page-faulted in.
 A referee's first call of the day must not wait for that, so the analysis process measures a
 small made-up scene once at start: a lit disc flying over a noisy court at the camera's size,
-detected the way a trigger detects it (a frame at a time) and refined on the fit pool.
+detected the way a trigger detects it (a frame at a time), looked at again by the centre network
+and refined on the fit pool.
 """
 
 from __future__ import annotations
@@ -52,20 +53,22 @@ def practice(detector: Any, pool: Any, width: int, height: int, refine: bool = T
     """Detect and (with `refine`, as the triggers will) refine the practice scene once; returns the
     milliseconds it took. Anything it raises is logged, never passed on: a practice run that fails
     only leaves the first trigger slow."""
+    from appliance.analysis.centre import look_again
     from appliance.analysis.refine import refine_track
     from appliance.analysis.tracker import Track, TrackPoint
 
     t0 = time.perf_counter()
     try:
         frames, centres = practice_scene(width, height)
+        track = Track(points=[TrackPoint(k, k * 20_000_000, u, v, RADIUS_PX * 0.8, 0.9) for k, (u, v) in enumerate(centres)],
+                      score=0.9)
         if detector is not None:
             stream = detector.stream()
             for f in frames:
                 stream.push(f)
             stream.finish()
+            look_again(frames, track.points, getattr(detector, "centre_net", None))  # the centre network's first run
         if refine:
-            track = Track(points=[TrackPoint(k, k * 20_000_000, u, v, RADIUS_PX * 0.8, 0.9) for k, (u, v) in enumerate(centres)],
-                          score=0.9)
             refine_track(frames, track, 1000.0, pool=pool)
     except Exception as exc:  # the practice must never stop the analysis process from serving
         log_event(log, "practice_failed", logging.WARNING, error=repr(exc))

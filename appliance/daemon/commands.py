@@ -15,7 +15,7 @@ def measure_command(cfg: Config, clips: Sequence[str], calibrations: Sequence[st
                     report: str | None = None, replay: str | None = None) -> str:
     """Shell-quoted; `clips` and `calibrations` in the same order, one per camera. The analysis
     settings that change a call are given where the daemon's differ from the command's defaults
-    (the detector model, the refinement, the joint fit and its clock allowance), so the command
+    (the detector's models, the refinement, the joint fit and its clock allowance), so the command
     needs no configuration file and a later change to it does not change the call."""
     court, an = cfg.court, cfg.analysis
     several = len(clips) > 1
@@ -25,6 +25,7 @@ def measure_command(cfg: Config, clips: Sequence[str], calibrations: Sequence[st
             + f" --contact-radius-mm {court.contact_radius_mm:g} --line-touch {court.line_touch}"
             + f" --method {an.method} --press-ns {int(press_ns)}"
             + (f" --model {shlex.quote(an.model)}" if an.model else "")
+            + (f" --centre-model {shlex.quote(an.centre_model)}" if an.centre_model else "")
             + ("" if an.refine_track else " --no-refine")
             + (" --no-joint-fit" if several and not an.joint_fit else "")
             + (f" --camera-sync-ms {an.camera_sync_ms:g}"

@@ -63,7 +63,8 @@ def _get_detector(cfg: Config) -> Any:
         if _detector is None:
             from appliance.analysis.detector import BallDetector
 
-            _detector = BallDetector(cfg.analysis.model or None, threads=cfg.analysis.threads)
+            _detector = BallDetector(cfg.analysis.model or None, threads=cfg.analysis.threads,
+                                     centre_model_path=cfg.analysis.centre_model or None)
         return _detector
 
 
@@ -162,7 +163,8 @@ def measure_window(frames: list[np.ndarray], t_ns: list[int], exposure_us: list[
         detections = detector.detect(frames)
         timings["detect"] = (time.perf_counter() - t0) * 1e3
     return measure_before_press(detections, t_ns, cal, court, method, t_press_ns, timings,
-                                frames=frames if exposure_us is not None else None, exposure_us=exposure_us, pool=pool)
+                                frames=frames, exposure_us=exposure_us, pool=pool,
+                                centre_net=getattr(detector, "centre_net", None))
 
 
 def _usable_exposures(exposure_us: list[float]) -> list[float] | None:

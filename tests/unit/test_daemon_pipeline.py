@@ -42,8 +42,9 @@ class _Detector:
 def test_each_frame_is_measured_with_its_own_exposure(monkeypatch, tmp_path: Path, exposures, want) -> None:
     seen: dict[str, Any] = {}
 
-    def fake_measure_detections(dets, t_ns, cal, court, method, params, timings, frames=None, exposure_us=None, pool=None):
-        seen.update(exposure_us=exposure_us, t_ns=list(t_ns), n=len(dets), frames=frames)
+    def fake_measure_detections(dets, t_ns, cal, court, method, params, timings, frames=None, exposure_us=None, pool=None,
+                                centre_net=None):
+        seen.update(exposure_us=exposure_us, t_ns=list(t_ns), n=len(dets), frames=frames, centre_net=centre_net)
         return measure.Measurement(verdict="NO_BOUNCE", bounce=None, reason="no_ball", timings_ms=timings)
 
     monkeypatch.setattr(reader, "follow_extract", lambda *a, **k: iter(_decoded(exposures)))
@@ -56,11 +57,12 @@ def test_each_frame_is_measured_with_its_own_exposure(monkeypatch, tmp_path: Pat
     out = pipeline._measure_camera(cfg, cam, job, lambda: _Detector())
     assert seen["n"] == 4 and seen["t_ns"] == [10**9 + k * 20_000_000 for k in range(4)]
     assert seen["exposure_us"] == want
-    assert (seen["frames"] is None) == (want is None)  # frames go along only when the refinement can run
+    assert seen["frames"] is not None and len(seen["frames"]) == 4  # the centre network looks at them, refined or not
+    assert seen["centre_net"] is None  # this detector has none
     assert out["refined"] is False  # the fake measurement ran no refinement, and the record says so
     cfg.analysis.refine_track = False  # switched off in the config: no exposure, no refinement
     pipeline._measure_camera(cfg, cam, job, lambda: _Detector())
-    assert seen["exposure_us"] is None and seen["frames"] is None
+    assert seen["exposure_us"] is None and seen["frames"] is not None
 
 
 def _fit(t_ns: int, d_mm: float, sigma_mm: float = 5.0) -> Any:
@@ -81,9 +83,10 @@ def test_the_call_is_on_the_last_bounce_before_the_press(monkeypatch, second_fin
     first, later = _fit(t[15], 60.0), _fit(t[32] + 3_000_000, -1500.0)
     calls: list[int] = []
 
-    def fake(dets, t_ns, cal, court, method, params, timings, frames=None, exposure_us=None, pool=None):
+    def fake(dets, t_ns, cal, court, method, params, timings, frames=None, exposure_us=None, pool=None, centre_net=None):
         calls.append(len(dets))
         assert len(t_ns) == len(dets) and (exposure_us is None or len(exposure_us) == len(dets))
+        assert frames is not None and len(frames) == len(dets)  # cut with the detections
         if len(calls) == 1:  # the whole window: its last bounce is after the press
             return measure.Measurement("IN", later, [first, later], timings_ms=timings)
         if second_finds_first:
@@ -163,6 +166,7 @@ def test_a_calls_window_is_kept_with_its_calibration_and_the_command_that_measur
     assert (args.line_touch, args.contact_radius_mm, args.method, args.press_ns) == ("out", 10.0, "ballistic", press)
     # the defaults need no flag; the analysis settings that change a call are given where they differ
     assert not (args.no_refine or args.no_joint_fit) and args.model is None and args.camera_sync_ms is None
+    assert args.centre_model is None
 
 
 def test_the_measure_command_carries_the_analysis_settings_that_change_a_call() -> None:
@@ -177,8 +181,10 @@ def test_the_measure_command_carries_the_analysis_settings_that_change_a_call() 
         cmd = measure_command(cfg, clips, ["/c/" + c + ".json" for c in clips], 5)
         return build_parser("measure").parse_args(shlex.split(cmd)[1:])
 
-    args = parsed({"model": "/opt/ball v2.onnx", "refine_track": False, "camera_sync_ms": 3.0}, ["a.ts", "b.ts"])
-    assert (args.model, args.no_refine, args.no_joint_fit, args.camera_sync_ms) == ("/opt/ball v2.onnx", True, False, 3.0)
+    args = parsed({"model": "/opt/ball v2.onnx", "centre_model": "/opt/centre.onnx", "refine_track": False,
+                   "camera_sync_ms": 3.0}, ["a.ts", "b.ts"])
+    assert (args.model, args.centre_model, args.no_refine, args.no_joint_fit, args.camera_sync_ms) == \
+        ("/opt/ball v2.onnx", "/opt/centre.onnx", True, False, 3.0)
     args = parsed({"joint_fit": False, "camera_sync_ms": 3.0}, ["a.ts", "b.ts"])
     assert args.no_joint_fit and args.camera_sync_ms is None  # no joint fit: no allowance to give
     args = parsed({"joint_fit": False, "camera_sync_ms": 3.0}, ["a.ts"])  # one camera: nothing to fit jointly

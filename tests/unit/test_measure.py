@@ -208,3 +208,30 @@ def test_the_call_does_not_depend_on_where_the_frame_clock_started(cal):
         assert m.bounce is not None and m.timings_ms.get("refine", 0) > 0  # refined: the fits ran
         calls.append((m.bounce.distance_to_line_mm, m.bounce.t_ns - origin_ns, tuple(m.bounce.ci95_mm)))
     assert calls[1] == calls[0] and calls[2] == calls[0]
+
+
+def test_the_ball_s_track_gets_the_centre_network_s_second_look_in_the_frames(cal):
+    """The centre network looks at the chosen ball's points only, in the frames the detections came
+    from, and the fit is made from its centres; without frames or a network the detections stand."""
+    rng = np.random.default_rng(29)
+    a = observe(_shot(30.0), rng, noise_px=0.0)
+    frames = [np.zeros((8, 8), np.uint8)] * len(a)
+    true_uv = {int(f): tuple(uv) for f, uv in zip(a.frame, a.uv)}
+    dets = [[Detection(int(f), u + 1.0, v - 0.8, 5.0, 0.95)] for f, (u, v) in zip(a.frame, a.uv)]
+
+    class Truthful:  # a network that finds the exact centre the detector missed
+        def __init__(self) -> None:
+            self.frames: list[int] = []
+
+        def centres(self, gray, hits):
+            assert gray is frames
+            self.frames += [i for i, _, _ in hits]
+            return np.array([true_uv[i] for i, _, _ in hits])
+
+    net = Truthful()
+    looked = measure_detections(dets, a.t_ns.tolist(), cal, COURT, frames=frames, centre_net=net)
+    assert sorted(net.frames) == sorted(true_uv) and "centre" in looked.timings_ms
+    assert np.allclose(looked.observations.uv, [true_uv[int(f)] for f in looked.observations.frame])
+    plain = measure_detections(dets, a.t_ns.tolist(), cal, COURT, centre_net=None, frames=frames)
+    assert np.allclose(plain.observations.uv - looked.observations.uv, [1.0, -0.8])
+    assert abs(looked.bounce.distance_to_line_mm - 30.0) < abs(plain.bounce.distance_to_line_mm - 30.0) + 1e-6
