@@ -14,7 +14,7 @@ import torch
 from torch import nn
 
 from appliance.analysis.centre import PATCH
-from training.model import _block
+from training.model import _block, motion_stack
 
 
 class CentreNet(nn.Module):
@@ -34,11 +34,6 @@ class CentreNet(nn.Module):
         self.register_buffer("grid", torch.stack([xs.reshape(-1), ys.reshape(-1)], dim=1), persistent=False)
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
-        mean = x.mean(dim=(1, 2, 3), keepdim=True)
-        std = x.std(dim=(1, 2, 3), keepdim=True).clamp(min=4.0)
-        z = (x - mean) / std
-        cur = z[:, 1:2]
-        z = torch.cat([z, cur - z[:, 0:1], cur - z[:, 2:3]], dim=1)
-        logit = self.head(self.body(z)).flatten(1)
+        logit = self.head(self.body(motion_stack(x))).flatten(1)
         prob = torch.softmax(logit, dim=1)
         return prob @ self.grid

@@ -23,6 +23,17 @@ def _block(c_in: int, c_out: int, stride: int = 1, dilation: int = 1) -> nn.Sequ
     )
 
 
+def motion_stack(x: torch.Tensor) -> torch.Tensor:
+    """(N, 3, H, W) grey levels -> (N, 5, H, W): the three frames contrast-normalised per crop
+    (courts range from dark indoor to bright outdoor) and the current frame's differences from
+    the previous and the next (motion made explicit)."""
+    mean = x.mean(dim=(1, 2, 3), keepdim=True)
+    std = x.std(dim=(1, 2, 3), keepdim=True).clamp(min=4.0)
+    z = (x - mean) / std
+    cur = z[:, 1:2]
+    return torch.cat([z, cur - z[:, 0:1], cur - z[:, 2:3]], dim=1)
+
+
 class BallNet(nn.Module):
     def __init__(self, width: int = 24) -> None:
         super().__init__()
@@ -43,11 +54,5 @@ class BallNet(nn.Module):
             self.head.bias[0] = -4.0  # start from "no ball" (focal-loss practice)
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
-        # Per-crop contrast normalisation: courts range from dark indoor to bright outdoor.
-        mean = x.mean(dim=(1, 2, 3), keepdim=True)
-        std = x.std(dim=(1, 2, 3), keepdim=True).clamp(min=4.0)
-        z = (x - mean) / std
-        cur = z[:, 1:2]
-        z = torch.cat([z, cur - z[:, 0:1], cur - z[:, 2:3]], dim=1)
-        out = self.head(self.body(z))
+        out = self.head(self.body(motion_stack(x)))
         return torch.cat([out[:, :1], torch.sigmoid(out[:, 1:])], dim=1)

@@ -12,7 +12,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import os
 import sys
 import time
 
@@ -23,6 +22,7 @@ import torch.nn.functional as F
 from appliance.analysis.centre import PATCH
 from training.centre_data import build_patches
 from training.centre_model import CentreNet
+from training.train_detector import export_onnx, step_by_the_clock
 
 
 def augment(x: torch.Tensor, target: torch.Tensor, g: torch.Generator) -> tuple[torch.Tensor, torch.Tensor]:
@@ -58,14 +58,7 @@ def train(data: dict[str, np.ndarray], minutes: float, seed: int = 0, width: int
             idx = perm[s : s + batch]
             x, t = augment(X[idx].float(), T[idx], g)
             loss = F.smooth_l1_loss(model(x), t, beta=0.5)
-            opt.zero_grad()
-            loss.backward()
-            opt.step()
-            # Schedule by the clock (the machine is shared): warm-up, then cosine to zero at the deadline.
-            frac = min(1.0, (time.perf_counter() - start) / budget)
-            lr = peak_lr * min(1.0, frac / 0.05) * 0.5 * (1.0 + np.cos(np.pi * frac))
-            for group in opt.param_groups:
-                group["lr"] = lr
+            step_by_the_clock(opt, loss, start, budget, peak_lr)
             step += 1
             if step % 200 == 0:
                 print(f"step {step} loss {loss.item():.4f}", file=sys.stderr)
@@ -76,10 +69,7 @@ def train(data: dict[str, np.ndarray], minutes: float, seed: int = 0, width: int
 
 
 def export(model: CentreNet, path: str) -> None:
-    os.makedirs(os.path.dirname(os.path.abspath(path)), exist_ok=True)
-    x = torch.zeros(4, 3, PATCH, PATCH)
-    torch.onnx.export(model, x, path, input_names=["patches"], output_names=["centres"],
-                      dynamic_axes={"patches": {0: "n"}, "centres": {0: "n"}}, opset_version=17, dynamo=False)
+    export_onnx(model, path, PATCH, "patches", "centres")
 
 
 def main(argv: list[str] | None = None) -> int:

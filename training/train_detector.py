@@ -70,6 +70,19 @@ def augment(x: torch.Tensor, heat: torch.Tensor, off: torch.Tensor, mask: torch.
     return x, heat, off, mask
 
 
+def step_by_the_clock(opt: torch.optim.Optimizer, loss: torch.Tensor, start: float, budget_s: float,
+                      peak_lr: float) -> None:
+    """One optimiser step on `loss`, then the learning rate scheduled by the clock (the machine is
+    shared, so the budget is time, not steps): warm-up over 5 %, then cosine to zero at the end."""
+    opt.zero_grad()
+    loss.backward()
+    opt.step()
+    frac = min(1.0, (time.perf_counter() - start) / budget_s)
+    lr = peak_lr * min(1.0, frac / 0.05) * 0.5 * (1.0 + np.cos(np.pi * frac))
+    for group in opt.param_groups:
+        group["lr"] = lr
+
+
 def load_onnx(path: str, width: int = 24) -> BallNet:
     """A BallNet with the weights of an exported model. The export folded each batch norm into its
     convolution, so the norms come back as identities carrying the folded bias; fine-tuning keeps
@@ -126,14 +139,7 @@ def train(data: dict[str, np.ndarray], minutes: float, seed: int = 0, width: int
             loss_h = focal_loss(out[:, 0], heat, mask)
             loss_o = (F.l1_loss(out[:, 1:], off, reduction="none") * mask[:, None]).sum() / mask.sum().clamp(min=1.0)
             loss = loss_h + loss_o
-            opt.zero_grad()
-            loss.backward()
-            opt.step()
-            # Schedule by the clock (the machine is shared): warm-up, then cosine to zero at the deadline.
-            frac = min(1.0, (time.perf_counter() - start) / budget)
-            lr = peak_lr * min(1.0, frac / 0.05) * 0.5 * (1.0 + np.cos(np.pi * frac))
-            for group in opt.param_groups:
-                group["lr"] = lr
+            step_by_the_clock(opt, loss, start, budget, peak_lr)
             step += 1
             if step % 200 == 0:
                 print(f"step {step} loss {loss_h.item():.4f} + {loss_o.item():.4f}", file=sys.stderr)
@@ -143,13 +149,18 @@ def train(data: dict[str, np.ndarray], minutes: float, seed: int = 0, width: int
     return model
 
 
-def export(model: BallNet, path: str) -> None:
+def export_onnx(model: torch.nn.Module, path: str, side: int, input_name: str, output_name: str) -> None:
+    """The model as ONNX (opset 17) taking (N, 3, side, side), any N."""
     os.makedirs(os.path.dirname(os.path.abspath(path)), exist_ok=True)
-    x = torch.zeros(4, 3, CROP, CROP)
+    x = torch.zeros(4, 3, side, side)
     torch.onnx.export(
-        model, x, path, input_names=["crops"], output_names=["maps"],
-        dynamic_axes={"crops": {0: "n"}, "maps": {0: "n"}}, opset_version=17, dynamo=False,
+        model, x, path, input_names=[input_name], output_names=[output_name],
+        dynamic_axes={input_name: {0: "n"}, output_name: {0: "n"}}, opset_version=17, dynamo=False,
     )
+
+
+def export(model: BallNet, path: str) -> None:
+    export_onnx(model, path, CROP, "crops", "maps")
 
 
 def main(argv: list[str] | None = None) -> int:

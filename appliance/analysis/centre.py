@@ -11,22 +11,14 @@ is (a soft arg-max over a per-pixel map, so the answer moves with the ball, not 
 from __future__ import annotations
 
 import dataclasses
-import logging
-import os
 from importlib import resources
 from typing import Sequence, TypeVar
 
 import numpy as np
 
-from appliance.errors import CourtsideError
-
-log = logging.getLogger("courtside.analysis.centre")
+from appliance.analysis.onnx_model import load_session
 
 PATCH = 32  # full-resolution cut: a near ball (radius ~10 px) and the detector's reach around it
-
-
-class CentreModelError(CourtsideError):
-    """The centre network cannot be loaded or does not have the expected shape."""
 
 
 def shipped_centre_model_path() -> str:
@@ -49,27 +41,8 @@ class CentreNet:
     """The centre network run with onnxruntime on the CPU."""
 
     def __init__(self, model_path: str | None = None, threads: int = 1) -> None:
-        import onnxruntime as ort  # heavy: imported only when a detector is made
-
         path = model_path or shipped_centre_model_path()
-        if not os.path.isfile(path):
-            raise CentreModelError(
-                f"ball centre model not found: {path}",
-                hint="set [analysis] centre_model to an .onnx file, or leave it empty for the shipped model (make model rebuilds it)",
-            )
-        so = ort.SessionOptions()
-        so.intra_op_num_threads = max(1, int(threads))
-        so.inter_op_num_threads = 1
-        so.execution_mode = ort.ExecutionMode.ORT_SEQUENTIAL
-        try:
-            self._session = ort.InferenceSession(path, so, providers=["CPUExecutionProvider"])
-        except Exception as exc:  # onnxruntime raises its own untyped errors
-            raise CentreModelError(f"cannot load ball centre model {path}: {exc}", hint="rebuild it with `make model`") from exc
-        inp = self._session.get_inputs()[0]
-        if list(inp.shape[1:]) != [3, PATCH, PATCH]:
-            raise CentreModelError(f"model {path} takes {inp.shape}, expected (N, 3, {PATCH}, {PATCH})",
-                                   hint="rebuild it with `make model`")
-        self._input = inp.name
+        self._session, self._input = load_session(path, threads, "ball centre", "centre_model", PATCH)
         self.model_path = path
 
     def centres(self, gray: Sequence[np.ndarray], hits: Sequence[tuple[int, float, float]]) -> np.ndarray:

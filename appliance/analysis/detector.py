@@ -12,7 +12,6 @@ budget allows, so the work is staged:
 from __future__ import annotations
 
 import logging
-import os
 from dataclasses import dataclass
 from importlib import resources
 from typing import Sequence
@@ -20,9 +19,10 @@ from typing import Sequence
 import cv2
 import numpy as np
 
-from appliance.analysis.centre import CentreModelError, CentreNet, patch_stack
+from appliance.analysis.centre import CentreNet, patch_stack
+from appliance.analysis.onnx_model import ModelError, load_session  # noqa: F401  (ModelError: callers catch it from here)
 from appliance.analysis.refine import refine_center
-from appliance.errors import CourtsideError, UsageError
+from appliance.errors import UsageError
 from appliance.log import log_event
 
 log = logging.getLogger("courtside.analysis.detector")
@@ -31,10 +31,6 @@ CROP = 48  # network input side (training/model.py)
 STRIDE = 4  # network output cell size
 SCALE = 4  # proposal resolution divisor
 CENTRES = ("net", "refined")
-
-
-class ModelError(CourtsideError):
-    """The ONNX model cannot be loaded or does not have the expected shape."""
 
 
 @dataclass
@@ -75,26 +71,8 @@ class BallDetector:
                  centre_model_path: str | None = None, second_look: bool = True) -> None:
         """`centre_model_path`: the centre network (None: the shipped one), loaded unless
         `second_look` is False (then `centre_net` is None and the track keeps the detector's centres)."""
-        import onnxruntime as ort  # heavy: imported only when a detector is made
-
         path = model_path or shipped_model_path()
-        if not os.path.isfile(path):
-            raise ModelError(
-                f"ball detector model not found: {path}",
-                hint="set [analysis] model to an .onnx file, or leave it empty for the shipped model (make model rebuilds it)",
-            )
-        so = ort.SessionOptions()
-        so.intra_op_num_threads = max(1, int(threads))
-        so.inter_op_num_threads = 1
-        so.execution_mode = ort.ExecutionMode.ORT_SEQUENTIAL
-        try:
-            self._session = ort.InferenceSession(path, so, providers=["CPUExecutionProvider"])
-        except Exception as exc:  # onnxruntime raises its own untyped errors
-            raise ModelError(f"cannot load ball detector model {path}: {exc}", hint="rebuild it with `make model`") from exc
-        inp = self._session.get_inputs()[0]
-        if list(inp.shape[1:]) != [3, CROP, CROP]:
-            raise ModelError(f"model {path} takes {inp.shape}, expected (N, 3, {CROP}, {CROP})", hint="rebuild it with `make model`")
-        self._input = inp.name
+        self._session, self._input = load_session(path, threads, "ball detector", "model", CROP)
         self.model_path = path
         self.params = params or DetectorParams()
         if self.params.centre not in CENTRES:
@@ -102,10 +80,7 @@ class BallDetector:
                              hint="use net or refined")
         self.centre_net: CentreNet | None = None
         if second_look:
-            try:
-                self.centre_net = CentreNet(centre_model_path, threads=threads)
-            except CentreModelError as exc:
-                raise ModelError(exc.message, hint=exc.hint) from exc
+            self.centre_net = CentreNet(centre_model_path, threads=threads)
 
     # ------------------------------------------------------------------ public
     def detect(

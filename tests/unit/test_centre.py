@@ -7,7 +7,7 @@ import os
 import numpy as np
 import pytest
 
-from appliance.analysis.centre import PATCH, CentreModelError, CentreNet, patch_stack, shipped_centre_model_path
+from appliance.analysis.centre import CentreNet, patch_stack, shipped_centre_model_path
 from appliance.analysis.detector import BallDetector, DetectorParams, ModelError
 from appliance.errors import UsageError
 
@@ -24,10 +24,10 @@ def test_a_patch_is_the_three_frames_and_replicates_edges_and_ends() -> None:
 
 
 def test_a_missing_or_misshapen_centre_model_is_a_typed_error(tmp_path) -> None:
-    with pytest.raises(CentreModelError) as exc:
+    with pytest.raises(ModelError) as exc:
         CentreNet(str(tmp_path / "nope.onnx"))
-    assert exc.value.hint
-    with pytest.raises(CentreModelError, match="expected"):
+    assert "centre_model" in exc.value.hint
+    with pytest.raises(ModelError, match="expected"):
         CentreNet(shipped_model_path_of_the_detector())  # the detector's network takes 48x48 crops
     with pytest.raises(ModelError) as exc:
         BallDetector(centre_model_path=str(tmp_path / "nope.onnx"))
