@@ -274,7 +274,7 @@ def centre_summary(cases: list[CaseResult]) -> str | None:
 
 def run_case(job: CaseJob) -> CaseResult:
     seed, centres, encode, refine, half_window = job.seed, job.centres, job.encode, job.refine, job.half_window
-    from appliance.analysis.measure import measure_frames, measure_track
+    from appliance.analysis.measure import STAGES_AFTER_DETECTION, measure_frames, measure_track
     from appliance.analysis.verdict import decide
     from hw_mocks.presets import make_world
     from hw_mocks.scene import CourtWorld
@@ -322,7 +322,7 @@ def run_case(job: CaseJob) -> CaseResult:
             continue
         v = decide(b.distance_to_line_mm, b.ci95_mm, court.line_width_mm, court.contact_radius_mm, court.line_touch)
         results[method] = {"estimate": b.distance_to_line_mm, "lo": b.ci95_mm[0], "hi": b.ci95_mm[1], "verdict": v.call, "reason": None,
-                           "analysis_ms": sum(m.timings_ms.get(k, 0.0) for k in ("track", "centre", "refine", "fit", "verdict"))}
+                           "analysis_ms": sum(m.timings_ms.get(k, 0.0) for k in STAGES_AFTER_DETECTION)}
         if method == "ballistic" and detections is not None and m.observations is not None:
             results[method]["centres"] = centre_errors(world, t_render, m.observations, b.t_ns, cfg.fps)
     d = float(np.hypot(truth.x_mm - cam.center_mm[0], truth.y_mm - cam.center_mm[1]))
@@ -396,7 +396,9 @@ def report(cases: list[CaseResult], shutter: str = "1/500 s") -> str:
     ms = [c.results["ballistic"].get("analysis_ms") for c in cases]
     ms = [x for x in ms if x is not None]
     if ms:
-        p(f"ballistic after the detector (track + refine + fit + verdict): median {np.median(ms):.0f} ms, max {np.max(ms):.0f} ms")
+        from appliance.analysis.measure import STAGES_AFTER_DETECTION
+
+        p(f"ballistic after the detector ({' + '.join(STAGES_AFTER_DETECTION)}): median {np.median(ms):.0f} ms, max {np.max(ms):.0f} ms")
     line = centre_summary(cases)
     if line:
         p(line)

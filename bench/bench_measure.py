@@ -39,7 +39,7 @@ def _write_clip(path: Path, seed: int, entropy: str | None = None) -> tuple[obje
 def main() -> int:
     logging.disable(logging.INFO)
     from appliance.config import RecordingConfig
-    from appliance.analysis.measure import CourtGeometry, decode_clip, measure_clip, measure_frames
+    from appliance.analysis.measure import STAGES_AFTER_DETECTION, CourtGeometry, decode_clip, measure_clip, measure_frames
     from appliance.errors import CourtsideError
 
     try:
@@ -96,8 +96,8 @@ def main() -> int:
           f"in one process")
     for method, runs in rows.items():
         total = np.array([r[0] for r in runs])
-        stages = {k: np.median([r[1].timings_ms.get(k, 0.0) for r in runs]) for k in ("decode", "detect", "track", "centre", "refine", "fit", "verdict")}
-        stages["decode+detect"] = np.median([r[0] - sum(r[1].timings_ms.get(k, 0.0) for k in ("track", "centre", "refine", "fit", "verdict")) for r in runs])
+        stages = {k: np.median([r[1].timings_ms.get(k, 0.0) for r in runs]) for k in ("decode", "detect") + STAGES_AFTER_DETECTION}
+        stages["decode+detect"] = np.median([r[0] - sum(r[1].timings_ms.get(k, 0.0) for k in STAGES_AFTER_DETECTION) for r in runs])
         m = runs[-1][1]
         print(f"{method:10s} trigger-to-verdict 150 frames 720p50: p95 {np.percentile(total, 95):.0f} ms, median {np.median(total):.0f} ms "
               f"({', '.join(f'{k} {v:.0f}' for k, v in stages.items())} ms) -> {m.verdict}"

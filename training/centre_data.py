@@ -21,19 +21,16 @@ from typing import Sequence
 
 import numpy as np
 
-from appliance.analysis.centre import PATCH, patch_stack
-from training.dataset import SCENE_CYCLE, SHORT_SEED0, render_clip, short_shutter_options
+from appliance.analysis.centre import PATCH, patch_origin, patch_stack
+from training.dataset import SHORT_SEED0, cycle_clip
 
 JITTER_PX = 2.0  # the detector's hit within this of the truth (its RMSE is ~0.5 px, its worst ~2 px)
-FIELDS = ("x", "target", "radius", "blur", "distance", "short")
+FIELDS = ("x", "target")  # the cut, and the true centre in its pixels
 
 
 def clip_patches(seed: int, k: int, short: bool, n_frames: int, per_frame: int) -> dict[str, np.ndarray]:
     """The patches of one scene: `per_frame` jittered cuts around each visible ball."""
-    preset, options = SCENE_CYCLE[k % len(SCENE_CYCLE)]
-    if short and preset is not None:
-        options = {**(options or {}), **short_shutter_options(seed)}
-    clip = render_clip(seed, n_frames=n_frames, preset=preset, world_options=options, short_shutter=short)
+    clip = cycle_clip(seed, k, short, n_frames)
     rng = np.random.default_rng([seed, 0xCE27, int(short)])
     out: dict[str, list] = {f: [] for f in FIELDS}
     for i in range(1, len(clip.frames) - 1):
@@ -42,18 +39,12 @@ def clip_patches(seed: int, k: int, short: bool, n_frames: int, per_frame: int) 
             continue
         for _ in range(per_frame):
             hit = np.asarray(c, float) + rng.uniform(-JITTER_PX, JITTER_PX, 2)
-            ox, oy = int(round(hit[0])) - PATCH // 2, int(round(hit[1])) - PATCH // 2
+            ox, oy = patch_origin(float(hit[0]), float(hit[1]))
             out["x"].append(patch_stack(clip.frames, i, ox, oy))
             out["target"].append((c[0] - ox, c[1] - oy))
-            out["radius"].append(clip.radii[i])
-            out["blur"].append(clip.blur_px[i])
-            out["distance"].append(clip.distance_mm[i])
-            out["short"].append(short)
     if not out["x"]:
-        return {"x": np.zeros((0, 3, PATCH, PATCH), np.uint8), "target": np.zeros((0, 2), np.float32),
-                **{f: np.zeros(0, np.float32) for f in FIELDS[2:]}}
-    return {"x": np.stack(out["x"]).astype(np.uint8), "target": np.asarray(out["target"], np.float32),
-            **{f: np.asarray(out[f], np.float32) for f in FIELDS[2:]}}
+        return {"x": np.zeros((0, 3, PATCH, PATCH), np.uint8), "target": np.zeros((0, 2), np.float32)}
+    return {"x": np.stack(out["x"]).astype(np.uint8), "target": np.asarray(out["target"], np.float32)}
 
 
 def _job(args: tuple[int, int, bool, int, int]) -> dict[str, np.ndarray]:

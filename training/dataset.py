@@ -261,6 +261,15 @@ SCENE_CYCLE: tuple[tuple[str | None, dict[str, object] | None], ...] = (
 SHORT_SEED0 = 500
 
 
+def cycle_clip(seed: int, k: int, short: bool, n_frames: int) -> Clip:
+    """The k-th scene of SCENE_CYCLE rendered at `seed` (`short`: at 0.1-0.5 ms, the preset's
+    short_shutter_options or the random scene's short exposures)."""
+    preset, options = SCENE_CYCLE[k % len(SCENE_CYCLE)]
+    if short and preset is not None:
+        options = {**(options or {}), **short_shutter_options(seed)}
+    return render_clip(seed, n_frames=n_frames, preset=preset, world_options=options, short_shutter=short)
+
+
 def build_dataset(n_clips: int, seed0: int = 0, cache: str | None = None, n_frames: int = 12,
                   n_short: int = 0) -> dict[str, np.ndarray]:
     """Crops of n_clips scenes of SCENE_CYCLE (seeds seed0..), then of n_short short-shutter scenes
@@ -278,10 +287,7 @@ def build_dataset(n_clips: int, seed0: int = 0, cache: str | None = None, n_fram
     t0 = time.perf_counter()
     jobs = [(seed0 + k, k, False) for k in range(n_clips)] + [(SHORT_SEED0 + k, k, True) for k in range(n_short)]
     for done, (seed, k, short) in enumerate(jobs):
-        preset, options = SCENE_CYCLE[k % len(SCENE_CYCLE)]
-        if short and preset is not None:
-            options = {**(options or {}), **short_shutter_options(seed)}
-        clip = render_clip(seed, n_frames=n_frames, preset=preset, world_options=options, short_shutter=short)
+        clip = cycle_clip(seed, k, short, n_frames)
         x, heat, off, mask = clip_samples(clip, rng, jitter_pos=3)
         for name, a in zip(("x", "heat", "off", "mask"), (x, heat, off, mask)):
             parts[name].append(a)

@@ -10,7 +10,6 @@ Loss: the distance (smooth L1, px) between the soft arg-max and the true centre.
 
 from __future__ import annotations
 
-import argparse
 import json
 import sys
 import time
@@ -22,7 +21,7 @@ import torch.nn.functional as F
 from appliance.analysis.centre import PATCH
 from training.centre_data import build_patches
 from training.centre_model import CentreNet
-from training.train_detector import export_onnx, step_by_the_clock
+from training.train_detector import export_onnx, step_by_the_clock, training_arguments
 
 
 def augment(x: torch.Tensor, target: torch.Tensor, g: torch.Generator) -> tuple[torch.Tensor, torch.Tensor]:
@@ -73,16 +72,8 @@ def export(model: CentreNet, path: str) -> None:
 
 
 def main(argv: list[str] | None = None) -> int:
-    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--out", required=True, help="the .onnx file to write")
-    ap.add_argument("--clips", type=int, default=400, help="rendered scenes of the detector's cycle")
+    ap = training_arguments(__doc__.splitlines()[0], clips=400, minutes=25.0)
     ap.add_argument("--short-clips", type=int, default=400, help="rendered short-shutter scenes (seeds from 500)")
-    ap.add_argument("--frames", type=int, default=24, help="consecutive frames rendered per scene")
-    ap.add_argument("--minutes", type=float, default=25.0, help="training time budget (CPU)")
-    ap.add_argument("--threads", type=int, default=2)
-    ap.add_argument("--cache", default=None, help="npz file to keep the rendered patches in")
-    ap.add_argument("--seed", type=int, default=0)
-    ap.add_argument("--lr", type=float, default=3e-3, help="peak learning rate")
     args = ap.parse_args(argv)
     torch.set_num_threads(args.threads)
     t0 = time.perf_counter()

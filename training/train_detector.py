@@ -163,18 +163,24 @@ def export(model: BallNet, path: str) -> None:
     export_onnx(model, path, CROP, "crops", "maps")
 
 
-def main(argv: list[str] | None = None) -> int:
-    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+def training_arguments(description: str, clips: int, minutes: float) -> argparse.ArgumentParser:
+    """The options both trainings take (their defaults: `clips` scenes, `minutes` of training)."""
+    ap = argparse.ArgumentParser(description=description)
     ap.add_argument("--out", required=True, help="the .onnx file to write")
-    ap.add_argument("--clips", type=int, default=480, help="rendered training scenes")
-    ap.add_argument("--minutes", type=float, default=45.0, help="training time budget (CPU)")
+    ap.add_argument("--clips", type=int, default=clips, help="rendered training scenes (seeds from 0)")
+    ap.add_argument("--minutes", type=float, default=minutes, help="training time budget (CPU)")
     ap.add_argument("--threads", type=int, default=2)
     ap.add_argument("--frames", type=int, default=24, help="consecutive frames rendered per scene")
     ap.add_argument("--cache", default=None, help="npz file to keep the rendered samples in")
     ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--lr", type=float, default=3e-3, help="peak learning rate")
+    return ap
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = training_arguments(__doc__.splitlines()[0], clips=480, minutes=45.0)
     ap.add_argument("--init", default=None, help="fine-tune this exported model instead of training from scratch")
     ap.add_argument("--short-clips", type=int, default=0, help="extra scenes shot at 0.1-0.5 ms (seeds from 500)")
-    ap.add_argument("--lr", type=float, default=3e-3, help="peak learning rate")
     args = ap.parse_args(argv)
     torch.set_num_threads(args.threads)
     t0 = time.perf_counter()

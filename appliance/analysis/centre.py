@@ -25,6 +25,12 @@ def shipped_centre_model_path() -> str:
     return str(resources.files("appliance.analysis").joinpath("models", "ball_centre.onnx"))
 
 
+def patch_origin(u: float, v: float) -> tuple[int, int]:
+    """Top-left pixel of the patch cut around a hit at (u, v): its rounded pixel in the middle (the
+    training cuts its samples the same way)."""
+    return int(round(u)) - PATCH // 2, int(round(v)) - PATCH // 2
+
+
 def patch_stack(gray: Sequence[np.ndarray], i: int, ox: int, oy: int, size: int = PATCH) -> np.ndarray:
     """(3, size, size) uint8 of frames i-1, i, i+1 with top-left (ox, oy); ends and edges replicated."""
     n = len(gray)
@@ -49,10 +55,10 @@ class CentreNet:
         """(N, 2) full-resolution centres (u, v) for hits (frame, u, v) of the detector."""
         if not hits:
             return np.zeros((0, 2), float)
-        origins = np.array([(int(round(u)) - PATCH // 2, int(round(v)) - PATCH // 2) for _, u, v in hits], float)
-        x = np.stack([patch_stack(gray, i, int(ox), int(oy)) for (i, _, _), (ox, oy) in zip(hits, origins)])
+        origins = [patch_origin(u, v) for _, u, v in hits]
+        x = np.stack([patch_stack(gray, i, ox, oy) for (i, _, _), (ox, oy) in zip(hits, origins)])
         out = self._session.run(None, {self._input: x.astype(np.float32)})[0]
-        return origins + np.asarray(out, float)
+        return np.asarray(origins, float) + np.asarray(out, float)
 
 
 MAX_SHIFT_PX = 2.5  # farther from the detector's centre, the centre network looked at something else

@@ -36,6 +36,8 @@ CONFIDENT_SIGMA_MM = 25.0  # a fit this sure of its contact is a bounce, whereve
 # 640x360 rally cameras) the fit shades without it and its centres are as before, when half was
 # best (0.35 and 0.65: 3.07 and 3.00 against 2.99 mm); 0.3 there cost a camera alone 0.7 mm on the
 # two-camera rally bench (bench.accuracy_pair). A new model or fit needs both checked again.
+# The timings_ms keys of the work after detection, in the order it runs (the benches add them up).
+STAGES_AFTER_DETECTION = ("track", "centre", "refine", "fit", "verdict")
 DETECTOR_CENTRE_SHARE = 0.3
 DETECTOR_CENTRE_SHARE_NO_LIGHT = 0.5
 
