@@ -68,14 +68,17 @@ class BallisticParams:
     scan_step_s: float = 0.0005
     starts: int = 3  # best scan minima refined
     sigma_floor_px: float = 0.15  # residual scale never below this (detector bias, compression)
-    # multiplies the standard deviation: the linearised interval misses centre errors that are
+    # multiplies the standard deviation: the linearised interval can miss centre errors that are
     # correlated along the track (the shadow at the contact, shading). Chosen on rendered bounces
     # of seeds 2000-2199, which the accuracy bench (seeds 1000-1199) never uses, so its coverage
-    # figure stays an independent check: 1.2 holds 96.5 % of the true contacts there (1.04 would
-    # hold 95 %; the margin is for the two-camera fit, which shares it). It was 2.0 (95 % there)
-    # until the second refinement with the flight's radius and blur (2026-12-18) took most of
-    # those correlated errors away: with 2.0 the intervals then held 99.5 %.
-    ci_inflation: float = 1.2
+    # figure stays an independent check: the smallest value whose intervals hold 96.5 % of the true
+    # contacts there (the margin over 95 % is for the two-camera rally views, whose single-camera
+    # intervals hold less). It was 2.0 until the second refinement with the flight's radius and
+    # blur (2026-12-18), then 1.2 until the centre network's second look (2026-12-25) made the
+    # centres better than the residual scale and the correlation allowance assume: 1.2 then held
+    # 99.5 % there (98.5 % on the held-out bounces, above the 90-98 %), 1.0 97.0 %, 0.96
+    # 96.5 %, 0.9 95.0 %, every one with the same 191 calls and 9 TOO_CLOSE_TO_CALL.
+    ci_inflation: float = 0.96
     max_rms_px: float = 3.0  # a fit worse than this is not a bounce
     max_restitution: float = 1.2  # vertical speed out / in: a court returns less than it gets (margin for fit noise)
     max_speedup: float = 1.3  # horizontal speed out / in: friction slows the ball, it never speeds it up
