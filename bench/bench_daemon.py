@@ -117,10 +117,9 @@ def _bench(shots: int, work: Path) -> int:
         st = request(app.sock, "status")
     finally:
         app.close()
-    from appliance.analysis.detector import BallDetector
+    from appliance.daemon.pipeline import detector_for
 
-    det = BallDetector(cfg.analysis.model or None, threads=cfg.analysis.threads,
-                       centre_model_path=cfg.analysis.centre_model or None)
+    det = detector_for(cfg)  # the daemon's own
     _analysis_alone(cfg, triggers[0], det)  # warm, as the daemon's analysis process is
     alone = [_analysis_alone(cfg, t, det) for t in triggers]
     cams = " and ".join(sorted({f"{c.width}x{c.height}" for c in cfg.cameras}))

@@ -57,14 +57,19 @@ def _get_pool(cfg: Config) -> Any:
     return shared_pool(cfg.analysis.fit_processes)
 
 
+def detector_for(cfg: Config) -> Any:
+    """A ball detector (and its centre network) as the config's [analysis] names them."""
+    from appliance.analysis.detector import BallDetector
+
+    return BallDetector(cfg.analysis.model or None, threads=cfg.analysis.threads,
+                        centre_model_path=cfg.analysis.centre_model or None)
+
+
 def _get_detector(cfg: Config) -> Any:
     global _detector
     with _detector_lock:  # the cameras' measuring threads ask for it at once
         if _detector is None:
-            from appliance.analysis.detector import BallDetector
-
-            _detector = BallDetector(cfg.analysis.model or None, threads=cfg.analysis.threads,
-                                     centre_model_path=cfg.analysis.centre_model or None)
+            _detector = detector_for(cfg)
         return _detector
 
 
