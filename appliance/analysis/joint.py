@@ -148,10 +148,9 @@ class _Layout:
         return np.concatenate(out)
 
 
-def fit_joint(views: Sequence[View], params: BallisticParams = BallisticParams(), sync_s: float = SYNC_S) -> BounceFit:
-    """The bounce fitted to every view's centres at once (method "joint"); its frame is the first
-    view's. Raises JointError when the views do not make one flight, BounceError when the joint
-    flight is not a bounce."""
+def _solve(views: Sequence[View], params: BallisticParams, sync_s: float) -> tuple[_Layout, np.ndarray, int, list[float]]:
+    """One flight fitted to every view's centres: the layout, its unknowns, the time origin (ns) and
+    each camera's rms (px) against that flight."""
     if len(views) < 2:
         raise JointError("a joint fit needs two cameras", reason="one_camera")
     if sync_s <= 0:
@@ -168,7 +167,28 @@ def fit_joint(views: Sequence[View], params: BallisticParams = BallisticParams()
     # Plain least squares: each camera's own fit has already rejected its strays, and a robust loss
     # would also soften the priors, letting a clock offset of a whole frame pass for a fit.
     sol = least_squares(lambda p: lay.stack(p, r_mm, kd, sync_s), p0, method="trf", x_scale=scale, max_nfev=300)
-    p = sol.x
+    rms = []
+    for i, q in enumerate(lay.parts):
+        r = lay.data(sol.x, r_mm, kd, i).reshape(-1, 2) * q.scale_px
+        rms.append(float(np.sqrt(np.mean(np.sum(r * r, axis=1)))))
+    return lay, sol.x, t0, rms
+
+
+def rms_growth(views: Sequence[View], params: BallisticParams = BallisticParams(), sync_s: float = SYNC_S) -> dict[str, float]:
+    """How much each camera's residuals grow when one flight is fitted to every view's centres:
+    its rms against that flight over its own fit's. No refusal: for cameras whose calls contradict
+    each other (daemon.fusion), where the camera whose track the shared flight bends least is the
+    one to believe."""
+    lay, _, _, rms = _solve(views, params, sync_s)
+    return {q.name: r / max(q.own_rms_px, 1e-9) for q, r in zip(lay.parts, rms)}
+
+
+def fit_joint(views: Sequence[View], params: BallisticParams = BallisticParams(), sync_s: float = SYNC_S) -> BounceFit:
+    """The bounce fitted to every view's centres at once (method "joint"); its frame is the first
+    view's. Raises JointError when the views do not make one flight, BounceError when the joint
+    flight is not a bounce."""
+    lay, p, t0, rms = _solve(views, params, sync_s)
+    r_mm, kd = params.ball_radius_mm, params.drag_per_mm
     offsets = p[9:9 + lay.n_off]
     if np.any(np.abs(offsets) > MAX_OFFSET_SYNCS * sync_s):  # the data pull the clocks apart, past the prior
         worst = int(np.argmax(np.abs(offsets)))
@@ -176,13 +196,10 @@ def fit_joint(views: Sequence[View], params: BallisticParams = BallisticParams()
                          f"{1e3 * offsets[worst]:+.1f} ms off camera {lay.parts[0].name}'s",
                          hint="check that the cameras' clocks agree, or set analysis.camera_sync_ms to how far apart they may be",
                          reason="cameras_disagree")
-    rms = []
-    for i, q in enumerate(lay.parts):
-        r = lay.data(p, r_mm, kd, i).reshape(-1, 2) * q.scale_px
-        rms.append(float(np.sqrt(np.mean(np.sum(r * r, axis=1)))))
-        if rms[-1] > MAX_RMS_GROWTH * q.own_rms_px + RMS_SLACK_PX:
+    for q, r in zip(lay.parts, rms):
+        if r > MAX_RMS_GROWTH * q.own_rms_px + RMS_SLACK_PX:
             raise JointError(f"camera {q.name}'s track does not fit the flight the cameras make together "
-                             f"(rms {rms[-1]:.2f} px against {q.own_rms_px:.2f} px alone)",
+                             f"(rms {r:.2f} px against {q.own_rms_px:.2f} px alone)",
                              hint="check that the cameras' clocks agree (analysis.camera_sync_ms) and their calibrations",
                              reason="cameras_disagree")
     why = _unphysical(p[:9], params)

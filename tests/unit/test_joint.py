@@ -214,3 +214,64 @@ def test_the_joint_fit_leaves_out_what_a_camera_s_own_fit_left_out_past_a_landin
     kept = lambda fit: t0 + np.round(_part(View("a", obs, cam, fit), t0, PARAMS).t_s * 1e9).astype(np.int64)
     assert kept(late).max() < landing_ns  # the own fit's bound
     assert kept(dataclasses.replace(late, bounds_ns=None)).max() > landing_ns + 20_000_000  # the arcs' alone
+
+
+def _bent(obs, bias_px):
+    """The centres of the 0.1 s after the contact moved `bias_px` down the image: a camera whose
+    detector is pulled along the bounce (a streak, a shadow), so its own fit is off."""
+    t_s = (obs.t_ns - 5_000_000_000) * 1e-9
+    uv = obs.uv.copy()
+    uv[(t_s > 0) & (t_s < 0.1), 1] += bias_px
+    return dataclasses.replace(obs, uv=uv)
+
+
+def _contradicting(cals, seed, bias_px):
+    """Camera a (noisier, right) and camera b (sharper, its track bent) of one shot 30 mm out."""
+    from appliance.analysis.measure import Measurement
+    from appliance.daemon.fusion import CameraBounce
+
+    shot = Shot(5200.0, 30.0, np.array([12000.0, 1500.0, -5500.0]), np.array([9600.0, 1200.0, 3300.0]))
+    rng = np.random.default_rng(seed)
+    oa = observe(shot, rng, noise_px=0.5)
+    ob = _bent(observe(shot, rng, noise_px=0.2, eye=OTHER_END), bias_px)
+    fa, fb = fit_bounce(oa, cals[0], PARAMS), fit_bounce(ob, cals[1], PARAMS)
+    return shot, [CameraBounce("a", Measurement("OUT", fa, observations=oa), cals[0]),
+                  CameraBounce("b", Measurement("OUT", fb, observations=ob), cals[1])]
+
+
+def test_contradicting_cameras_report_the_one_whose_track_fits_one_flight(cals):
+    from appliance.daemon.fusion import call_cameras
+
+    # b's interval is the narrower one, but b is the camera that is wrong (12 mm long)
+    shot, cams = _contradicting(cals, 0, 3.0)
+    a, b = (c.measurement.bounce for c in cams)
+    assert b.sigma_mm < a.sigma_mm and abs(b.distance_to_line_mm - shot.y_mm) > 10.0
+    fused = fuse({c.name: bounce_json(c.measurement.bounce) for c in cams}, 50.0, 12.0, "in")
+    assert fused.reason.startswith("cameras disagree") and fused.distance_to_line_mm == fused.per_camera["b"]
+    call, joint, why = call_cameras(cams, 50.0, 12.0, "in", BALL_R, 0.001, id=7)
+    assert joint is None and why == "cameras_contradict"
+    assert call.distance_to_line_mm == fused.per_camera["a"]  # a's track bends less in the shared flight
+    assert abs(call.distance_to_line_mm - shot.y_mm) < 5.0
+    assert call.ci95_mm == fused.ci95_mm and call.verdict == fused.verdict == "OUT"  # still the hull's
+    assert "a's track fits one flight best" in call.reason and call.per_camera == fused.per_camera
+    # without a joint fit (analysis.joint_fit = false) the narrower interval's camera is reported
+    assert call_cameras(cams, 50.0, 12.0, "in", BALL_R, None)[0] == fused
+    # bent further, on every draw, the shared flight picks the right camera
+    for seed in range(5):
+        shot, cams = _contradicting(cals, seed, 4.0)
+        call, _, _ = call_cameras(cams, 50.0, 12.0, "in", BALL_R, 0.001)
+        assert call.reason is not None and call.distance_to_line_mm == call.per_camera["a"]
+
+
+def test_a_tie_break_that_breaks_leaves_the_narrower_interval(cals, monkeypatch):
+    import appliance.analysis.joint as joint_mod
+    from appliance.daemon.fusion import call_cameras
+
+    _, cams = _contradicting(cals, 0, 3.0)
+    fused = fuse({c.name: bounce_json(c.measurement.bounce) for c in cams}, 50.0, 12.0, "in")
+
+    def broken(*a, **k):
+        raise np.linalg.LinAlgError("singular matrix")
+
+    monkeypatch.setattr(joint_mod, "rms_growth", broken)
+    assert call_cameras(cams, 50.0, 12.0, "in", BALL_R, 0.001) == (fused, None, "cameras_contradict")
