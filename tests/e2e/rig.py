@@ -59,8 +59,9 @@ SIM_SIZE = _sim_size(os.environ.get("COURTSIDE_E2E_SIZE", "960x540"))
 # sees for only 5-6 frames before the bounce; at 1280x720 the same 96 draws of shot 7 had none beyond
 # against 3 at 960x540, but the rig does not keep real time there: docs/benchmarks.md, rig_phases).
 # With the centre network's second look (2026-12-25) the same 480 draws have 1 beyond, shot 8's
-# (camera b 35.6 mm off with the narrower interval where the cameras contradict), and shot 7 none:
-# a run keeps every call within 10 mm about 98 % of the time. The tests keep the 10 mm bound exact and report a
+# (camera b 35.6 mm off with the narrower interval where the cameras contradict), and shot 7 none;
+# since contradicting cameras report the one whose track fits one shared flight best (daemon.fusion
+# .believed), none of the 480: 0 of 48 per shot still allows a miss in a few % of runs. The tests keep the 10 mm bound exact and report a
 # miss as an expected failure with the figures, after every functional check has passed; when
 # every call is within it they simply pass.
 ACCURACY_GAP = (f"known shortfall: the measurement at the mock cameras' {SIM_SIZE[0]}x{SIM_SIZE[1]} does not hold every "
