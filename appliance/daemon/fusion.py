@@ -88,22 +88,29 @@ class CameraBounce:
     calibration: Any
 
 
+def _views(cameras: Sequence[CameraBounce], fused: FusedCall) -> list[Any]:
+    """The joint fit's views (analysis.joint.View) of the cameras `fused` rests on. Only ballistic
+    fits have a flight to start from (paper 001's 2D method gives a contact point)."""
+    from appliance.analysis.joint import View
+
+    return [View(c.name, c.measurement.observations, c.calibration, c.measurement.bounce) for c in cameras
+            if c.name in fused.cameras and c.measurement.bounce is not None and c.measurement.observations is not None
+            and c.measurement.bounce.method == "ballistic"]
+
+
 def joint_fit(cameras: Sequence[CameraBounce], fused: FusedCall, ball_radius_mm: float, sync_s: float,
               **log_fields: Any) -> tuple[Any, str | None]:
     """The bounce fitted to the centres of every camera `fused` rests on (analysis.joint), or None
     (one camera, cameras that contradict each other, or a joint fit that fails: the calls are then
     averaged), and why a joint fit of several cameras' bounces was refused."""
     from appliance.analysis.bounce import BallisticParams, BounceError
-    from appliance.analysis.joint import View, fit_joint
+    from appliance.analysis.joint import fit_joint
 
     if len(fused.cameras) < 2:
         return None, None
     if fused.reason is not None:
         return None, "cameras_contradict"
-    # only ballistic fits have a flight to start from (paper 001's 2D method gives a contact point)
-    views = [View(c.name, c.measurement.observations, c.calibration, c.measurement.bounce) for c in cameras
-             if c.name in fused.cameras and c.measurement.bounce is not None and c.measurement.observations is not None
-             and c.measurement.bounce.method == "ballistic"]
+    views = _views(cameras, fused)
     if len(views) < 2:
         return None, None
     try:
@@ -126,11 +133,9 @@ def believed(cameras: Sequence[CameraBounce], fused: FusedCall, line_width_mm: f
     interval's on 6 and, on the 7th, mended a call 35.6 mm off (3.5 mm). The verdict stays the
     hull's; `fused` is returned as it is where no such fit can be made."""
     from appliance.analysis.bounce import BallisticParams
-    from appliance.analysis.joint import View, rms_growth
+    from appliance.analysis.joint import rms_growth
 
-    views = [View(c.name, c.measurement.observations, c.calibration, c.measurement.bounce) for c in cameras
-             if c.name in fused.cameras and c.measurement.bounce is not None and c.measurement.observations is not None
-             and c.measurement.bounce.method == "ballistic"]
+    views = _views(cameras, fused)
     if len(views) < 2:
         return fused
     try:
