@@ -128,10 +128,11 @@ def believed(cameras: Sequence[CameraBounce], fused: FusedCall, line_width_mm: f
     """Cameras that contradict each other (fuse called them on their hull): the distance reported
     is the camera's whose track bends least when one flight is fitted to them all (joint.rms_growth:
     its residuals against that flight over its own). The wrong camera's contact is off in time or
-    depth, so the shared flight, pulled between them, fits the right one's track better. On the
-    rally rig's 480 phase draws the cameras contradicted on 7; this camera was the narrower
-    interval's on 6 and, on the 7th, mended a call 35.6 mm off (3.5 mm). The verdict stays the
-    hull's; `fused` is returned as it is where no such fit can be made."""
+    depth, so the shared flight, pulled between them, fits the right one's track better. The
+    cameras contradicted on 7 of the rally rig's 480 phase draws and 5 of the two-camera bench's
+    189 shots; this camera was the narrower interval's on 11 of the 12 and, on the 12th, mended a
+    call 35.6 mm off (3.5 mm). It is a tie-break, not a proof (docs/benchmarks.md, rig_phases), so
+    the verdict stays the hull's; `fused` is returned as it is where no such fit can be made."""
     from appliance.analysis.bounce import BallisticParams
     from appliance.analysis.joint import rms_growth
 
