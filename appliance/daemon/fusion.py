@@ -164,12 +164,11 @@ def call_cameras(cameras: Sequence[CameraBounce], line_width_mm: float, contact_
                  line_width_mm, contact_radius_mm, line_touch)
     if fused is None or sync_s is None:
         return fused, None, None
-    if fused.reason is not None:
-        return believed(cameras, fused, line_width_mm, contact_radius_mm, line_touch, ball_radius_mm, sync_s,
-                        **log_fields), None, "cameras_contradict"
     joint, refused = joint_fit(cameras, fused, ball_radius_mm, sync_s, **log_fields)
     if joint is not None:
         fused = joint_call(joint, fused, line_width_mm, contact_radius_mm, line_touch)
+    elif refused == "cameras_contradict":
+        fused = believed(cameras, fused, line_width_mm, contact_radius_mm, line_touch, ball_radius_mm, sync_s, **log_fields)
     return fused, joint, refused
 
 
