@@ -61,7 +61,9 @@ SIM_SIZE = _sim_size(os.environ.get("COURTSIDE_E2E_SIZE", "960x540"))
 # With the centre network's second look (2026-12-25) the same 480 draws have 1 beyond, shot 8's
 # (camera b 35.6 mm off with the narrower interval where the cameras contradict), and shot 7 none;
 # since contradicting cameras report the one whose track fits one shared flight best (daemon.fusion
-# .believed), none of the 480: 0 of 48 per shot still allows a miss in a few % of runs. The tests keep the 10 mm bound exact and report a
+# .believed), none of the 480. Real runs miss more often than the draws say: of 12 on 2026-12-25
+# evening one (fresh-clone CI) had shot 7's joint call 10.7 mm off, from its detected centres (the
+# true ones give 0.9 mm). The tests keep the 10 mm bound exact and report a
 # miss as an expected failure with the figures, after every functional check has passed; when
 # every call is within it they simply pass.
 ACCURACY_GAP = (f"known shortfall: the measurement at the mock cameras' {SIM_SIZE[0]}x{SIM_SIZE[1]} does not hold every "
